@@ -1,0 +1,1 @@
+"""Readers for the real DLP and inD formats."""

@@ -1,0 +1,1 @@
+"""Metrics (CONTRACT.md), baselines, tables and figures."""

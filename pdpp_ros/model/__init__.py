@@ -1,0 +1,1 @@
+"""The ParkDiffusion++ network: encoder, tokenizer, joint predictor, denoiser, inference."""

@@ -1,0 +1,1 @@
+"""The ROS edge: message conversion, history buffers, the node, bags and replay."""

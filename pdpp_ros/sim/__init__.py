@@ -1,0 +1,1 @@
+"""Simulated parking lot with reactive agents: layouts, behaviours, counterfactual rollouts."""

@@ -1,0 +1,1 @@
+"""Training: losses, stages, distillation, the loop (DDP-ready)."""
