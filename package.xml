@@ -18,8 +18,9 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-pytorch-pip</exec_depend>
-  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <!-- rosbags (pure Python bag I/O) has no rosdep key on every platform:
+       `pip install -r requirements/base.txt` brings it, see README. -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>
