@@ -1,0 +1,379 @@
+"""rosbag2 bags (MCAP storage) with the contract's topics, written and read with ``rosbags``.
+
+Messages are built as rclpy message objects by :mod:`pdpp_ros.ros.convert`, serialised to CDR
+with ``rclpy.serialization`` (exactly what rosbag2 stores) and written as raw bytes; the
+message definitions come from the ``rosbags`` Jazzy typestore, so any rosbag2 / Foxglove tool
+reads the bags. A bag is a rosbag2 folder (``metadata.yaml`` + ``.mcap``) or a bare ``.mcap``.
+
+Input topics: ``/pdpp/input/tracks`` (PointCloud2), ``/pdpp/input/ego_odometry`` (Odometry),
+``/pdpp/input/map`` (MarkerArray, transient-local). Output bags of ``pdpp-replay`` use the
+generic :func:`write_bag` / :func:`read_bag`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from pdpp_ros.ros import convert
+from pdpp_ros.ros.history import EgoState, TrackRows
+from pdpp_ros.schema import AgentClass, MapPolylines, WorldFrame
+
+TRACKS_TOPIC = "/pdpp/input/tracks"
+EGO_TOPIC = "/pdpp/input/ego_odometry"
+MAP_TOPIC = "/pdpp/input/map"
+INPUT_TYPES = {
+    TRACKS_TOPIC: "sensor_msgs/msg/PointCloud2",
+    EGO_TOPIC: "nav_msgs/msg/Odometry",
+    MAP_TOPIC: "visualization_msgs/msg/MarkerArray",
+}
+OUTPUT_PREFIX = "/pdpp/output"
+
+# metadata.yaml custom_data keys: what an odometry message cannot carry about the ego.
+_META = {
+    "ego_id": "pdpp.ego_id",
+    "ego_class": "pdpp.ego_class",
+    "ego_size": "pdpp.ego_size",
+    "frame": "pdpp.world_frame",
+}
+
+
+class BagError(RuntimeError):
+    """A bag that is missing, corrupt, truncated, or lacks the expected topics / types."""
+
+
+def _qos(depth: int, transient_local: bool = False) -> Qos:
+    zero = QosTime(0, 0)
+    return Qos(
+        QosHistory.KEEP_LAST,
+        depth,
+        QosReliability.RELIABLE,
+        QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+        zero,
+        zero,
+        QosLiveliness.AUTOMATIC,
+        zero,
+        False,
+    )
+
+
+RELIABLE_10 = _qos(10)
+LATCHED_1 = _qos(1, transient_local=True)
+
+
+@cache
+def _typestore():
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def msgtype_of(msg: Any) -> str:
+    """``sensor_msgs/msg/PointCloud2`` for an rclpy message object."""
+    module = type(msg).__module__.split(".")
+    return f"{module[0]}/{module[1]}/{type(msg).__name__}"
+
+
+@cache
+def msg_class(msgtype: str) -> type:
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def _stamp_ns(stamp: float | int) -> int:
+    return stamp if isinstance(stamp, int) else int(round(stamp * 1e9))
+
+
+def write_bag(
+    path: str | Path,
+    messages: Iterable[tuple[str, float | int, Any]],
+    qos: Mapping[str, Qos] | None = None,
+    custom_data: Mapping[str, str] | None = None,
+) -> Path:
+    """Write ``(topic, stamp, rclpy message)`` triples as a rosbag2 MCAP folder at ``path``.
+
+    ``stamp`` is seconds (float) or nanoseconds (int) and becomes the log time. Connections
+    are created on first use; ``qos[topic]`` is recorded as the offered QoS (default
+    keep-last 10, reliable). Returns the bag folder.
+    """
+    path = Path(path)
+    qos = dict(qos or {})
+    ts = _typestore()
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    try:
+        for key, value in (custom_data or {}).items():
+            writer.set_custom_data(key, value)
+        conns: dict[str, Any] = {}
+        for topic, stamp, msg in messages:
+            conn = conns.get(topic)
+            msgtype = msgtype_of(msg)
+            if conn is None:
+                conn = conns[topic] = writer.add_connection(
+                    topic, msgtype, typestore=ts, offered_qos_profiles=[qos.get(topic, RELIABLE_10)]
+                )
+            elif conn.msgtype != msgtype:
+                raise BagError(f"{topic}: {msgtype} written to a {conn.msgtype} topic")
+            writer.write(conn, _stamp_ns(stamp), serialize_message(msg))
+    except BaseException:
+        writer.close()
+        raise
+    writer.close()
+    return path
+
+
+def _frame_rows(frame: WorldFrame) -> TrackRows:
+    others = np.arange(len(frame.ids)) != frame.ego_row
+    return TrackRows(
+        ids=np.asarray(frame.ids)[others],
+        classes=np.asarray(frame.classes)[others],
+        xy=np.asarray(frame.xy, np.float64)[others],
+        yaw=np.asarray(frame.yaw, np.float64)[others],
+        velocity=np.asarray(frame.velocity, np.float64)[others],
+        sizes=np.asarray(frame.sizes, np.float64)[others],
+    )
+
+
+def write_input_bag(
+    path: str | Path,
+    frames: Iterable[WorldFrame],
+    world_map: MapPolylines,
+    ego_id: int = 0,
+    world_frame: str = "map",
+    child_frame_id: str = "base_link",
+) -> Path:
+    """Write frames as the contract's input topics; returns the bag folder.
+
+    Per frame: one tracks cloud (every agent but the ego) and one ego odometry, both stamped
+    with the frame stamp (twist in the body frame, yaw rate from consecutive frames). The map
+    is written once, at the first stamp, with transient-local QoS. The ego's id, class and
+    size go into ``metadata.yaml`` custom data so :func:`read_input_bag` restores them.
+    """
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
+        raise BagError("write_input_bag: no frames to write")
+    ego = first.ego_row
+    custom = {
+        _META["ego_id"]: str(int(ego_id)),
+        _META["ego_class"]: str(int(first.classes[ego])),
+        _META["ego_size"]: f"{float(first.sizes[ego][0])!r},{float(first.sizes[ego][1])!r}",
+        _META["frame"]: world_frame,
+    }
+
+    def messages() -> Iterator[tuple[str, float, Any]]:
+        yield MAP_TOPIC, first.stamp, convert.map_to_markers(world_map, first.stamp, world_frame)
+        prev: WorldFrame | None = None
+        for frame in _chain(first, frames):
+            e = frame.ego_row
+            state = EgoState(
+                float(frame.xy[e][0]),
+                float(frame.xy[e][1]),
+                float(frame.yaw[e]),
+                float(frame.velocity[e][0]),
+                float(frame.velocity[e][1]),
+            )
+            rate = 0.0
+            if prev is not None and frame.stamp > prev.stamp:
+                dyaw = math.remainder(float(frame.yaw[e]) - float(prev.yaw[prev.ego_row]), 2 * math.pi)
+                rate = dyaw / (frame.stamp - prev.stamp)
+            yield (
+                TRACKS_TOPIC,
+                frame.stamp,
+                convert.tracks_to_cloud(frame.stamp, world_frame, _frame_rows(frame)),
+            )
+            yield (
+                EGO_TOPIC,
+                frame.stamp,
+                convert.ego_to_odometry(frame.stamp, world_frame, child_frame_id, state, rate),
+            )
+            prev = frame
+
+    qos = {TRACKS_TOPIC: RELIABLE_10, EGO_TOPIC: RELIABLE_10, MAP_TOPIC: LATCHED_1}
+    return write_bag(path, messages(), qos=qos, custom_data=custom)
+
+
+def _chain(first: WorldFrame, rest: Iterator[WorldFrame]) -> Iterator[WorldFrame]:
+    yield first
+    yield from rest
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+
+
+@dataclass
+class BagMessage:
+    topic: str
+    msgtype: str
+    stamp_ns: int  # log time
+    msg: Any  # rclpy message object
+
+    @property
+    def stamp(self) -> float:
+        return self.stamp_ns * 1e-9
+
+
+def _open(path: Path) -> Reader:
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    if path.is_dir() and not (path / "metadata.yaml").exists():
+        mcaps = sorted(path.glob("*.mcap"))
+        if len(mcaps) != 1:
+            raise BagError(f"{path}: not a rosbag2 folder (no metadata.yaml) and not one .mcap file")
+        path = mcaps[0]
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as exc:  # rosbags raises several error types for unreadable files
+        raise BagError(f"{path}: corrupt or unreadable bag ({type(exc).__name__}: {exc})") from exc
+    return reader
+
+
+def bag_topics(path: str | Path) -> dict[str, str]:
+    """topic -> message type of a bag."""
+    reader = _open(Path(path))
+    try:
+        return {c.topic: c.msgtype for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def bag_custom_data(path: str | Path) -> dict[str, str]:
+    """The ``custom_data`` of a rosbag2 folder's metadata.yaml (empty for a bare .mcap)."""
+    reader = _open(Path(path))
+    try:
+        meta = getattr(reader.storage, "metadata", None)
+        data = getattr(meta, "custom", None) if meta is not None else None
+        return dict(data or {})
+    finally:
+        reader.close()
+
+
+def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    """Messages of a bag in log-time order, deserialised to rclpy message objects.
+
+    Raises :class:`BagError` for a missing, corrupt or truncated bag (also part-way through).
+    """
+    path = Path(path)
+    reader = _open(path)
+    try:
+        wanted = set(topics) if topics is not None else None
+        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        try:
+            for conn, stamp, raw in reader.messages(connections=conns):
+                try:
+                    msg = deserialize_message(bytes(raw), msg_class(conn.msgtype))
+                except Exception as exc:
+                    raise BagError(f"{path}: {conn.topic}: undecodable {conn.msgtype} ({exc})") from exc
+                yield BagMessage(conn.topic, conn.msgtype, int(stamp), msg)
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f"{path}: corrupt or truncated bag ({type(exc).__name__}: {exc})") from exc
+    finally:
+        reader.close()
+
+
+@dataclass
+class InputBag:
+    """The inputs of a bag as arrays, in log-time order per stream.
+
+    tracks: [(stamp s, TrackRows)]; ego: [(stamp s, EgoState)]; maps: [(stamp s, MapPolylines)]
+    (the last one is ``world_map``); ``events`` interleaves all three as ``(kind, stamp,
+    payload)`` with kind ``tracks`` / ``ego`` / ``map`` in bag order (what a live node sees).
+    """
+
+    tracks: list[tuple[float, TrackRows]] = field(default_factory=list)
+    ego: list[tuple[float, EgoState]] = field(default_factory=list)
+    maps: list[tuple[float, MapPolylines]] = field(default_factory=list)
+    events: list[tuple[str, float, Any]] = field(default_factory=list)
+    frame_ids: set[str] = field(default_factory=set)
+    ego_id: int = 0
+    ego_class: int = int(AgentClass.CAR)
+    ego_size: tuple[float, float] = (4.6, 1.9)
+    world_frame: str = "map"
+
+    @property
+    def world_map(self) -> MapPolylines:
+        return self.maps[-1][1] if self.maps else MapPolylines()
+
+    def frames(self) -> list[WorldFrame]:
+        """:class:`WorldFrame` s (ego first) where a tracks message and an ego odometry share a stamp."""
+        ego_at = {round(t * 1e9): e for t, e in self.ego}
+        out = []
+        for t, rows in self.tracks:
+            e = ego_at.get(round(t * 1e9))
+            if e is None:
+                continue
+            out.append(
+                WorldFrame(
+                    stamp=t,
+                    ids=np.concatenate([[self.ego_id], rows.ids]).astype(np.int64),
+                    classes=np.concatenate([[self.ego_class], rows.classes]).astype(np.int64),
+                    xy=np.vstack([[e.x, e.y], rows.xy]),
+                    yaw=np.concatenate([[e.yaw], rows.yaw]),
+                    velocity=np.vstack([[e.vx, e.vy], rows.velocity]),
+                    sizes=np.vstack([list(self.ego_size), rows.sizes]),
+                    ego_row=0,
+                )
+            )
+        return out
+
+
+def read_input_bag(path: str | Path, ego_id: int | None = None, require_map: bool = False) -> InputBag:
+    """The contract's input topics of a bag as arrays (see :class:`InputBag`).
+
+    Raises :class:`BagError` when the bag is unreadable, lacks the tracks or ego topic (or the
+    map, with ``require_map``), or carries them with the wrong message type.
+    """
+    path = Path(path)
+    topics = bag_topics(path)
+    needed = [TRACKS_TOPIC, EGO_TOPIC] + ([MAP_TOPIC] if require_map else [])
+    missing = [t for t in needed if t not in topics]
+    if missing:
+        raise BagError(f"{path}: missing topics {missing} (has {sorted(topics)})")
+    for topic, want in INPUT_TYPES.items():
+        if topic in topics and topics[topic] != want:
+            raise BagError(f"{path}: {topic} has type {topics[topic]}, want {want}")
+    meta = bag_custom_data(path)
+    out = InputBag()
+    if _META["ego_id"] in meta:
+        out.ego_id = int(meta[_META["ego_id"]])
+        out.ego_class = int(meta.get(_META["ego_class"], out.ego_class))
+        length, width = (float(v) for v in meta.get(_META["ego_size"], "4.6,1.9").split(","))
+        out.ego_size = (length, width)
+        out.world_frame = meta.get(_META["frame"], out.world_frame)
+    if ego_id is not None:
+        out.ego_id = int(ego_id)
+    for m in read_bag(path, topics=list(INPUT_TYPES)):
+        if m.topic == MAP_TOPIC:
+            t = m.stamp  # MarkerArray has no header: its log time
+        else:
+            out.frame_ids.add(m.msg.header.frame_id)
+            t = convert.to_sec(m.msg.header.stamp)
+        try:
+            if m.topic == TRACKS_TOPIC:
+                rows = convert.cloud_to_tracks(m.msg)
+                out.tracks.append((t, rows))
+                out.events.append(("tracks", t, rows))
+            elif m.topic == EGO_TOPIC:
+                e = convert.odometry_to_ego(m.msg)
+                out.ego.append((t, e))
+                out.events.append(("ego", t, e))
+            else:
+                wm = convert.markers_to_map(m.msg, out.world_frame).world_map
+                out.maps.append((t, wm))
+                out.events.append(("map", t, wm))
+        except convert.ConvertError as exc:
+            raise BagError(f"{path}: {m.topic} at {t:.3f} s: {exc}") from exc
+    return out

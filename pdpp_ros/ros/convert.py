@@ -1,0 +1,453 @@
+"""Messages <-> arrays: the one place that knows the ROS message layouts of CONTRACT.md.
+
+ROS-typed on one side (rclpy message objects of common_interfaces), plain numpy arrays and the
+dataclasses of :mod:`pdpp_ros.ros.history` / :mod:`pdpp_ros.schema` on the other. Fields of a
+``PointCloud2`` are found by name, never by offset; float fields may be FLOAT32 or FLOAT64.
+A message that cannot be used raises :class:`ConvertError` whose ``reason`` is the counter key
+the node reports in its diagnostics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, Pose, PoseArray
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from pdpp_ros.ros.history import EgoState, TrackRows
+from pdpp_ros.schema import MapPolylines
+
+
+class ConvertError(ValueError):
+    """A message that cannot be converted; ``reason`` is a short counter key."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+# PointField datatype -> numpy base type.
+_FIELD_TYPES: dict[int, str] = {
+    PointField.INT8: "i1",
+    PointField.UINT8: "u1",
+    PointField.INT16: "i2",
+    PointField.UINT16: "u2",
+    PointField.INT32: "i4",
+    PointField.UINT32: "u4",
+    PointField.FLOAT32: "f4",
+    PointField.FLOAT64: "f8",
+}
+_NP_TO_FIELD = {np.dtype(v).str[1:]: k for k, v in _FIELD_TYPES.items()}
+
+TRACK_FIELDS = ("id", "class", "x", "y", "yaw", "vx", "vy", "length", "width")
+INTENTION_FIELDS = (("intention", "u1"), ("x", "f4"), ("y", "f4"), ("prob", "f4"))
+SCENE_FIELDS = (
+    ("intention", "u1"),
+    ("intention_prob", "f4"),
+    ("scene", "u1"),
+    ("scene_prob", "f4"),
+    ("id", "u4"),
+    ("step", "u1"),
+    ("t", "f4"),
+    ("x", "f4"),
+    ("y", "f4"),
+    ("yaw", "f4"),
+)
+TRACK_CLOUD_FIELDS = (
+    ("id", "u4"),
+    ("class", "u1"),
+    ("x", "f4"),
+    ("y", "f4"),
+    ("yaw", "f4"),
+    ("vx", "f4"),
+    ("vy", "f4"),
+    ("length", "f4"),
+    ("width", "f4"),
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# Time
+
+
+def to_sec(stamp: Time) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def to_nsec(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def time_msg(seconds: float) -> Time:
+    """Seconds -> ``builtin_interfaces/Time`` (rounded to the nanosecond)."""
+    ns = int(round(seconds * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def header(stamp: Time | float, frame_id: str) -> Header:
+    return Header(stamp=stamp if isinstance(stamp, Time) else time_msg(stamp), frame_id=frame_id)
+
+
+# ----------------------------------------------------------------------------------------------
+# PointCloud2
+
+
+def cloud_fields(msg: PointCloud2) -> dict[str, np.ndarray]:
+    """All numeric fields of a cloud by name, each ``(height * width,)`` in its own type."""
+    n = int(msg.height) * int(msg.width)
+    step = int(msg.point_step)
+    order = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for f in msg.fields:
+        base = _FIELD_TYPES.get(int(f.datatype))
+        if base is None or f.name in names:
+            continue  # unknown types and repeated names are ignored, like any extra field
+        if int(f.offset) + np.dtype(base).itemsize > step:
+            raise ConvertError("cloud_malformed", f"field {f.name!r} lies outside point_step={step}")
+        names.append(f.name)
+        formats.append(order + base)
+        offsets.append(int(f.offset))
+    if n == 0:
+        return {name: np.zeros(0, np.dtype(fmt)) for name, fmt in zip(names, formats, strict=True)}
+    if step <= 0 or int(msg.row_step) < step * int(msg.width):
+        raise ConvertError(
+            "cloud_malformed", f"point_step={step}, row_step={msg.row_step} cannot hold the rows"
+        )
+    data = bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray, memoryview)) else msg.data
+    if len(data) < int(msg.row_step) * int(msg.height):
+        raise ConvertError(
+            "cloud_malformed", f"cloud data has {len(data)} bytes, {msg.row_step * msg.height} expected"
+        )
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    rows = [
+        np.frombuffer(data, dtype=dtype, count=int(msg.width), offset=r * int(msg.row_step))
+        for r in range(int(msg.height))
+    ]
+    arr = np.concatenate(rows) if len(rows) > 1 else rows[0]
+    return {name: np.asarray(arr[name]) for name in names}
+
+
+def make_cloud(
+    stamp: Time | float, frame_id: str, fields: Sequence[tuple[str, str]], columns: Mapping
+) -> PointCloud2:
+    """A packed ``height = 1`` cloud; ``fields`` are ``(name, numpy type)``, ``columns[name]`` (N,)."""
+    dtype = np.dtype([(name, "<" + t) for name, t in fields])
+    n = len(columns[fields[0][0]]) if fields else 0
+    arr = np.zeros(n, dtype=dtype)
+    for name, _ in fields:
+        arr[name] = np.asarray(columns[name])
+    msg = PointCloud2()
+    msg.header = header(stamp, frame_id)
+    msg.height = 1
+    msg.width = n
+    msg.fields = [
+        PointField(name=name, offset=dtype.fields[name][1], datatype=_NP_TO_FIELD[t], count=1)
+        for name, t in fields
+    ]
+    msg.is_bigendian = False
+    msg.point_step = dtype.itemsize
+    msg.row_step = dtype.itemsize * n
+    msg.data = arr.tobytes()
+    msg.is_dense = True
+    return msg
+
+
+def cloud_to_tracks(msg: PointCloud2) -> TrackRows:
+    """A tracks cloud (CONTRACT.md track rows) -> :class:`TrackRows` (rows unfiltered)."""
+    cols = cloud_fields(msg)
+    missing = [f for f in TRACK_FIELDS if f not in cols]
+    if missing:
+        raise ConvertError("cloud_missing_field", f"tracks cloud lacks required fields {missing}")
+    f64 = {k: cols[k].astype(np.float64) for k in TRACK_FIELDS}
+    return TrackRows(
+        ids=cols["id"].astype(np.int64),
+        classes=cols["class"].astype(np.int64),
+        xy=np.column_stack([f64["x"], f64["y"]]),
+        yaw=f64["yaw"],
+        velocity=np.column_stack([f64["vx"], f64["vy"]]),
+        sizes=np.column_stack([f64["length"], f64["width"]]),
+    )
+
+
+def tracks_to_cloud(stamp: Time | float, frame_id: str, rows: TrackRows) -> PointCloud2:
+    cols = {
+        "id": rows.ids,
+        "class": rows.classes,
+        "x": rows.xy[:, 0],
+        "y": rows.xy[:, 1],
+        "yaw": rows.yaw,
+        "vx": rows.velocity[:, 0],
+        "vy": rows.velocity[:, 1],
+        "length": rows.sizes[:, 0],
+        "width": rows.sizes[:, 1],
+    }
+    return make_cloud(stamp, frame_id, TRACK_CLOUD_FIELDS, cols)
+
+
+# ----------------------------------------------------------------------------------------------
+# Odometry
+
+
+def yaw_from_quaternion(z: float, w: float, x: float = 0.0, y: float = 0.0) -> float:
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def odometry_to_ego(msg: Odometry) -> EgoState:
+    """Ego pose (world frame) and the body-frame twist rotated into the world frame (REP 105)."""
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    yaw = yaw_from_quaternion(q.z, q.w, q.x, q.y)
+    vb = msg.twist.twist.linear
+    c, s = math.cos(yaw), math.sin(yaw)
+    return EgoState(x=p.x, y=p.y, yaw=yaw, vx=c * vb.x - s * vb.y, vy=s * vb.x + c * vb.y)
+
+
+def ego_to_odometry(
+    stamp: Time | float, frame_id: str, child_frame_id: str, ego: EgoState, yaw_rate: float = 0.0
+) -> Odometry:
+    """World-frame :class:`EgoState` -> Odometry with the twist in ``child_frame_id`` (body)."""
+    msg = Odometry()
+    msg.header = header(stamp, frame_id)
+    msg.child_frame_id = child_frame_id
+    msg.pose.pose.position.x = float(ego.x)
+    msg.pose.pose.position.y = float(ego.y)
+    msg.pose.pose.orientation.z = math.sin(ego.yaw / 2.0)
+    msg.pose.pose.orientation.w = math.cos(ego.yaw / 2.0)
+    c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+    msg.twist.twist.linear.x = c * ego.vx + s * ego.vy
+    msg.twist.twist.linear.y = -s * ego.vx + c * ego.vy
+    msg.twist.twist.angular.z = float(yaw_rate)
+    return msg
+
+
+# ----------------------------------------------------------------------------------------------
+# Map markers
+
+
+@dataclass
+class MapUpdate:
+    """A decoded map message: the polylines and what was ignored, by reason."""
+
+    world_map: MapPolylines
+    ignored: Counter
+
+
+def markers_to_map(msg: MarkerArray, world_frame: str) -> MapUpdate:
+    """``LINE_STRIP``/``LINE_LIST`` markers in namespaces ``soft``/``hard`` -> polylines.
+
+    Each message replaces the whole map; a ``DELETEALL`` clears what came before it in the same
+    message. Other namespaces and types, markers in another frame (an empty frame counts as the
+    world frame), and markers with fewer than two finite points are ignored and counted.
+    """
+    soft: list[np.ndarray] = []
+    hard: list[np.ndarray] = []
+    ignored: Counter = Counter()
+    for m in msg.markers:
+        if m.action == Marker.DELETEALL:
+            soft, hard = [], []
+            continue
+        if m.action != Marker.ADD:
+            ignored["map_marker_action"] += 1
+            continue
+        if m.ns not in ("soft", "hard"):
+            ignored["map_marker_namespace"] += 1
+            continue
+        if m.type not in (Marker.LINE_STRIP, Marker.LINE_LIST):
+            ignored["map_marker_type"] += 1
+            continue
+        if m.header.frame_id not in ("", world_frame):
+            ignored["map_marker_frame"] += 1
+            continue
+        pts = np.array([(p.x, p.y) for p in m.points], dtype=np.float64).reshape(-1, 2)
+        if len(pts) < 2 or not np.isfinite(pts).all():
+            ignored["map_marker_points"] += 1
+            continue
+        target = soft if m.ns == "soft" else hard
+        if m.type == Marker.LINE_STRIP:
+            target.append(pts)
+        else:
+            target.extend(pts[i : i + 2] for i in range(0, len(pts) - 1, 2))
+    return MapUpdate(MapPolylines(soft=soft, hard=hard), +ignored)
+
+
+_MAP_COLOURS = {"soft": (0.6, 0.6, 0.6, 1.0), "hard": (0.9, 0.2, 0.2, 1.0)}
+
+
+def map_to_markers(
+    world_map: MapPolylines, stamp: Time | float, frame_id: str, line_width: float = 0.1
+) -> MarkerArray:
+    """Polylines -> one ``LINE_STRIP`` marker each, namespaces ``soft`` and ``hard``."""
+    out = MarkerArray()
+    for ns, lines in (("soft", world_map.soft), ("hard", world_map.hard)):
+        for i, line in enumerate(lines):
+            m = Marker()
+            m.header = header(stamp, frame_id)
+            m.ns, m.id, m.type, m.action = ns, i, Marker.LINE_STRIP, Marker.ADD
+            m.pose.orientation.w = 1.0
+            m.scale.x = float(line_width)
+            m.color = ColorRGBA(**dict(zip("rgba", _MAP_COLOURS[ns], strict=True)))
+            m.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in np.asarray(line, np.float64)]
+            out.markers.append(m)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Queries
+
+
+def poses_to_endpoints(msg: PoseArray, world_frame: str) -> np.ndarray:
+    """Query poses -> (Q, 2) world-frame endpoints (orientation ignored)."""
+    if msg.header.frame_id not in ("", world_frame):
+        raise ConvertError(
+            "query_wrong_frame", f"query in frame {msg.header.frame_id!r}, want {world_frame!r}"
+        )
+    if not msg.poses:
+        raise ConvertError("query_empty", "query has no poses")
+    xy = np.array([(p.position.x, p.position.y) for p in msg.poses], dtype=np.float64)
+    if not np.isfinite(xy).all():
+        raise ConvertError("query_nonfinite", "query has NaN or infinite poses")
+    return xy
+
+
+def endpoints_to_poses(stamp: Time | float, frame_id: str, endpoints: np.ndarray) -> PoseArray:
+    msg = PoseArray(header=header(stamp, frame_id))
+    for x, y in np.asarray(endpoints, np.float64).reshape(-1, 2):
+        pose = Pose()
+        pose.position.x, pose.position.y = float(x), float(y)
+        pose.orientation.w = 1.0
+        msg.poses.append(pose)
+    return msg
+
+
+# ----------------------------------------------------------------------------------------------
+# Outputs
+
+
+def intentions_to_cloud(
+    stamp: Time | float, frame_id: str, intent_xy: np.ndarray, intent_prob: np.ndarray
+) -> PointCloud2:
+    """(I, 2) world endpoints and (I,) probabilities -> the ``~/output/intentions`` cloud."""
+    i = len(intent_xy)
+    cols = {"intention": np.arange(i), "x": intent_xy[:, 0], "y": intent_xy[:, 1], "prob": intent_prob}
+    return make_cloud(stamp, frame_id, INTENTION_FIELDS, cols)
+
+
+def scene_rows(
+    intent_prob: np.ndarray,
+    scenes: np.ndarray,
+    yaw: np.ndarray,
+    scene_prob: np.ndarray,
+    agent_ids: np.ndarray,
+    dt: float,
+) -> dict[str, np.ndarray]:
+    """Flatten scenes into contract rows, ordered intention, scene, agent, step.
+
+    intent_prob (I,); scenes (I, S, N, T, 2) world; yaw (I, S, N, T); scene_prob (I, S);
+    agent_ids (N,). Returns columns of length I * S * N * T.
+    """
+    i, s, n, t = yaw.shape
+    grid = np.indices((i, s, n, t)).reshape(4, -1)
+    ii, ss, nn, tt = grid
+    return {
+        "intention": ii,
+        "intention_prob": np.asarray(intent_prob, np.float64)[ii],
+        "scene": ss,
+        "scene_prob": np.asarray(scene_prob, np.float64)[ii, ss],
+        "id": np.asarray(agent_ids)[nn],
+        "step": tt + 1,
+        "t": (tt + 1) * dt,
+        "x": scenes[..., 0].reshape(-1),
+        "y": scenes[..., 1].reshape(-1),
+        "yaw": yaw.reshape(-1),
+    }
+
+
+def scenes_to_cloud(stamp: Time | float, frame_id: str, rows: Mapping[str, np.ndarray]) -> PointCloud2:
+    return make_cloud(stamp, frame_id, SCENE_FIELDS, rows)
+
+
+def _hsv(h: float) -> tuple[float, float, float]:
+    import colorsys
+
+    return colorsys.hsv_to_rgb(h % 1.0, 0.85, 0.95)
+
+
+def intention_colour(index: int, alpha: float) -> ColorRGBA:
+    """A distinct colour per intention (golden-ratio hue steps), alpha as given."""
+    r, g, b = _hsv(index * 0.618034)
+    return ColorRGBA(r=r, g=g, b=b, a=float(alpha))
+
+
+def prediction_markers(
+    stamp: Time | float,
+    frame_id: str,
+    intent_xy: np.ndarray,
+    intent_prob: np.ndarray,
+    top_scenes: np.ndarray,
+    line_width: float = 0.15,
+    point_size: float = 0.6,
+    min_alpha: float = 0.15,
+) -> MarkerArray:
+    """RViz view: a ``DELETEALL`` first, then per intention its endpoint (sphere) and its top
+    scene (one ``LINE_STRIP`` per agent), coloured by intention, alpha by intention probability.
+
+    intent_xy (I, 2); intent_prob (I,) (NaN -> uniform); top_scenes (I, N, T, 2) world.
+    """
+    out = MarkerArray()
+    clear = Marker()
+    clear.header = header(stamp, frame_id)
+    clear.action = Marker.DELETEALL
+    out.markers.append(clear)
+    prob = np.asarray(intent_prob, np.float64)
+    if not np.isfinite(prob).all():
+        prob = np.full(len(intent_xy), 1.0 / max(len(intent_xy), 1))
+    pmax = max(float(prob.max()) if len(prob) else 1.0, 1e-9)
+    for k in range(len(intent_xy)):
+        alpha = float(min_alpha + (1.0 - min_alpha) * prob[k] / pmax)
+        m = Marker()
+        m.header = header(stamp, frame_id)
+        m.ns, m.id, m.type, m.action = "intentions", k, Marker.SPHERE, Marker.ADD
+        m.pose.position.x, m.pose.position.y = float(intent_xy[k, 0]), float(intent_xy[k, 1])
+        m.pose.orientation.w = 1.0
+        m.scale.x = m.scale.y = m.scale.z = float(point_size)
+        m.color = intention_colour(k, alpha)
+        out.markers.append(m)
+        for a in range(top_scenes.shape[1]):
+            line = Marker()
+            line.header = header(stamp, frame_id)
+            line.ns, line.id, line.type, line.action = f"intention_{k}", a, Marker.LINE_STRIP, Marker.ADD
+            line.pose.orientation.w = 1.0
+            line.scale.x = float(line_width)
+            line.color = intention_colour(k, alpha)
+            line.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in top_scenes[k, a]]
+            out.markers.append(line)
+    return out
+
+
+LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR}
+
+
+def diagnostics(
+    stamp: Time | float, name: str, level: str, message: str, values: Mapping[str, object]
+) -> DiagnosticArray:
+    """One ``DiagnosticStatus`` named ``name``; ``level`` is ``OK``/``WARN``/``ERROR``."""
+    status = DiagnosticStatus(name=name, hardware_id=name, level=LEVELS[level], message=message)
+    status.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
+    return DiagnosticArray(header=header(stamp, ""), status=[status])
+
+
+def diagnostic_values(msg: DiagnosticArray, name: str) -> tuple[str, dict[str, str]] | None:
+    """(level name, values) of the status called ``name``, or ``None``."""
+    inverse = {v: k for k, v in LEVELS.items()}
+    for st in msg.status:
+        if st.name == name:
+            return inverse.get(st.level, "STALE"), {kv.key: kv.value for kv in st.values}
+    return None

@@ -1,0 +1,308 @@
+"""Live track buffers: raw inputs at any rate -> :class:`schema.AgentTracks` on the model's grid.
+
+Plain Python (no ROS): the node and ``pdpp-replay`` feed it the rows that ``convert.py`` pulls
+out of messages. Per agent it keeps the recent raw states; :meth:`TrackHistory.tracks_at`
+resamples them to the 0.4 s grid ending at a stamp (linear interpolation, yaw along the short
+arc), masks the steps an agent was not observed, drops agents unseen for ``stale_timeout_s``,
+and a backwards jump of the stamps (bag loop, sim reset) clears every buffer.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pdpp_ros import geometry
+from pdpp_ros.schema import AgentClass, AgentTracks
+
+# Reasons counted by :func:`sanitize_tracks` and :class:`TrackHistory` (diagnostics keys).
+REASON_NONFINITE = "rows_nonfinite"
+REASON_DUPLICATE = "rows_duplicate_id"
+REASON_BAD_CLASS = "rows_bad_class"
+REASON_EGO_ROW = "rows_ego_ignored"
+REASON_TOO_MANY = "rows_beyond_max_tracked"
+REASON_TIME_JUMP = "time_jump_back"
+REASON_EGO_NONFINITE = "ego_nonfinite"
+
+
+@dataclass
+class TrackRows:
+    """One tracks message as arrays (``N`` rows, world frame).
+
+    ids (N,) int64; classes (N,) int64; xy (N, 2); yaw (N,); velocity (N, 2); sizes (N, 2)
+    [length, width]; all float arrays float64.
+    """
+
+    ids: np.ndarray
+    classes: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    sizes: np.ndarray
+
+    def __len__(self) -> int:
+        return int(len(self.ids))
+
+    def take(self, rows: np.ndarray) -> TrackRows:
+        """The rows selected by an index or boolean array."""
+        return TrackRows(
+            self.ids[rows],
+            self.classes[rows],
+            self.xy[rows],
+            self.yaw[rows],
+            self.velocity[rows],
+            self.sizes[rows],
+        )
+
+    @staticmethod
+    def empty() -> TrackRows:
+        z = np.zeros
+        return TrackRows(z(0, np.int64), z(0, np.int64), z((0, 2)), z(0), z((0, 2)), z((0, 2)))
+
+
+@dataclass
+class EgoState:
+    """The ego at one instant, world frame: position, heading and world-frame velocity."""
+
+    x: float
+    y: float
+    yaw: float
+    vx: float
+    vy: float
+
+    def is_finite(self) -> bool:
+        return bool(np.isfinite([self.x, self.y, self.yaw, self.vx, self.vy]).all())
+
+
+def sanitize_tracks(rows: TrackRows, ego_id: int) -> tuple[TrackRows, Counter]:
+    """Drop unusable rows, counting why: non-finite values, unknown classes, the ego's own row
+    (CONTRACT: ignored), and every row after the first with a repeated id."""
+    reasons: Counter = Counter()
+    n = len(rows)
+    if n == 0:
+        return rows, reasons
+    finite = (
+        np.isfinite(rows.xy).all(1)
+        & np.isfinite(rows.yaw)
+        & np.isfinite(rows.velocity).all(1)
+        & np.isfinite(rows.sizes).all(1)
+    )
+    good_class = (rows.classes >= 0) & (rows.classes < len(AgentClass))
+    not_ego = rows.ids != ego_id
+    reasons[REASON_NONFINITE] += int((~finite).sum())
+    reasons[REASON_BAD_CLASS] += int((finite & ~good_class).sum())
+    reasons[REASON_EGO_ROW] += int((finite & good_class & ~not_ego).sum())
+    keep = finite & good_class & not_ego
+    # Duplicates: keep the first occurrence of each id among the otherwise good rows.
+    idx = np.flatnonzero(keep)
+    _, first = np.unique(rows.ids[idx], return_index=True)
+    dup = len(idx) - len(first)
+    if dup:
+        reasons[REASON_DUPLICATE] += dup
+        idx = np.sort(idx[first])
+    return rows.take(idx), +reasons
+
+
+@dataclass
+class HistoryConfig:
+    """How raw inputs become model-grid histories (defaults follow CONTRACT.md / METHOD.md)."""
+
+    past_steps: int = 10  # T_p, the current step included
+    dt: float = 0.4  # model step, seconds
+    stale_timeout_s: float = 2.0  # agents unseen this long are dropped
+    max_gap_s: float = 1.0  # no interpolation across a longer gap between two observations
+    hold_s: float = 0.2  # an agent's last state is extrapolated at most this long to the grid time
+    max_tracked: int = 256  # raw agents kept per message, nearest to the ego first
+    min_ego_steps: int = 2  # valid ego grid steps needed before a prediction
+    ego_id: int = 0
+    ego_class: int = int(AgentClass.CAR)
+    ego_length: float = 4.6
+    ego_width: float = 1.9
+
+
+@dataclass
+class _Buffer:
+    """Raw observations of one agent, time-ordered: rows [t, x, y, yaw, vx, vy]."""
+
+    samples: deque = field(default_factory=deque)
+    cls: int = 0
+    size: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def last_t(self) -> float:
+        return self.samples[-1][0]
+
+
+class TrackHistory:
+    """Per-agent buffers of the latest inputs, resampled on demand (see module docstring)."""
+
+    def __init__(self, config: HistoryConfig | None = None) -> None:
+        self.config = config or HistoryConfig()
+        self.agents: dict[int, _Buffer] = {}
+        self.ego = _Buffer()
+        self.counters: Counter = Counter()
+        self._last_tracks_t = -np.inf
+        self._last_ego_t = -np.inf
+
+    # -- input -----------------------------------------------------------------------------
+    def clear(self) -> None:
+        self.agents.clear()
+        self.ego = _Buffer()
+        self._last_tracks_t = -np.inf
+        self._last_ego_t = -np.inf
+
+    def _check_time(self, stamp: float, last: float) -> None:
+        if stamp < last - 1e-9:
+            self.counters[REASON_TIME_JUMP] += 1
+            self.clear()
+
+    @property
+    def horizon_s(self) -> float:
+        """How far back raw samples are needed (the past window plus one interpolation gap)."""
+        c = self.config
+        return (c.past_steps - 1) * c.dt + c.max_gap_s
+
+    def add_tracks(self, stamp: float, rows: TrackRows) -> Counter:
+        """Buffer one tracks message (rows already sanitised, see :func:`sanitize_tracks`).
+
+        Keeps the ``max_tracked`` rows nearest the latest ego position; returns what it dropped.
+        """
+        dropped: Counter = Counter()
+        self._check_time(stamp, self._last_tracks_t)
+        self._last_tracks_t = stamp
+        if len(rows) > self.config.max_tracked:
+            ref = np.array(self.ego.samples[-1][1:3]) if self.ego.samples else rows.xy.mean(0)
+            order = np.argsort(np.hypot(*(rows.xy - ref).T), kind="stable")
+            dropped[REASON_TOO_MANY] += len(rows) - self.config.max_tracked
+            rows = rows.take(np.sort(order[: self.config.max_tracked]))
+        data = np.column_stack([rows.xy, rows.yaw, rows.velocity]).tolist()
+        for i, agent_id in enumerate(rows.ids.tolist()):
+            buf = self.agents.get(agent_id)
+            if buf is None:
+                buf = self.agents[agent_id] = _Buffer()
+            self._append(buf, stamp, data[i])
+            buf.cls = int(rows.classes[i])
+            buf.size = (float(rows.sizes[i, 0]), float(rows.sizes[i, 1]))
+        self._prune(stamp)
+        self.counters.update(dropped)
+        return dropped
+
+    def add_ego(self, stamp: float, ego: EgoState) -> bool:
+        """Buffer one ego state; ``False`` (counted) when it is not finite."""
+        if not ego.is_finite():
+            self.counters[REASON_EGO_NONFINITE] += 1
+            return False
+        self._check_time(stamp, self._last_ego_t)
+        self._last_ego_t = stamp
+        self._append(self.ego, stamp, [ego.x, ego.y, ego.yaw, ego.vx, ego.vy])
+        c = self.config
+        self.ego.cls, self.ego.size = c.ego_class, (c.ego_length, c.ego_width)
+        self._prune(stamp)
+        return True
+
+    def _append(self, buf: _Buffer, stamp: float, row: list[float]) -> None:
+        if buf.samples and abs(buf.samples[-1][0] - stamp) < 1e-9:
+            buf.samples[-1] = (stamp, *row)  # the same instant again: the newer message wins
+        else:
+            buf.samples.append((stamp, *row))
+
+    def _prune(self, stamp: float) -> None:
+        keep_from = stamp - self.horizon_s
+        for buf in [self.ego, *self.agents.values()]:
+            # Keep one sample before the window so its first step can still be interpolated.
+            while len(buf.samples) > 1 and buf.samples[1][0] <= keep_from:
+                buf.samples.popleft()
+        stale = [k for k, b in self.agents.items() if stamp - b.last_t > self.config.stale_timeout_s]
+        for k in stale:
+            del self.agents[k]
+
+    # -- output ----------------------------------------------------------------------------
+    @property
+    def latest_ego_stamp(self) -> float | None:
+        return self.ego.samples[-1][0] if self.ego.samples else None
+
+    def grid(self, stamp: float) -> np.ndarray:
+        """(T_p,) the grid times, oldest first, the last one ``stamp``."""
+        c = self.config
+        return stamp - c.dt * np.arange(c.past_steps - 1, -1, -1, dtype=np.float64)
+
+    def _resample(self, buf: _Buffer, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (T, 5) [x, y, yaw, vx, vy] at ``times`` and their mask (T,)."""
+        s = np.asarray(buf.samples, dtype=np.float64)  # (M, 6)
+        t = s[:, 0]
+        out = np.zeros((len(times), 5))
+        mask = np.zeros(len(times), bool)
+        yaw = np.unwrap(s[:, 3])
+        j = np.searchsorted(t, times, side="right")  # t[j-1] <= time < t[j]
+        for k, tk in enumerate(times):
+            jj = j[k]
+            if jj == 0:
+                continue  # before the first observation
+            if jj == len(t):
+                # After the last observation: hold it with constant velocity for a moment.
+                dt = tk - t[-1]
+                if dt > self.config.hold_s + 1e-9:
+                    continue
+                x, y, _, vx, vy = s[-1, 1:]
+                out[k] = [x + vx * dt, y + vy * dt, yaw[-1], vx, vy]
+                mask[k] = True
+                continue
+            t0, t1 = t[jj - 1], t[jj]
+            if t1 - t0 > self.config.max_gap_s:
+                continue
+            w = (tk - t0) / (t1 - t0)
+            row = (1 - w) * s[jj - 1, 1:] + w * s[jj, 1:]
+            row[2] = (1 - w) * yaw[jj - 1] + w * yaw[jj]
+            out[k] = row
+            mask[k] = True
+        out[:, 2] = geometry.wrap_angle(out[:, 2])
+        return out, mask
+
+    def ego_steps(self, stamp: float) -> int:
+        """How many grid steps ending at ``stamp`` the ego covers."""
+        if not self.ego.samples:
+            return 0
+        return int(self._resample(self.ego, self.grid(stamp))[1].sum())
+
+    def tracks_at(
+        self, stamp: float, radius_m: float = np.inf, max_agents: int | None = None
+    ) -> AgentTracks | None:
+        """Past-only :class:`AgentTracks` on the grid ending at ``stamp``; the ego is row 0.
+
+        Only the ``max_agents - 1`` agents nearest the ego within ``radius_m`` (by their latest
+        observation) are resampled, so a crowded cloud costs nothing extra. ``None`` while the
+        ego has fewer than ``min_ego_steps`` valid steps.
+        """
+        times = self.grid(stamp)
+        if not self.ego.samples:
+            return None
+        ego_states, ego_mask = self._resample(self.ego, times)
+        if ego_mask.sum() < self.config.min_ego_steps or not ego_mask[-1]:
+            return None
+        ego_xy = ego_states[-1, :2]
+        ids = np.array(list(self.agents), dtype=np.int64)
+        if len(ids):
+            last = np.array([self.agents[int(i)].samples[-1][1:3] for i in ids])
+            dist = np.hypot(*(last - ego_xy).T)
+            order = np.argsort(dist, kind="stable")
+            order = order[dist[order] <= radius_m]
+            if max_agents is not None:
+                order = order[: max(max_agents - 1, 0)]
+            ids = ids[order]
+        bufs = [self.ego] + [self.agents[int(i)] for i in ids]
+        states = [(ego_states, ego_mask)] + [self._resample(b, times) for b in bufs[1:]]
+        st = np.stack([s for s, _ in states])  # (N, T, 5)
+        mask = np.stack([m for _, m in states])
+        st = np.where(mask[..., None], st, 0.0)
+        return AgentTracks(
+            ids=np.concatenate([[self.config.ego_id], ids]).astype(np.int64),
+            classes=np.array([b.cls for b in bufs], np.int64),
+            sizes=np.array([b.size for b in bufs], np.float64).reshape(-1, 2),
+            xy=st[..., :2],
+            yaw=st[..., 2],
+            velocity=st[..., 3:5],
+            mask=mask,
+            current=self.config.past_steps - 1,
+        )
