@@ -1,0 +1,108 @@
+"""Checkpoints: weights + model config + schema version + training metadata, in one torch file.
+
+Layout (a plain dict, loadable with ``weights_only=True``)::
+
+    format: "pdpp_ros.checkpoint", format_version: 1, schema_version: schema.SCHEMA_VERSION,
+    kind: "stage1" | "stage2" | ..., config: ModelConfig as a dict,
+    state_dict: PDPP.state_dict(), denoiser_config: dict | None,
+    meta: {...training metadata...}, train_state: optional {optimizer, scheduler, epoch, ...}
+
+Anything unreadable (missing, truncated, corrupt, another format or schema, weights that do
+not fit the config) raises :class:`CheckpointError` naming the file and the cause.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from pdpp_ros.config import from_dict, to_dict
+from pdpp_ros.model.config import ModelConfig
+from pdpp_ros.schema import SCHEMA_VERSION
+
+CHECKPOINT_FORMAT = "pdpp_ros.checkpoint"
+CHECKPOINT_FORMAT_VERSION = 1
+_REQUIRED = ("format", "format_version", "schema_version", "config", "state_dict")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupt, truncated or built for another schema or format."""
+
+
+def save_checkpoint(
+    path: str | Path,
+    state_dict: dict[str, torch.Tensor],
+    config: ModelConfig,
+    kind: str,
+    meta: dict[str, Any] | None = None,
+    train_state: dict[str, Any] | None = None,
+    denoiser_config: dict[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint atomically (temporary file + rename, so a crash never leaves half a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "schema_version": SCHEMA_VERSION,
+        "kind": kind,
+        "config": to_dict(config),
+        "state_dict": {k: v.detach().cpu() for k, v in state_dict.items()},
+        "denoiser_config": denoiser_config,
+        "meta": meta or {},
+    }
+    if train_state is not None:
+        payload["train_state"] = train_state
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read and check a checkpoint; returns its dict with ``config`` rebuilt as a :class:`ModelConfig`."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: checkpoint is empty (0 bytes)")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # zip/pickle/EOF errors come in many types
+        raise CheckpointError(
+            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}: {str(exc)[:200]})"
+        ) from exc
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{path}: not a pdpp_ros checkpoint (top level is {type(payload).__name__})")
+    if payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a pdpp_ros checkpoint (format {payload.get('format')!r})")
+    missing = [k for k in _REQUIRED if k not in payload]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {missing}")
+    if payload["format_version"] != CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {payload['format_version']!r}, "
+            f"this code reads {CHECKPOINT_FORMAT_VERSION}"
+        )
+    if payload["schema_version"] != SCHEMA_VERSION:
+        raise CheckpointError(
+            f"{path}: built for data schema version {payload['schema_version']!r}, "
+            f"this code uses schema version {SCHEMA_VERSION}"
+        )
+    try:
+        payload["config"] = from_dict(ModelConfig, payload["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: invalid model config in checkpoint: {exc}") from exc
+    if not isinstance(payload["state_dict"], dict):
+        raise CheckpointError(f"{path}: state_dict is not a dict")
+    payload["path"] = str(path)
+    return payload

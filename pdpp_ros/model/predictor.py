@@ -1,0 +1,218 @@
+"""Stage 2 conditional joint predictor (the paper's Sec. "Conditional Joint Prediction").
+
+For ``I`` ego intentions per sample, all decoded in one pass:
+token MLP tau_k -> FiLM on each agent's context h_i -> exposure gate e_i (geometry of agent i
+against the ego-to-token segment l_k) applied by a small gating network -> a Transformer layer
+over the conditioned agents of each intention -> M marginal futures per agent, each with a logit
+and a compact per-mode feature -> beam search over the top-R marginals -> K_scene joint
+candidates -> the scene selector's probabilities.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from pdpp_ros.model.beam import beam_search
+from pdpp_ros.model.config import EncoderConfig, PredictorConfig
+from pdpp_ros.model.encoder import SceneContext, mlp
+from pdpp_ros.model.selector import SceneSelector
+
+
+@dataclass
+class JointPrediction:
+    """Stage 2 output for ``I`` intentions per sample (``S`` = K_scene, ``M`` marginals, ``T`` = T_f).
+
+    marginals (B, I, N, M, T, 2) ego-frame positions; marginal_logits (B, I, N, M);
+    mode_features (B, I, N, M, F); exposure (B, I, N) the gate values e_i;
+    scene_modes (B, I, S, N) long: the marginal chosen for each agent in each candidate;
+    beam_scores (B, I, S): summed log-probabilities (``-inf`` for missing candidates);
+    scene_logits (B, I, S): selector logits (``-inf`` for missing candidates), candidates in
+    beam order; scenes (B, I, S, N, T, 2) the candidates' trajectories; agent_mask (B, N).
+    """
+
+    marginals: Tensor
+    marginal_logits: Tensor
+    mode_features: Tensor
+    exposure: Tensor
+    scene_modes: Tensor
+    beam_scores: Tensor
+    scene_logits: Tensor
+    scenes: Tensor
+    agent_mask: Tensor
+
+    def scene_probs(self) -> Tensor:
+        return self.scene_logits.softmax(-1)
+
+    def ranked(self) -> tuple[Tensor, Tensor]:
+        """(scenes (B, I, S, N, T, 2), probs (B, I, S)) sorted by selector probability, best first."""
+        probs = self.scene_probs()
+        order = probs.argsort(dim=-1, descending=True, stable=True)
+        shape = order.shape + self.scenes.shape[3:]
+        idx = order.reshape(*order.shape, 1, 1, 1).expand(shape)
+        return self.scenes.gather(2, idx), probs.gather(2, order)
+
+
+def segment_distance(points: Tensor, seg_a: Tensor, seg_b: Tensor) -> Tensor:
+    """Distance of points (..., 2) to segments seg_a -> seg_b (broadcastable (..., 2)); shape (...)."""
+    ab = seg_b - seg_a
+    ap = points - seg_a
+    denom = (ab * ab).sum(-1).clamp(min=1e-9)
+    t = ((ap * ab).sum(-1) / denom).clamp(0.0, 1.0)
+    closest = seg_a + t[..., None] * ab
+    return (points - closest).norm(dim=-1)
+
+
+class ExposureGate(nn.Module):
+    """e_i = sigma(alpha [R_path - d_line(p_i, l_k)]_+ + beta [R_end - |p_i - g_k|]_+), then a small
+    gating network turns e_i into a per-channel gate on the agent's conditioned feature.
+
+    alpha, beta, R_path, R_end are learnable scalars (kept positive through softplus).
+    """
+
+    def __init__(self, cfg: PredictorConfig, feature_dim: int) -> None:
+        super().__init__()
+
+        def inv_softplus(x: float) -> Tensor:
+            return torch.log(torch.expm1(torch.tensor(float(x))))
+
+        self.raw_alpha = nn.Parameter(inv_softplus(cfg.gate_alpha))
+        self.raw_beta = nn.Parameter(inv_softplus(cfg.gate_beta))
+        self.raw_r_path = nn.Parameter(inv_softplus(cfg.gate_r_path_m))
+        self.raw_r_end = nn.Parameter(inv_softplus(cfg.gate_r_end_m))
+        self.gate_net = nn.Sequential(nn.Linear(feature_dim + 1, feature_dim), nn.Sigmoid())
+
+    def exposure(self, agent_pos: Tensor, ego_pos: Tensor, intents: Tensor) -> Tensor:
+        """agent_pos (B, N, 2), ego_pos (B, 2), intents (B, I, 2) -> e (B, I, N) in [0.5, 1]."""
+        f = nn.functional.softplus
+        p = agent_pos[:, None]  # (B, 1, N, 2)
+        start = ego_pos[:, None, None]  # (B, 1, 1, 2)
+        goal = intents[:, :, None]  # (B, I, 1, 2)
+        d_line = segment_distance(p, start, goal)
+        d_end = (p - goal).norm(dim=-1)
+        z = f(self.raw_alpha) * torch.relu(f(self.raw_r_path) - d_line) + f(self.raw_beta) * torch.relu(
+            f(self.raw_r_end) - d_end
+        )
+        return torch.sigmoid(z)
+
+    def forward(self, features: Tensor, exposure: Tensor) -> Tensor:
+        """features (B, I, N, F), exposure (B, I, N) -> gated features (B, I, N, F)."""
+        return features * self.gate_net(torch.cat([features, exposure[..., None]], dim=-1))
+
+
+class ConditionalJointPredictor(nn.Module):
+    """(:class:`SceneContext`, intents (B, I, 2)) -> :class:`JointPrediction`."""
+
+    def __init__(self, cfg: PredictorConfig, enc: EncoderConfig, future_steps: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.future_steps = future_steps
+        self.scale = enc.position_scale_m
+        d = enc.hidden
+        ctx_dim = 4 * d  # h_i = [f~_i; map_i; f_social; m]
+        self.token_mlp = mlp([2, cfg.token_dim, cfg.token_dim], final_activation=True)
+        self.film = nn.Linear(cfg.token_dim, 2 * ctx_dim)
+        nn.init.zeros_(self.film.weight)  # FiLM starts as the identity
+        nn.init.zeros_(self.film.bias)
+        self.gate = ExposureGate(cfg, ctx_dim)
+        # +5: token relative to the agent (its own frame), d_line, d_end and e_i
+        self.project = mlp([ctx_dim + 5, cfg.hidden, cfg.hidden], final_activation=True)
+        layer = nn.TransformerEncoderLayer(cfg.hidden, 4, dim_feedforward=2 * cfg.hidden, batch_first=True)
+        self.interaction = (
+            nn.TransformerEncoder(layer, cfg.interaction_layers, enable_nested_tensor=False)
+            if cfg.interaction_layers > 0
+            else None
+        )
+        m, t, f = cfg.num_modes, future_steps, cfg.mode_feature_dim
+        self.marginal_head = nn.Sequential(
+            nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, m * (2 * t + 1 + f))
+        )
+        self.global_proj = mlp([d + cfg.token_dim, cfg.selector_hidden], final_activation=True)
+        self.selector = SceneSelector(f, cfg.selector_hidden, cfg.selector_hidden)
+
+    def forward(self, ctx: SceneContext, intents: Tensor) -> JointPrediction:
+        if intents.dim() != 3 or intents.shape[-1] != 2 or intents.shape[0] != ctx.context.shape[0]:
+            raise ValueError(
+                f"intents must be (B={ctx.context.shape[0]}, I, 2) ego-frame endpoints, "
+                f"got {tuple(intents.shape)}"
+            )
+        intents = intents.to(ctx.context.dtype)
+        b, i = intents.shape[:2]
+        n = ctx.agent_mask.shape[1]
+        cfg = self.cfg
+        mask = ctx.agent_mask  # (B, N)
+
+        tau = self.token_mlp(intents / self.scale)  # (B, I, d_tau)
+        h = ctx.agent_context()[:, None]  # (B, 1, N, 4D)
+        gamma, beta = self.film(tau)[:, :, None].chunk(2, dim=-1)  # (B, I, 1, 4D) each
+        u = h * (1.0 + gamma) + beta  # (B, I, N, 4D)
+
+        pos = ctx.agent_pos
+        exposure = self.gate.exposure(pos, pos[:, 0], intents)  # (B, I, N)
+        u = self.gate(u, exposure)
+
+        # Token geometry as each agent sees it: offset in the agent's heading frame and distances.
+        cos, sin = ctx.agent_heading[..., 0][:, None], ctx.agent_heading[..., 1][:, None]  # (B, 1, N)
+        rel = intents[:, :, None] - pos[:, None]  # (B, I, N, 2)
+        rel_local = torch.stack(
+            [cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1]], -1
+        )
+        d_line = segment_distance(pos[:, None], pos[:, None, :1], intents[:, :, None])
+        geo = torch.cat(
+            [
+                rel_local / self.scale,
+                d_line[..., None] / self.scale,
+                rel.norm(dim=-1, keepdim=True) / self.scale,
+            ],
+            dim=-1,
+        )
+        x = self.project(torch.cat([u, geo, exposure[..., None]], dim=-1))  # (B, I, N, H)
+        if self.interaction is not None:
+            flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
+            x = self.interaction(x.reshape(b * i, n, -1), src_key_padding_mask=~flat_mask).reshape(
+                b, i, n, -1
+            )
+        x = x * mask[:, None, :, None]
+
+        m, t, f = cfg.num_modes, self.future_steps, cfg.mode_feature_dim
+        out = self.marginal_head(x).reshape(b, i, n, m, 2 * t + 1 + f)
+        steps = out[..., : 2 * t].reshape(b, i, n, m, t, 2)
+        local = steps.cumsum(dim=-2) * self.scale / t  # per-step displacements, agent frame, metres
+        c, s = cos[..., None, None], sin[..., None, None]  # (B, 1, N, 1, 1)
+        world = torch.stack(
+            [c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1
+        )
+        marginals = (world + pos[:, None, :, None, None]) * mask[:, None, :, None, None, None]
+        marginal_logits = out[..., 2 * t]
+        mode_features = out[..., 2 * t + 1 :]
+
+        # Joint candidates: beam search over the top-R marginals of each agent (no gradient).
+        log_probs = marginal_logits.detach().log_softmax(-1).reshape(b * i, n, m)
+        flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
+        modes, beam_scores = beam_search(log_probs, flat_mask, cfg.beam_top_r, cfg.num_scenes)
+        sc = cfg.num_scenes
+        modes = modes.reshape(b, i, sc, n)
+        beam_scores = beam_scores.reshape(b, i, sc)
+
+        # Gather each candidate's chosen features and trajectories.
+        feat_idx = modes[..., None, None].expand(b, i, sc, n, 1, f)
+        chosen_feat = mode_features[:, :, None].expand(b, i, sc, n, m, f).gather(4, feat_idx)[..., 0, :]
+        summed = (chosen_feat * mask[:, None, None, :, None]).sum(dim=3)  # (B, I, S, F)
+        traj_idx = modes[..., None, None, None].expand(b, i, sc, n, 1, t, 2)
+        scenes = marginals[:, :, None].expand(b, i, sc, n, m, t, 2).gather(4, traj_idx)[..., 0, :, :]
+
+        global_ctx = self.global_proj(torch.cat([ctx.context[:, None].expand(-1, i, -1), tau], dim=-1))
+        scene_logits = self.selector(summed, global_ctx, beam_scores)
+        return JointPrediction(
+            marginals=marginals,
+            marginal_logits=marginal_logits,
+            mode_features=mode_features,
+            exposure=exposure,
+            scene_modes=modes,
+            beam_scores=beam_scores,
+            scene_logits=scene_logits,
+            scenes=scenes,
+            agent_mask=mask,
+        )
