@@ -1,0 +1,499 @@
+"""Scene-level prediction metrics exactly as CONTRACT.md ("Metrics") defines them.
+
+One *sample* is one ego at one time. For a chosen ego intention a predictor gives ``S`` joint
+scenes ``Y_k`` (every agent's future) with probabilities ``p_k``. All functions are pure
+functions over numpy arrays with a leading batch axis ``B`` (padded samples, ``agent_mask``
+marks real agents); :func:`score_scenes` is the one-sample form.
+
+Shapes: scenes ``(B, S, N, T, 2)``, probs ``(B, S)``, ground truth ``(B, N, T, 2+)`` with
+``future_mask (B, N, T)``, ``agent_class (B, N)``, ``agent_size (B, N, 2)`` [length, width],
+``current (B, N, 4+)`` = ``past[:, :, -1]`` ([x, y, cos yaw, sin yaw, ...]), hard map pieces
+``(B, P, L, 2)`` with ``map_hard_mask (B, P, L)``.
+
+Conventions where CONTRACT.md is silent (also in docs/RESULTS.md):
+
+- Per-agent ADE averages the displacement over the agent's valid ground-truth steps, FDE is
+  the displacement at its *last* valid step. Agents without any ground truth are left out of
+  the sample's means and of ``hit_k``; a sample with no ground truth at all is not scored
+  (``scored = False``) and is left out of every average.
+- ``hit_k``: every evaluated agent has FDE <= ``miss_threshold_m`` (2.0 m), inclusive.
+- Top scene (f-metrics): ``argmax p_k``, ties to the lowest index (scenes come most likely first).
+- mAP: average precision with tied probabilities forming one threshold (the area under the
+  precision-recall curve as scikit-learn's ``average_precision_score`` computes it), so it does
+  not depend on the order of tied candidates; 0 when no candidate hits. Without ties it is the
+  usual mean over relevant candidates of the precision at their rank.
+- Overlap: all real agents take part (also those without ground truth: they are predicted and
+  physically there) at every predicted step. Headings come from the direction of motion, the
+  first step's from the move away from the current position; under ``min_heading_step_m``
+  (0.05 m) the last known heading is kept, starting from the current heading ``past[:, -1, 2:4]``.
+  Vehicles (every class but pedestrian) are oriented boxes of their size (``unknown_vehicle_size``
+  when it is not positive); pedestrians are discs of diameter ``max(length, width)``, or
+  ``pedestrian_diameter_m`` (0.5 m) when their size is 0. Touching counts as overlapping.
+  Pairs: vehicle-vehicle, vehicle-pedestrian, and vehicle box vs every valid segment of the
+  ``hard`` map pieces (a piece with a single valid point is that point); pedestrians are never
+  tested against each other or the map.
+- ``minOR`` = min over k of overlap_k (1 only when every scene overlaps); ``fOR`` on the top scene.
+- ``minADE_nonego`` / ``minFDE_nonego``: the same min-over-k errors with the ego (agent 0) left
+  out (counterfactual evaluation); NaN for a sample without evaluated non-ego agents, and
+  averaged over the samples that have them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pdpp_ros import geometry
+from pdpp_ros.schema import AgentClass
+
+METRICS = ("minADE", "minFDE", "minMR", "minOR", "mAP", "fADE", "fFDE", "fMR", "fOR")
+EXTRA_METRICS = ("minADE_nonego", "minFDE_nonego")
+_EPS = 1e-9  # geometric tolerance: contacts within it count as touching
+
+
+@dataclass
+class MetricConfig:
+    """Thresholds and shapes used by the metrics (CONTRACT.md values)."""
+
+    miss_threshold_m: float = 2.0
+    min_heading_step_m: float = 0.05
+    pedestrian_diameter_m: float = 0.5
+    unknown_vehicle_size: tuple[float, float] = (4.5, 1.8)  # [length, width] when not positive
+
+
+# ----------------------------------------------------------------------------------------------
+# Displacement errors
+
+
+def displacement_errors(
+    scenes: np.ndarray, future: np.ndarray, future_mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-agent ADE and FDE of every scene.
+
+    scenes (B, S, N, T, 2), future (B, N, T, 2+), future_mask (B, N, T) ->
+    ade (B, S, N), fde (B, S, N) (NaN for agents without ground truth), evaluated (B, N) bool.
+    ADE averages over the valid steps, FDE is taken at the last valid step.
+    """
+    mask = np.asarray(future_mask, bool)
+    err = np.linalg.norm(scenes - np.asarray(future)[:, None, ..., :2], axis=-1)  # (B, S, N, T)
+    count = mask.sum(-1)  # (B, N)
+    evaluated = count > 0
+    ade = np.where(mask[:, None], err, 0.0).sum(-1) / np.maximum(count, 1)[:, None]
+    t = mask.shape[-1]
+    last = t - 1 - np.argmax(mask[..., ::-1], axis=-1)  # (B, N) last valid step
+    fde = np.take_along_axis(err, np.broadcast_to(last[:, None, :, None], err.shape[:-1] + (1,)), -1)[..., 0]
+    nan = ~evaluated[:, None]
+    return np.where(nan, np.nan, ade), np.where(nan, np.nan, fde), evaluated
+
+
+def mean_over_agents(per_agent: np.ndarray, include: np.ndarray) -> np.ndarray:
+    """Mean over the included agents: per_agent (B, S, N), include (B, N) -> (B, S), NaN if none."""
+    n = include.sum(-1)[:, None]
+    total = np.where(include[:, None], per_agent, 0.0).sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, total / np.maximum(n, 1), np.nan)
+
+
+def scene_hits(fde: np.ndarray, evaluated: np.ndarray, threshold: float = 2.0) -> np.ndarray:
+    """hit_k: every evaluated agent's FDE <= threshold. fde (B, S, N), evaluated (B, N) -> (B, S).
+
+    A sample without evaluated agents has no hits.
+    """
+    ok = np.where(evaluated[:, None], fde <= threshold, True)
+    return ok.all(-1) & evaluated.any(-1)[:, None]
+
+
+def top_scene(probs: np.ndarray) -> np.ndarray:
+    """Index of the most likely scene (B,), ties to the lowest index. probs (B, S)."""
+    return np.argmax(probs, axis=-1)
+
+
+def average_precision(probs: np.ndarray, relevant: np.ndarray) -> np.ndarray:
+    """Average precision of candidates ranked by probability, with ``relevant`` as the labels.
+
+    probs (B, S), relevant (B, S) bool -> (B,). Tied probabilities form one threshold:
+    AP = (1 / #relevant) * sum over relevant j of precision at threshold p_j, where
+    precision(p) = #relevant with prob >= p / #candidates with prob >= p. 0 when none is relevant.
+    """
+    rel = np.asarray(relevant, bool)
+    p = np.asarray(probs, np.float64)
+    at_least = p[:, None, :] >= p[:, :, None]  # [b, j, i]: candidate i ranks at or above j
+    precision = (at_least & rel[:, None, :]).sum(-1) / at_least.sum(-1)  # (B, S)
+    n_rel = rel.sum(-1)
+    return np.where(n_rel > 0, (precision * rel).sum(-1) / np.maximum(n_rel, 1), 0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Overlaps
+
+
+def predicted_headings(scenes: np.ndarray, current: np.ndarray, min_step: float = 0.05) -> np.ndarray:
+    """Headings (B, S, N, T) of predicted trajectories from their direction of motion.
+
+    scenes (B, S, N, T, 2); current (B, N, 4+) [x, y, cos yaw, sin yaw]. The current pose is put
+    before the first step so that step's heading comes from the move away from it; steps that
+    move less than ``min_step`` keep the last known heading (the current one to start with).
+    """
+    cur = np.asarray(current, np.float64)
+    start_xy = np.broadcast_to(cur[:, None, :, None, :2], scenes.shape[:3] + (1, 2))
+    start_yaw = np.broadcast_to(np.arctan2(cur[:, None, :, 3], cur[:, None, :, 2]), scenes.shape[:3])
+    path = np.concatenate([start_xy, scenes], axis=-2)
+    return geometry.heading_from_motion(path, start_yaw, min_step)[..., 1:]
+
+
+def _agent_shapes(
+    agent_class: np.ndarray, agent_size: np.ndarray, agent_mask: np.ndarray, config: MetricConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """is_vehicle, is_pedestrian (B, N) bool; half length, half width, bounding radius (B, N)."""
+    ped = agent_mask & (agent_class == AgentClass.PEDESTRIAN)
+    veh = agent_mask & ~ped
+    size = np.asarray(agent_size, np.float64)
+    length = np.where(size[..., 0] > 0, size[..., 0], config.unknown_vehicle_size[0])
+    width = np.where(size[..., 1] > 0, size[..., 1], config.unknown_vehicle_size[1])
+    diameter = np.maximum(size[..., 0], size[..., 1])
+    radius = np.where(diameter > 0, diameter, config.pedestrian_diameter_m) / 2.0
+    hl = np.where(ped, radius, length / 2.0)
+    hw = np.where(ped, radius, width / 2.0)
+    bound = np.where(ped, radius, np.hypot(hl, hw))
+    return veh, ped, hl, hw, bound
+
+
+def _boxes_overlap_aabb(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
+    return ((lo_a <= hi_b + _EPS) & (lo_b <= hi_a + _EPS)).all(-1)
+
+
+def disc_hits_box(
+    disc_xy: np.ndarray,
+    radius: np.ndarray,
+    box_xy: np.ndarray,
+    box_yaw: np.ndarray,
+    hl: np.ndarray,
+    hw: np.ndarray,
+) -> np.ndarray:
+    """Whether discs touch oriented boxes (broadcast). disc_xy, box_xy (..., 2); others (...)."""
+    d = disc_xy - box_xy
+    c, s = np.cos(box_yaw), np.sin(box_yaw)
+    along = np.abs(c * d[..., 0] + s * d[..., 1])
+    across = np.abs(-s * d[..., 0] + c * d[..., 1])
+    ex = np.maximum(along - hl, 0.0)
+    ey = np.maximum(across - hw, 0.0)
+    return ex * ex + ey * ey <= radius * radius + _EPS
+
+
+def segment_hits_box(
+    seg_a: np.ndarray,
+    seg_b: np.ndarray,
+    box_xy: np.ndarray,
+    box_yaw: np.ndarray,
+    hl: np.ndarray,
+    hw: np.ndarray,
+) -> np.ndarray:
+    """Whether segments ``a -> b`` touch oriented boxes (SAT with the box axes and the segment
+    normal; a degenerate segment is a point). seg_a, seg_b, box_xy (..., 2); box_yaw, hl, hw (...)."""
+    c, s = np.cos(box_yaw), np.sin(box_yaw)
+
+    def local(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = p - box_xy
+        return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+
+    ax, ay = local(seg_a)
+    bx, by = local(seg_b)
+    sep = (np.minimum(ax, bx) > hl + _EPS) | (np.maximum(ax, bx) < -hl - _EPS)
+    sep |= (np.minimum(ay, by) > hw + _EPS) | (np.maximum(ay, by) < -hw - _EPS)
+    nx, ny = -(by - ay), bx - ax  # segment normal (box frame), zero for a point
+    reach = hl * np.abs(nx) + hw * np.abs(ny)
+    sep |= np.abs(nx * ax + ny * ay) > reach + _EPS * np.hypot(nx, ny)
+    return ~sep
+
+
+def hard_segments(
+    map_hard: np.ndarray, map_hard_mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segments of masked map pieces: (B, P, L, 2), (B, P, L) -> a, b (B, P*L, 2), valid (B, P*L).
+
+    Segment i joins points i and i+1 when both are valid; a valid point with no valid neighbour
+    becomes a degenerate segment (a point obstacle).
+    """
+    pts = np.asarray(map_hard, np.float64)
+    m = np.asarray(map_hard_mask, bool)
+    nxt = np.concatenate([m[..., 1:], np.zeros_like(m[..., :1])], -1)
+    prv = np.concatenate([np.zeros_like(m[..., :1]), m[..., :-1]], -1)
+    valid = m & (nxt | ~prv)
+    end = np.where(nxt[..., None], np.concatenate([pts[..., 1:, :], pts[..., -1:, :]], -2), pts)
+    b, p, length = m.shape
+    return pts.reshape(b, p * length, 2), end.reshape(b, p * length, 2), valid.reshape(b, p * length)
+
+
+def scene_overlaps(
+    scenes: np.ndarray,
+    headings: np.ndarray,
+    agent_class: np.ndarray,
+    agent_size: np.ndarray,
+    agent_mask: np.ndarray,
+    map_hard: np.ndarray,
+    map_hard_mask: np.ndarray,
+    config: MetricConfig | None = None,
+) -> np.ndarray:
+    """overlap_k (B, S) bool: at some step two agents overlap or a vehicle touches a hard segment.
+
+    scenes (B, S, N, T, 2), headings (B, S, N, T), agent_class / agent_mask (B, N), agent_size
+    (B, N, 2), map_hard (B, P, L, 2), map_hard_mask (B, P, L). Candidates are pruned twice by
+    bounding boxes (a whole predicted trajectory, then one step) before the exact tests, so the
+    cost follows the number of near pairs, not N^2 * P.
+    """
+    config = config or MetricConfig()
+    agent_mask = np.asarray(agent_mask, bool)
+    bsz, n_scene, n_agent, n_step = scenes.shape[:4]
+    veh, ped, hl, hw, bound = _agent_shapes(np.asarray(agent_class), agent_size, agent_mask, config)
+    pad = bound[:, None, :, None]  # (B, 1, N, 1)
+    lo = scenes.min(axis=3) - pad  # (B, S, N, 2) per-scene trajectory bounds
+    hi = scenes.max(axis=3) + pad
+    hits = np.zeros(bsz * n_scene, bool)
+
+    def mark(b: np.ndarray, s: np.ndarray, touching: np.ndarray) -> None:
+        hits[(b * n_scene + s)[touching]] = True
+
+    # Agent pairs: vehicle-vehicle (i < j) and vehicle i - pedestrian j.
+    near = _boxes_overlap_aabb(lo[:, :, :, None], hi[:, :, :, None], lo[:, :, None], hi[:, :, None])
+    upper = np.triu(np.ones((n_agent, n_agent), bool), 1)
+    for kind, allowed in (
+        ("box", upper & veh[:, :, None] & veh[:, None, :]),
+        ("disc", veh[:, :, None] & ped[:, None, :]),
+    ):
+        b, s, i, j = np.nonzero(near & allowed[:, None])
+        if not len(b):
+            continue
+        # Per step: centres within the sum of bounding radii.
+        gap = np.linalg.norm(scenes[b, s, i] - scenes[b, s, j], axis=-1)  # (C, T)
+        c, t = np.nonzero(gap <= (bound[b, i] + bound[b, j])[:, None] + _EPS)
+        if not len(c):
+            continue
+        b, s, i, j = b[c], s[c], i[c], j[c]
+        xi, xj = scenes[b, s, i, t], scenes[b, s, j, t]
+        yi, yj = headings[b, s, i, t], headings[b, s, j, t]
+        if kind == "box":
+            touching = geometry.polygons_intersect(
+                geometry.box_corners(xi, yi, 2 * hl[b, i], 2 * hw[b, i]),
+                geometry.box_corners(xj, yj, 2 * hl[b, j], 2 * hw[b, j]),
+            )
+        else:
+            touching = disc_hits_box(xj, hl[b, j], xi, yi, hl[b, i], hw[b, i])
+        mark(b, s, touching)
+
+    # Vehicle boxes against hard map segments.
+    if map_hard.shape[1]:
+        seg_a, seg_b, seg_valid = hard_segments(map_hard, map_hard_mask)
+        seg_lo, seg_hi = np.minimum(seg_a, seg_b), np.maximum(seg_a, seg_b)  # (B, Q, 2)
+        # Over all scenes first (cheap), then per scene, then per step.
+        near_map = _boxes_overlap_aabb(
+            lo.min(1)[:, :, None], hi.max(1)[:, :, None], seg_lo[:, None], seg_hi[:, None]
+        )  # (B, N, Q)
+        b, i, q = np.nonzero(near_map & veh[:, :, None] & seg_valid[:, None, :])
+        c, s = np.nonzero(
+            _boxes_overlap_aabb(lo[b, :, i], hi[b, :, i], seg_lo[b, q][:, None], seg_hi[b, q][:, None])
+        )
+        b, i, q = b[c], i[c], q[c]
+        if len(b):
+            centre = scenes[b, s, i]  # (C, T, 2)
+            r = bound[b, i][:, None, None]
+            step_near = (
+                (centre - r <= seg_hi[b, q][:, None] + _EPS) & (seg_lo[b, q][:, None] <= centre + r + _EPS)
+            ).all(-1)
+            c, t = np.nonzero(step_near)
+            b, s, i, q = b[c], s[c], i[c], q[c]
+            touching = segment_hits_box(
+                seg_a[b, q], seg_b[b, q], scenes[b, s, i, t], headings[b, s, i, t], hl[b, i], hw[b, i]
+            )
+            mark(b, s, touching)
+    return hits.reshape(bsz, n_scene)
+
+
+# ----------------------------------------------------------------------------------------------
+# Scoring
+
+
+def _check(name: str, value: np.ndarray, shape: tuple[int, ...]) -> None:
+    if value.shape[: len(shape)] != shape:
+        raise ValueError(f"metrics: {name} has shape {value.shape}, want leading {shape}")
+    if value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise ValueError(f"metrics: {name} has non-finite values")
+
+
+def score_batch(
+    scenes: np.ndarray,
+    probs: np.ndarray,
+    future: np.ndarray,
+    future_mask: np.ndarray,
+    agent_mask: np.ndarray,
+    agent_class: np.ndarray,
+    agent_size: np.ndarray,
+    current: np.ndarray,
+    map_hard: np.ndarray,
+    map_hard_mask: np.ndarray,
+    config: MetricConfig | None = None,
+) -> dict[str, np.ndarray]:
+    """Every metric of every sample of a batch.
+
+    scenes (B, S, N, T, 2) ego frame, probs (B, S), future (B, N, T, 2+), future_mask (B, N, T),
+    agent_mask (B, N), agent_class (B, N), agent_size (B, N, 2), current (B, N, 4+) (``past[:, :,
+    -1]``), map_hard (B, P, L, 2), map_hard_mask (B, P, L). Returns ``{name: (B,)}`` for
+    :data:`METRICS` and :data:`EXTRA_METRICS` plus ``scored`` (B,) bool (samples with ground truth);
+    values of unscored samples are NaN.
+    """
+    config = config or MetricConfig()
+    scenes = np.asarray(scenes, np.float64)
+    probs = np.asarray(probs, np.float64)
+    if scenes.ndim != 5 or scenes.shape[-1] != 2:
+        raise ValueError(f"metrics: scenes has shape {scenes.shape}, want (B, S, N, T, 2)")
+    bsz, n_scene, n_agent, n_step = scenes.shape[:4]
+    future = np.asarray(future, np.float64)
+    future_mask = np.asarray(future_mask, bool)
+    agent_mask = np.asarray(agent_mask, bool)
+    current = np.asarray(current, np.float64)
+    map_hard = np.asarray(map_hard, np.float64)
+    map_hard_mask = np.asarray(map_hard_mask, bool)
+    _check("scenes", scenes, scenes.shape)
+    _check("probs", probs, (bsz, n_scene))
+    _check("future", future, (bsz, n_agent, n_step))
+    _check("future_mask", future_mask, (bsz, n_agent, n_step))
+    _check("agent_mask", agent_mask, (bsz, n_agent))
+    _check("agent_class", np.asarray(agent_class), (bsz, n_agent))
+    _check("agent_size", np.asarray(agent_size, np.float64), (bsz, n_agent, 2))
+    _check("current", current, (bsz, n_agent))
+    _check("map_hard", map_hard, (bsz,))
+    _check("map_hard_mask", map_hard_mask, map_hard.shape[:3])
+    if current.shape[-1] < 4:
+        raise ValueError(f"metrics: current has {current.shape[-1]} features, want [x, y, cos, sin, ...]")
+
+    ade, fde, evaluated = displacement_errors(scenes, future, future_mask & agent_mask[..., None])
+    scored = evaluated.any(-1)
+    ade_k = mean_over_agents(ade, evaluated)
+    fde_k = mean_over_agents(fde, evaluated)
+    hit = scene_hits(fde, evaluated, config.miss_threshold_m)
+    headings = predicted_headings(scenes, current, config.min_heading_step_m)
+    overlap = scene_overlaps(
+        scenes, headings, agent_class, agent_size, agent_mask, map_hard, map_hard_mask, config
+    )
+    top = top_scene(probs)[:, None]
+
+    def at_top(x: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(x, top, -1)[:, 0].astype(np.float64)
+
+    others = evaluated.copy()
+    others[:, 0] = False
+    with np.errstate(invalid="ignore"):
+        out = {
+            "minADE": ade_k.min(-1),
+            "minFDE": fde_k.min(-1),
+            "minMR": 1.0 - hit.any(-1),
+            "minOR": overlap.all(-1).astype(np.float64),
+            "mAP": average_precision(probs, hit),
+            "fADE": at_top(ade_k),
+            "fFDE": at_top(fde_k),
+            "fMR": 1.0 - at_top(hit),
+            "fOR": at_top(overlap),
+            "minADE_nonego": mean_over_agents(ade, others).min(-1),
+            "minFDE_nonego": mean_over_agents(fde, others).min(-1),
+        }
+    for name in out:
+        out[name] = np.where(scored, out[name], np.nan)
+    out["scored"] = scored
+    return out
+
+
+def score_scenes(
+    scenes: np.ndarray,
+    probs: np.ndarray,
+    future: np.ndarray,
+    future_mask: np.ndarray,
+    agent_class: np.ndarray,
+    agent_size: np.ndarray,
+    current: np.ndarray,
+    map_hard: np.ndarray | None = None,
+    map_hard_mask: np.ndarray | None = None,
+    agent_mask: np.ndarray | None = None,
+    config: MetricConfig | None = None,
+) -> dict[str, float]:
+    """All metrics of one sample: scenes (S, N, T, 2), probs (S,), future (N, T, 2+), future_mask
+    (N, T), agent_class (N,), agent_size (N, 2), current (N, 4+) = ``sample.past[:, -1]``,
+    map_hard (P, L, 2) with map_hard_mask (P, L) (None: no obstacles), agent_mask (N,) (None: all
+    real). Returns ``{metric: value}`` plus ``scored`` (1.0 / 0.0)."""
+    n = np.asarray(scenes).shape[1]
+    if map_hard is None:
+        map_hard = np.zeros((0, 1, 2))
+        map_hard_mask = np.zeros((0, 1), bool)
+    if map_hard_mask is None:
+        raise ValueError("metrics: map_hard given without map_hard_mask")
+    if agent_mask is None:
+        agent_mask = np.ones(n, bool)
+    out = score_batch(
+        np.asarray(scenes)[None],
+        np.asarray(probs)[None],
+        np.asarray(future)[None],
+        np.asarray(future_mask)[None],
+        np.asarray(agent_mask)[None],
+        np.asarray(agent_class)[None],
+        np.asarray(agent_size)[None],
+        np.asarray(current)[None],
+        np.asarray(map_hard)[None],
+        np.asarray(map_hard_mask)[None],
+        config,
+    )
+    return {k: float(v[0]) for k, v in out.items()}
+
+
+def score_sample(
+    scenes: np.ndarray,
+    probs: np.ndarray,
+    sample,
+    future: np.ndarray | None = None,
+    future_mask: np.ndarray | None = None,
+    config: MetricConfig | None = None,
+) -> dict[str, float]:
+    """:func:`score_scenes` with the arrays of a :class:`pdpp_ros.schema.Sample` (ego frame);
+    ``future``/``future_mask`` replace its ground truth (e.g. a counterfactual future)."""
+    return score_scenes(
+        scenes,
+        probs,
+        sample.future if future is None else future,
+        sample.future_mask if future_mask is None else future_mask,
+        sample.agent_class,
+        sample.agent_size,
+        sample.past[:, -1],
+        sample.map_hard,
+        sample.map_hard_mask,
+        config=config,
+    )
+
+
+class MetricAccumulator:
+    """Averages per-sample metrics over samples (NaN values, i.e. unscored samples, skipped).
+
+    ``add(score_batch(...))`` or ``add({name: float})``; ``summary()`` gives
+    ``{metric: mean, "samples": count}`` where ``samples`` counts the scored samples.
+    """
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+        self.samples = 0
+
+    def add(self, scores: dict[str, np.ndarray | float]) -> None:
+        scored = np.atleast_1d(np.asarray(scores.get("scored", True), bool))
+        self.samples += int(scored.sum())
+        for name, value in scores.items():
+            if name == "scored":
+                continue
+            v = np.atleast_1d(np.asarray(value, np.float64))
+            ok = np.isfinite(v)
+            self.sums[name] = self.sums.get(name, 0.0) + float(v[ok].sum())
+            self.counts[name] = self.counts.get(name, 0) + int(ok.sum())
+
+    def summary(self) -> dict[str, float]:
+        out = {
+            name: (self.sums[name] / self.counts[name]) if self.counts[name] else float("nan")
+            for name in self.sums
+        }
+        out["samples"] = self.samples
+        return out

@@ -1,0 +1,299 @@
+"""Metrics against hand-computed cases (CONTRACT.md definitions) and the geometry module."""
+
+import numpy as np
+import pytest
+
+from pdpp_ros import geometry
+from pdpp_ros.evaluate import metrics as M
+from pdpp_ros.schema import AgentClass, AgentTracks, DataConfig, MapPolylines, build_sample
+
+CAR, PED = int(AgentClass.CAR), int(AgentClass.PEDESTRIAN)
+T = 4
+
+
+def line(x0, y0, vx, vy, steps=T):
+    t = np.arange(1, steps + 1, dtype=np.float64)[:, None]
+    return np.array([x0, y0]) + t * np.array([vx, vy])
+
+
+def current_of(xy0, yaw):
+    xy0 = np.asarray(xy0, np.float64)
+    yaw = np.asarray(yaw, np.float64)
+    return np.concatenate([xy0, np.cos(yaw)[:, None], np.sin(yaw)[:, None]], -1)
+
+
+def far_apart_case():
+    """Two cars 50 m apart moving +x at 1 m/step; ground truth = the straight lines."""
+    gt = np.stack([line(0, 0, 1, 0), line(0, 50, 1, 0)])  # (2, T, 2)
+    cur = current_of([[0, 0], [0, 50]], [0, 0])
+    return gt, cur
+
+
+def score(scenes, probs, gt, gt_mask=None, classes=None, sizes=None, cur=None, hard=None, hard_mask=None):
+    n = gt.shape[0]
+    return M.score_scenes(
+        np.asarray(scenes, np.float64),
+        np.asarray(probs, np.float64),
+        gt,
+        np.ones(gt.shape[:2], bool) if gt_mask is None else gt_mask,
+        np.full(n, CAR) if classes is None else np.asarray(classes),
+        np.tile([4.0, 2.0], (n, 1)) if sizes is None else np.asarray(sizes, np.float64),
+        cur,
+        hard,
+        hard_mask,
+    )
+
+
+def test_displacement_metrics_by_hand():
+    gt, cur = far_apart_case()
+    # scene 0: ego shifted 1 m sideways at every step; scene 1: exact; scene 2: agent 1 ends 3 m off.
+    s0 = gt.copy()
+    s0[0, :, 1] += 1.0
+    s2 = gt.copy()
+    s2[1, -1, 0] += 3.0
+    out = score([s0, gt, s2], [0.5, 0.2, 0.3], gt, cur=cur)
+    assert out["scored"] == 1.0
+    # ADE_k: scene0 = (1 + 0)/2, scene1 = 0, scene2 = (0 + 3/4)/2
+    assert out["minADE"] == pytest.approx(0.0)
+    assert out["fADE"] == pytest.approx(0.5)  # top scene = 0 (p = 0.5)
+    assert out["fFDE"] == pytest.approx(0.5)
+    assert out["fMR"] == 0.0 and out["minMR"] == 0.0
+    # hits: [True, True, False]; ranking 0 (rel), 2 (irrel), 1 (rel): AP = (1/1 + 2/3)/2
+    assert out["mAP"] == pytest.approx((1 + 2 / 3) / 2)
+    assert out["minOR"] == 0.0 and out["fOR"] == 0.0
+    # non-ego errors: scene1 is exact
+    assert out["minADE_nonego"] == pytest.approx(0.0)
+
+
+def test_partial_and_missing_ground_truth():
+    gt, cur = far_apart_case()
+    gt3 = np.concatenate([gt, line(0, -50, 1, 0)[None]])
+    cur3 = np.concatenate([cur, current_of([[0, -50]], [0])])
+    mask = np.ones((3, T), bool)
+    mask[1, 2:] = False  # agent 1 known for steps 0, 1 only
+    mask[2] = False  # agent 2 never observed in the future
+    scene = gt3.copy()
+    scene[1, :, 0] += np.array([1.0, 2.0, 10.0, 10.0])  # errors after step 1 must not count
+    scene[2] += 100.0  # agent without ground truth: left out
+    out = score([scene], [1.0], gt3, gt_mask=mask, cur=cur3)
+    # agent 0: ADE 0, FDE 0; agent 1: ADE (1+2)/2 = 1.5, FDE (at step 1) = 2.0
+    assert out["minADE"] == pytest.approx(0.75)
+    assert out["minFDE"] == pytest.approx(1.0)
+    assert out["minMR"] == 0.0  # FDE 2.0 <= 2.0 (inclusive)
+    assert out["minADE_nonego"] == pytest.approx(1.5)
+
+    none = score([scene], [1.0], gt3, gt_mask=np.zeros((3, T), bool), cur=cur3)
+    assert none["scored"] == 0.0 and np.isnan(none["minADE"])
+
+
+def test_miss_threshold_and_no_candidate_hitting():
+    gt, cur = far_apart_case()
+    off = gt.copy()
+    off[1, -1, 1] += 2.0 + 1e-6
+    out = score([off, off], [0.6, 0.4], gt, cur=cur)
+    assert out["minMR"] == 1.0 and out["fMR"] == 1.0 and out["mAP"] == 0.0
+
+
+def test_average_precision_by_hand_and_ties():
+    p = np.array([[0.1, 0.6, 0.3], [0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.2, 0.3, 0.5]])
+    rel = np.array([[True, False, True], [True, False, True], [False, True, True], [False, False, False]])
+    ap = M.average_precision(p, rel)
+    # 1: ranks 1 (irrel), 2 (rel P=1/2), 0 (rel P=2/3)
+    assert ap[0] == pytest.approx((1 / 2 + 2 / 3) / 2)
+    # 2, 3: the tie {0, 1} forms one threshold with precision 1/2, whichever is relevant
+    assert ap[1] == pytest.approx((1 / 2 + 2 / 3) / 2)
+    assert ap[2] == pytest.approx(ap[1])
+    assert ap[3] == 0.0
+    assert M.average_precision(np.array([[0.7, 0.3]]), np.array([[True, True]]))[0] == 1.0
+
+
+def test_top_scene_ties_go_to_the_first():
+    gt, cur = far_apart_case()
+    bad = gt + np.array([0.0, 5.0])
+    out = score([bad, gt], [0.5, 0.5], gt, cur=cur)
+    assert out["fMR"] == 1.0 and out["minMR"] == 0.0
+    assert out["mAP"] == pytest.approx(0.5)
+
+
+def overlaps(xy, yaw, classes, sizes, hard=None, hard_mask=None):
+    """One scene of one step: xy (N, 2), yaw (N,) -> bool."""
+    xy = np.asarray(xy, np.float64)[None, None, :, None]
+    yaw = np.asarray(yaw, np.float64)[None, None, :, None]
+    n = xy.shape[2]
+    if hard is None:
+        hard, hard_mask = np.zeros((0, 2, 2)), np.zeros((0, 2), bool)
+    out = M.scene_overlaps(
+        xy,
+        yaw,
+        np.asarray(classes)[None],
+        np.asarray(sizes, np.float64)[None],
+        np.ones((1, n), bool),
+        np.asarray(hard, np.float64)[None],
+        np.asarray(hard_mask, bool)[None],
+    )
+    return bool(out[0, 0])
+
+
+def test_boxes_touching_and_apart():
+    sizes = [[4.0, 2.0], [4.0, 2.0]]
+    assert overlaps([[0, 0], [4.0, 0]], [0, 0], [CAR, CAR], sizes)  # edges touch
+    assert not overlaps([[0, 0], [4.001, 0]], [0, 0], [CAR, CAR], sizes)
+    assert overlaps([[0, 0], [4.0, 2.0]], [0, 0], [CAR, CAR], sizes)  # corners touch
+
+
+def test_rotated_boxes():
+    # A 2x2 square at 45 deg has the edge x + y = sqrt(2); an axis-aligned 2x2 square centred at
+    # (c, c) touches it when 2 (c - 1) = sqrt(2). Their axis-aligned bounds overlap either way.
+    sq = [[2.0, 2.0], [2.0, 2.0]]
+    c0 = 1 + np.sqrt(2) / 2
+    assert overlaps([[0, 0], [c0 - 0.01, c0 - 0.01]], [np.pi / 4, 0], [CAR, CAR], sq)
+    assert not overlaps([[0, 0], [c0 + 0.01, c0 + 0.01]], [np.pi / 4, 0], [CAR, CAR], sq)
+    # Crossing at right angles, centred on each other.
+    assert overlaps([[0, 0], [0, 0]], [0, np.pi / 2], [CAR, CAR], [[4, 2], [4, 2]])
+
+
+def test_pedestrians_discs_and_pairs():
+    sizes0 = [[4.0, 2.0], [0.0, 0.0]]
+    # 0.5 m disc (radius 0.25) next to the front face (x = 2)
+    assert overlaps([[0, 0], [2.25, 0]], [0, 0], [CAR, PED], sizes0)
+    assert not overlaps([[0, 0], [2.26, 0]], [0, 0], [CAR, PED], sizes0)
+    # diagonal from the corner (2, 1)
+    d = 0.25 / np.sqrt(2)
+    assert overlaps([[0, 0], [2 + d - 1e-4, 1 + d - 1e-4]], [0, 0], [CAR, PED], sizes0)
+    assert not overlaps([[0, 0], [2 + d + 1e-3, 1 + d + 1e-3]], [0, 0], [CAR, PED], sizes0)
+    # a known pedestrian size sets the diameter
+    assert overlaps([[0, 0], [2.5, 0]], [0, 0], [CAR, PED], [[4.0, 2.0], [1.0, 0.6]])
+    # pedestrian-pedestrian pairs never count, also on top of each other
+    assert not overlaps([[0, 0], [0, 0]], [0, 0], [PED, PED], [[0.5, 0.5], [0.5, 0.5]])
+
+
+def test_box_against_hard_polylines():
+    car = [[0.0, 0.0]]
+    size = [[4.0, 2.0]]
+    cross = np.array([[[0.0, -5.0], [0.0, 5.0]]])
+    assert overlaps(car, [0], [CAR], size, cross, np.ones((1, 2), bool))
+    beside = np.array([[[2.5, -5.0], [2.5, 5.0]]])
+    assert not overlaps(car, [0], [CAR], size, beside, np.ones((1, 2), bool))
+    touching = np.array([[[2.0, -5.0], [2.0, 5.0]]])
+    assert overlaps(car, [0], [CAR], size, touching, np.ones((1, 2), bool))
+    inside = np.array([[[-0.5, 0.0], [0.5, 0.0]]])
+    assert overlaps(car, [0], [CAR], size, inside, np.ones((1, 2), bool))
+    # masked points are not part of the polyline: the only valid segment is far away
+    piece = np.array([[[10.0, -5.0], [10.0, 5.0], [0.0, 0.0]]])
+    assert not overlaps(car, [0], [CAR], size, piece, np.array([[True, True, False]]))
+    assert overlaps(car, [0], [CAR], size, piece, np.array([[True, True, True]]))
+    # a single valid point inside the box is an obstacle
+    assert overlaps(car, [0], [CAR], size, piece[:, ::-1], np.array([[True, False, False]]))
+    # a rotated box reaching a wall its unrotated self would miss
+    wall = np.array([[[-5.0, 1.5], [5.0, 1.5]]])
+    assert not overlaps(car, [0], [CAR], size, wall, np.ones((1, 2), bool))
+    assert overlaps(car, [np.pi / 2], [CAR], size, wall, np.ones((1, 2), bool))
+    # pedestrians are not tested against the map
+    assert not overlaps(car, [0], [PED], [[0.5, 0.5]], cross, np.ones((1, 2), bool))
+
+
+def test_segment_box_test_matches_geometry_module():
+    rng = np.random.default_rng(3)
+    n = 400
+    centre = rng.uniform(-3, 3, (n, 2))
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    hl, hw = rng.uniform(0.5, 3, n), rng.uniform(0.3, 1.5, n)
+    a, b = rng.uniform(-6, 6, (n, 2)), rng.uniform(-6, 6, (n, 2))
+    fast = M.segment_hits_box(a, b, centre, yaw, hl, hw)
+    for k in range(n):
+        box = geometry.box_corners(centre[k], yaw[k], 2 * hl[k], 2 * hw[k])
+        assert fast[k] == geometry.polygon_hits_polyline(box, np.stack([a[k], b[k]])), k
+    assert 0.1 < fast.mean() < 0.9  # both outcomes are exercised
+
+
+def test_headings_from_motion_and_last_known_heading():
+    """A parked car facing +y (current heading) and a pedestrian 2.1 m in front of its centre:
+    they overlap only with the current heading kept (the car barely moves)."""
+    ped_xy = np.tile([0.0, 2.1], (T, 1))
+    parked = np.tile([0.0, 0.0], (T, 1)) + np.array([0.01, 0.0])  # moves 1 cm sideways once
+    scenes = np.stack([parked, ped_xy])[None]
+    gt = scenes[0].copy()
+    cur_up = current_of([[0, 0], [0, 2.1]], [np.pi / 2, 0])
+    cur_x = current_of([[0, 0], [0, 2.1]], [0, 0])
+    kw = dict(classes=[CAR, PED], sizes=[[4.0, 2.0], [0.0, 0.0]])
+    assert score(scenes, [1.0], gt, cur=cur_up, **kw)["minOR"] == 1.0
+    assert score(scenes, [1.0], gt, cur=cur_x, **kw)["minOR"] == 0.0
+    # a car driving +x from the current pose gets heading 0 although its current heading is +y
+    moving = line(0, 0, 1.0, 0)
+    heads = M.predicted_headings(moving[None, None, None], cur_up[None, :1])
+    np.testing.assert_allclose(heads[0, 0, 0], 0.0, atol=1e-12)
+
+
+def test_overlap_over_time_and_scenes():
+    """Two cars driving at each other meet in scene 0 only; the overlap is found at that step."""
+    gt = np.stack([line(0, 0, 1, 0), line(14, 0, -1, 0)])  # closest at the last step: 6 m apart
+    cur = current_of([[0, 0], [14, 0]], [0, np.pi])
+    meet = gt.copy()
+    meet[1] = line(14, 0, -2.0, 0)  # 4 m long cars, centres 4 m apart at step 3 (touch), 2 m at step 4
+    out = score([meet, gt], [0.7, 0.3], gt, cur=cur)
+    assert out["fOR"] == 1.0 and out["minOR"] == 0.0
+    both = score([meet, meet], [0.7, 0.3], gt, cur=cur)
+    assert both["minOR"] == 1.0
+
+
+def test_batch_equals_per_sample_and_accumulator():
+    rng = np.random.default_rng(0)
+    b, s, n = 5, 3, 6
+    scenes = rng.normal(0, 8, (b, s, n, 1, 2)) + np.cumsum(rng.normal(0, 1, (b, s, n, T, 2)), 3)
+    future = scenes[:, 0] + rng.normal(0, 1.0, (b, n, T, 2))
+    fmask = rng.random((b, n, T)) > 0.2
+    amask = np.ones((b, n), bool)
+    amask[0, 4:] = False
+    cls = rng.choice([CAR, PED, int(AgentClass.TRUCK_BUS)], (b, n))
+    size = np.where(cls[..., None] == PED, 0.0, [4.5, 1.9])
+    cur = np.concatenate([scenes[:, 0, :, 0] * 0.9, np.ones((b, n, 1)), np.zeros((b, n, 1))], -1)
+    hard = rng.uniform(-15, 15, (b, 8, 1, 2)) + np.arange(5)[:, None] * np.array([0.0, 1.0])
+    hmask = np.ones((b, 8, 5), bool)
+    probs = rng.dirichlet(np.ones(s), b)
+    batch = M.score_batch(scenes, probs, future, fmask, amask, cls, size, cur, hard, hmask)
+    acc = M.MetricAccumulator()
+    for k in range(b):
+        one = M.score_scenes(
+            scenes[k], probs[k], future[k], fmask[k], cls[k], size[k], cur[k], hard[k], hmask[k], amask[k]
+        )
+        for name in M.METRICS:
+            assert one[name] == pytest.approx(batch[name][k], nan_ok=True), (name, k)
+        acc.add(one)
+    summary = acc.summary()
+    assert summary["samples"] == b
+    assert summary["minADE"] == pytest.approx(np.mean(batch["minADE"]))
+    assert 0 < np.mean(batch["minOR"]) + np.mean(batch["fOR"])  # the random scenes do collide
+
+
+def test_score_sample_on_built_samples():
+    """Ground truth scored against itself: zero error, every scene a hit, mAP 1."""
+    rng = np.random.default_rng(1)
+    steps, n = 20, 4
+    xy = rng.uniform(-20, 20, (n, 1, 2)) + np.arange(steps)[:, None] * rng.uniform(-1, 1, (n, 1, 2))
+    vel = np.gradient(xy, 0.4, axis=1)
+    tracks = AgentTracks(
+        ids=np.arange(n),
+        classes=np.array([CAR, CAR, PED, CAR]),
+        sizes=np.array([[4.5, 1.9], [4.5, 1.9], [0.0, 0.0], [4.5, 1.9]]),
+        xy=xy,
+        yaw=np.arctan2(vel[..., 1], vel[..., 0]),
+        velocity=vel,
+        mask=np.ones((n, steps), bool),
+        current=9,
+    )
+    world_map = MapPolylines(hard=[np.array([[100.0, 100.0], [110.0, 100.0]])])
+    sample = build_sample(tracks, 0, world_map, DataConfig(radius_m=100.0))
+    scenes = np.repeat(sample.future[None, ..., :2], 2, 0)
+    out = M.score_sample(scenes, np.array([0.5, 0.5]), sample)
+    assert out["minADE"] == pytest.approx(0.0, abs=1e-5)
+    assert out["mAP"] == 1.0 and out["fMR"] == 0.0
+
+
+def test_bad_inputs_name_the_field():
+    gt, cur = far_apart_case()
+    with pytest.raises(ValueError, match="probs"):
+        score([gt], [0.5, 0.5], gt, cur=cur)
+    with pytest.raises(ValueError, match="scenes has non-finite"):
+        score([gt * np.nan], [1.0], gt, cur=cur)
+    with pytest.raises(ValueError, match="scenes has shape"):
+        M.score_batch(gt, np.ones(1), gt, None, None, None, None, cur, None, None)
