@@ -1,0 +1,282 @@
+"""Dragon Lake Parking (DLP): a scene's five JSON files and ``parking_map.yml`` -> :class:`Recording`.
+
+File layout and fields as the data set's own loader (``dlp-dataset``, ``dlp/dataset.py``)
+reads them; see ``../shared/docs/DATASETS.md``:
+
+* moving agents from ``frames``/``agents``/``instances`` (the speed is unsigned; its sign comes
+  from the heading against the direction of motion, so reversing is kept);
+* static obstacles (``obstacles``, vehicles that never move) become ``hard`` footprints;
+* the parking spots (``PARKING_AREAS`` cut into rows x cols grids), the lot boundary
+  (``MAP_SIZE``) and the lane centre lines (``WAYPOINTS``) become ``soft`` polylines.
+
+Agents get integer ids 1..N in the scene's agent order (0 stays free for the default ego id);
+each :class:`Track` keeps its agent token as ``name``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from pdpp_ros.datasets.recording import DatasetError, Recording, Track, closed_box
+from pdpp_ros.schema import AgentClass, MapPolylines
+
+FRAME_RATE = 25.0
+FILE_KINDS = ("scene", "frames", "agents", "instances", "obstacles")
+PARKING_MAP_NAME = "parking_map.yml"
+
+# DLP type strings -> CONTRACT.md classes. "Medium Vehicle" (vans, pick-ups) counts as truck/bus;
+# "Undefined" and any string not listed are unknown.
+CLASS_MAP: dict[str, AgentClass] = {
+    "car": AgentClass.CAR,
+    "bus": AgentClass.TRUCK_BUS,
+    "truck": AgentClass.TRUCK_BUS,
+    "medium vehicle": AgentClass.TRUCK_BUS,
+    "pedestrian": AgentClass.PEDESTRIAN,
+    "bicycle": AgentClass.CYCLIST,
+    "motorcycle": AgentClass.CYCLIST,
+    "undefined": AgentClass.UNKNOWN,
+}
+
+
+def agent_class(type_name: Any) -> int:
+    """A DLP ``type`` string as a CONTRACT.md class id (unknown strings -> 0)."""
+    return int(CLASS_MAP.get(str(type_name).strip().lower(), AgentClass.UNKNOWN))
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        with path.open(encoding="utf-8") as fh:
+            return json.load(fh)
+    except FileNotFoundError as exc:
+        raise DatasetError(f"{path}: missing (a DLP scene needs {', '.join(FILE_KINDS)} JSON files)") from exc
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: not readable as JSON: {exc}") from exc
+
+
+def _field(record: Any, key: str, where: str) -> Any:
+    if not isinstance(record, dict) or key not in record:
+        raise DatasetError(f"{where}: lacks field {key!r}")
+    return record[key]
+
+
+def scene_names(root: str | Path) -> list[str]:
+    """Scenes (``DJI_XXXX``) with a ``_scene.json`` file directly under ``root``, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: not a directory")
+    return sorted(p.name[: -len("_scene.json")] for p in root.glob("*_scene.json"))
+
+
+# ----------------------------------------------------------------------------------------------
+# Map
+
+
+@dataclass
+class ParkingMap:
+    """``parking_map.yml``: spots (S, 4, 2) corners [TL, TR, BR, BL] with their area name,
+    lanes {name: (n, 2) polyline}, and the lot size (x, y) in metres."""
+
+    spots: np.ndarray
+    spot_area: list[str]
+    lanes: dict[str, np.ndarray]
+    size: tuple[float, float]
+
+
+def _grid_spots(bounds: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """A quadrilateral [TL, TR, BR, BL] cut into rows x cols spots (bilinear), (rows*cols, 4, 2)."""
+    tl, tr, br, bl = bounds
+
+    def at(u: float, v: float) -> np.ndarray:
+        return (1 - v) * ((1 - u) * tl + u * tr) + v * ((1 - u) * bl + u * br)
+
+    out = []
+    for r in range(rows):
+        for c in range(cols):
+            u0, u1, v0, v1 = c / cols, (c + 1) / cols, r / rows, (r + 1) / rows
+            out.append([at(u0, v0), at(u1, v0), at(u1, v1), at(u0, v1)])
+    return np.asarray(out, np.float64).reshape(-1, 4, 2)
+
+
+def read_parking_map(path: str | Path) -> ParkingMap:
+    """Parse ``parking_map.yml`` (``MAP_SIZE``, ``PARKING_AREAS``, ``WAYPOINTS``)."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise DatasetError(f"{path}: parking map missing (give --parking-map PATH)") from exc
+    except (OSError, yaml.YAMLError) as exc:
+        raise DatasetError(f"{path}: not a readable parking map: {exc}") from exc
+    where = str(path)
+    size = _field(data, "MAP_SIZE", where)
+    try:
+        lot = (float(size["x"]), float(size["y"]))
+        spots, spot_area = [], []
+        for name, area in _field(data, "PARKING_AREAS", where).items():
+            bounds = np.asarray(area["bounds"], np.float64).reshape(4, 2)
+            for sub in area["areas"]:
+                rows, cols = (int(v) for v in sub["shape"])
+                sub_bounds = (
+                    bounds
+                    if sub.get("coords") is None
+                    else np.asarray(sub["coords"], np.float64).reshape(4, 2)
+                )
+                grid = _grid_spots(sub_bounds, rows, cols)
+                spots.append(grid)
+                spot_area += [str(name)] * len(grid)
+        lanes = {}
+        for name, wp in _field(data, "WAYPOINTS", where).items():
+            a, b = np.asarray(wp["bounds"], np.float64).reshape(2, 2)
+            lanes[str(name)] = np.linspace(a, b, max(int(wp.get("nums", 2)), 2))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DatasetError(f"{path}: unexpected parking map layout ({type(exc).__name__}: {exc})") from exc
+    return ParkingMap(np.concatenate(spots) if spots else np.zeros((0, 4, 2)), spot_area, lanes, lot)
+
+
+def obstacle_footprints(obstacles: dict[str, Any], where: str = "obstacles") -> list[np.ndarray]:
+    """Static obstacles as closed box outlines (5, 2), in the file's order."""
+    if not isinstance(obstacles, dict):
+        raise DatasetError(f"{where}: expected a dict keyed by obstacle token")
+    out = []
+    for token, ob in obstacles.items():
+        w = f"{where}[{token}]"
+        length, width = (float(v) for v in _field(ob, "size", w))
+        out.append(closed_box(_field(ob, "coords", w), float(_field(ob, "heading", w)), length, width))
+    return out
+
+
+def map_polylines(parking: ParkingMap, obstacles: list[np.ndarray]) -> MapPolylines:
+    """Soft: spot outlines, the lot boundary, lane centre lines; hard: obstacle footprints."""
+    soft = [np.concatenate([s, s[:1]]) for s in parking.spots]
+    x, y = parking.size
+    soft.append(np.array([[0.0, 0.0], [x, 0.0], [x, y], [0.0, y], [0.0, 0.0]]))
+    # Lanes of zero length (the exit-curve markers) carry no direction: left out.
+    soft += [lane for lane in parking.lanes.values() if np.hypot(*(lane[-1] - lane[0])) > 1e-6]
+    return MapPolylines(soft=soft, hard=list(obstacles))
+
+
+# ----------------------------------------------------------------------------------------------
+# Scenes
+
+
+def signed_speeds(coords: np.ndarray, heading: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """The loader's signed speed: negative where the heading points against the motion.
+
+    coords (L, 2), heading (L,), speed (L,) unsigned, consecutive instances of one agent.
+    The motion of instance i is next - prev (the instance itself at the ends); no motion
+    counts as forward.
+    """
+    nxt = np.concatenate([coords[1:], coords[-1:]])
+    prv = np.concatenate([coords[:1], coords[:-1]])
+    motion = nxt - prv
+    dot = np.cos(heading) * motion[:, 0] + np.sin(heading) * motion[:, 1]
+    return np.where(dot < 0.0, -np.abs(speed), np.abs(speed))
+
+
+def read_scene(
+    root: str | Path,
+    scene: str,
+    parking_map: str | Path | None = None,
+) -> Recording:
+    """Read scene ``DJI_XXXX`` from ``root`` (its five JSON files) and the parking map.
+
+    ``parking_map`` defaults to ``root/parking_map.yml``.
+    """
+    root = Path(root)
+    files = {kind: root / f"{scene}_{kind}.json" for kind in FILE_KINDS}
+    missing = [str(p) for p in files.values() if not p.exists()]
+    if missing:
+        raise DatasetError(f"scene {scene}: missing {', '.join(missing)}")
+    parking = read_parking_map(Path(parking_map) if parking_map else root / PARKING_MAP_NAME)
+    scene_rec = _load_json(files["scene"])
+    frames = _load_json(files["frames"])
+    agents = _load_json(files["agents"])
+    instances = _load_json(files["instances"])
+    obstacles = _load_json(files["obstacles"])
+    for kind, value in (("frames", frames), ("agents", agents), ("instances", instances)):
+        if not isinstance(value, dict):
+            raise DatasetError(f"{files[kind]}: expected a dict keyed by token")
+
+    # Frames in order along the prev/next chain from the scene's first frame.
+    frame_index: dict[str, int] = {}
+    stamps: list[float] = []
+    token = _field(scene_rec, "first_frame", str(files["scene"]))
+    while token:
+        if token in frame_index:
+            raise DatasetError(f"{files['frames']}: the next-chain loops at frame {token}")
+        frame = frames.get(token)
+        if frame is None:
+            raise DatasetError(f"{files['frames']}: frame {token} is referenced but missing")
+        frame_index[token] = len(stamps)
+        stamps.append(float(_field(frame, "timestamp", f"{files['frames']}[{token}]")))
+        token = frame.get("next", "")
+    if not stamps:
+        raise DatasetError(f"{files['scene']}: the scene has no frames")
+
+    agent_tokens = scene_rec.get("agents") or list(agents)
+    tracks: list[Track] = []
+    for number, agent_token in enumerate(agent_tokens, start=1):
+        agent = agents.get(agent_token)
+        if agent is None:
+            raise DatasetError(f"{files['agents']}: agent {agent_token} is listed by the scene but missing")
+        where = f"{files['agents']}[{agent_token}]"
+        rows_f, rows_xy, rows_h, rows_v = [], [], [], []
+        inst_token = _field(agent, "first_instance", where)
+        seen: set[str] = set()
+        while inst_token:
+            if inst_token in seen:
+                raise DatasetError(f"{files['instances']}: the next-chain loops at {inst_token}")
+            seen.add(inst_token)
+            inst = instances.get(inst_token)
+            if inst is None:
+                raise DatasetError(f"{files['instances']}: instance {inst_token} is referenced but missing")
+            iw = f"{files['instances']}[{inst_token}]"
+            ftok = _field(inst, "frame_token", iw)
+            if ftok not in frame_index:
+                raise DatasetError(f"{iw}: frame {ftok} is not in the scene")
+            rows_f.append(frame_index[ftok])
+            rows_xy.append([float(c) for c in _field(inst, "coords", iw)])
+            rows_h.append(float(_field(inst, "heading", iw)))
+            rows_v.append(float(_field(inst, "speed", iw)))
+            inst_token = inst.get("next", "")
+        if not rows_f:
+            continue
+        f = np.asarray(rows_f, np.int64)
+        xy = np.asarray(rows_xy, np.float64).reshape(-1, 2)
+        heading = np.asarray(rows_h, np.float64)
+        speed = signed_speeds(xy, heading, np.asarray(rows_v, np.float64))
+        start, length = int(f.min()), int(f.max() - f.min() + 1)
+        t = Track(
+            id=number,
+            cls=agent_class(agent.get("type", "")),
+            size=np.asarray([float(v) for v in _field(agent, "size", where)], np.float64).reshape(2),
+            start=start,
+            xy=np.zeros((length, 2)),
+            yaw=np.zeros(length),
+            velocity=np.zeros((length, 2)),
+            valid=np.zeros(length, bool),
+            name=str(agent_token),
+        )
+        k = f - start
+        t.xy[k], t.yaw[k], t.valid[k] = xy, heading, True
+        t.velocity[k] = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+        tracks.append(t)
+
+    world_map = map_polylines(parking, obstacle_footprints(obstacles, str(files["obstacles"])))
+    stamps_arr = np.asarray(stamps, np.float64)
+    steps = np.diff(stamps_arr)
+    rate = float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else FRAME_RATE
+    return Recording(
+        name=scene,
+        source="dlp",
+        frame_rate=round(rate, 3),
+        stamps=stamps_arr,
+        tracks=tracks,
+        world_map=world_map,
+        meta={"scene_token": scene_rec.get("scene_token", ""), "timestamp": scene_rec.get("timestamp", "")},
+    )
