@@ -115,6 +115,19 @@ def test_top_scene_ties_go_to_the_first():
     assert out["mAP"] == pytest.approx(0.5)
 
 
+def test_absent_scenes_are_left_out():
+    gt, cur = far_apart_case()
+    bad = gt + np.array([0.0, 5.0])
+    args = (gt, np.ones(gt.shape[:2], bool), np.full(2, CAR), np.tile([4.0, 2.0], (2, 1)), cur)
+    # the absent exact copy (p = 0) neither lowers minADE nor adds a relevant candidate
+    out = M.score_scenes(np.stack([bad, gt]), np.array([1.0, 0.0]), *args, scene_mask=np.array([True, False]))
+    assert out["minADE"] == pytest.approx(5.0) and out["minMR"] == 1.0 and out["mAP"] == 0.0
+    out = M.score_scenes(np.stack([gt, gt]), np.array([1.0, 0.0]), *args, scene_mask=np.array([True, False]))
+    assert out["mAP"] == 1.0
+    with pytest.raises(ValueError, match="scene_mask"):
+        M.score_scenes(np.stack([gt]), np.array([1.0]), *args, scene_mask=np.array([False]))
+
+
 def overlaps(xy, yaw, classes, sizes, hard=None, hard_mask=None):
     """One scene of one step: xy (N, 2), yaw (N,) -> bool."""
     xy = np.asarray(xy, np.float64)[None, None, :, None]

@@ -332,6 +332,7 @@ def score_batch(
     map_hard: np.ndarray,
     map_hard_mask: np.ndarray,
     config: MetricConfig | None = None,
+    scene_mask: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Every metric of every sample of a batch.
 
@@ -339,7 +340,8 @@ def score_batch(
     agent_mask (B, N), agent_class (B, N), agent_size (B, N, 2), current (B, N, 4+) (``past[:, :,
     -1]``), map_hard (B, P, L, 2), map_hard_mask (B, P, L). Returns ``{name: (B,)}`` for
     :data:`METRICS` and :data:`EXTRA_METRICS` plus ``scored`` (B,) bool (samples with ground truth);
-    values of unscored samples are NaN.
+    values of unscored samples are NaN. ``scene_mask`` (B, S) drops candidates that do not exist
+    (e.g. probability 0 padding of a beam with too few combinations); at least one must remain.
     """
     config = config or MetricConfig()
     scenes = np.asarray(scenes, np.float64)
@@ -365,6 +367,12 @@ def score_batch(
     _check("map_hard_mask", map_hard_mask, map_hard.shape[:3])
     if current.shape[-1] < 4:
         raise ValueError(f"metrics: current has {current.shape[-1]} features, want [x, y, cos, sin, ...]")
+    if scene_mask is None:
+        scene_mask = np.ones((bsz, n_scene), bool)
+    scene_mask = np.asarray(scene_mask, bool)
+    _check("scene_mask", scene_mask, (bsz, n_scene))
+    if not scene_mask.any(-1).all():
+        raise ValueError("metrics: scene_mask leaves a sample without any scene")
 
     ade, fde, evaluated = displacement_errors(scenes, future, future_mask & agent_mask[..., None])
     scored = evaluated.any(-1)
@@ -375,6 +383,12 @@ def score_batch(
     overlap = scene_overlaps(
         scenes, headings, agent_class, agent_size, agent_mask, map_hard, map_hard_mask, config
     )
+    # Absent candidates: never the best, never relevant, never the top scene.
+    ade_k = np.where(scene_mask, ade_k, np.inf)
+    fde_k = np.where(scene_mask, fde_k, np.inf)
+    hit &= scene_mask
+    overlap = np.where(scene_mask, overlap, True)
+    probs = np.where(scene_mask, probs, -np.inf)
     top = top_scene(probs)[:, None]
 
     def at_top(x: np.ndarray) -> np.ndarray:
@@ -393,8 +407,8 @@ def score_batch(
             "fFDE": at_top(fde_k),
             "fMR": 1.0 - at_top(hit),
             "fOR": at_top(overlap),
-            "minADE_nonego": mean_over_agents(ade, others).min(-1),
-            "minFDE_nonego": mean_over_agents(fde, others).min(-1),
+            "minADE_nonego": np.where(scene_mask, mean_over_agents(ade, others), np.inf).min(-1),
+            "minFDE_nonego": np.where(scene_mask, mean_over_agents(fde, others), np.inf).min(-1),
         }
     for name in out:
         out[name] = np.where(scored, out[name], np.nan)
@@ -414,11 +428,13 @@ def score_scenes(
     map_hard_mask: np.ndarray | None = None,
     agent_mask: np.ndarray | None = None,
     config: MetricConfig | None = None,
+    scene_mask: np.ndarray | None = None,
 ) -> dict[str, float]:
     """All metrics of one sample: scenes (S, N, T, 2), probs (S,), future (N, T, 2+), future_mask
     (N, T), agent_class (N,), agent_size (N, 2), current (N, 4+) = ``sample.past[:, -1]``,
     map_hard (P, L, 2) with map_hard_mask (P, L) (None: no obstacles), agent_mask (N,) (None: all
-    real). Returns ``{metric: value}`` plus ``scored`` (1.0 / 0.0)."""
+    real), scene_mask (S,) (None: all scenes exist). Returns ``{metric: value}`` plus ``scored``
+    (1.0 / 0.0)."""
     n = np.asarray(scenes).shape[1]
     if map_hard is None:
         map_hard = np.zeros((0, 1, 2))
@@ -439,6 +455,7 @@ def score_scenes(
         np.asarray(map_hard)[None],
         np.asarray(map_hard_mask)[None],
         config,
+        None if scene_mask is None else np.asarray(scene_mask)[None],
     )
     return {k: float(v[0]) for k, v in out.items()}
 
