@@ -33,6 +33,21 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, corrupt, truncated or built for another schema or format."""
 
 
+def plain(value: Any) -> Any:
+    """Metadata as plain Python types (what ``torch.load(weights_only=True)`` accepts)."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if isinstance(value, (bool, int, float, str)) or value is None:
+        return value
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if hasattr(value, "item"):  # numpy scalars
+        return value.item()
+    return str(value)
+
+
 def save_checkpoint(
     path: str | Path,
     state_dict: dict[str, torch.Tensor],
@@ -53,7 +68,7 @@ def save_checkpoint(
         "config": to_dict(config),
         "state_dict": {k: v.detach().cpu() for k, v in state_dict.items()},
         "denoiser_config": denoiser_config,
-        "meta": meta or {},
+        "meta": plain(meta or {}),
     }
     if train_state is not None:
         payload["train_state"] = train_state

@@ -1,0 +1,176 @@
+"""``pdpp-train stage1|stage2|denoiser`` and ``python -m pdpp_ros.train.cli ...`` (for torchrun).
+
+Examples::
+
+    pdpp-train stage1 --data data/sim_train --val data/sim_val --out models/stage1.pt
+    pdpp-train stage2 --data data/sim_train --val data/sim_val --tokenizer models/stage1.pt \\
+        --out models/pdpp_sim.pt
+    torchrun --nproc_per_node=2 -m pdpp_ros.train.cli stage1 --data ... --out ...
+
+Extending Stage 2 (counterfactual distillation): if ``pdpp_ros.train.ckd`` defines
+``add_stage2_arguments(parser)`` and ``setup_stage2(trainer, args)``, the stage 2 command
+calls them: the first adds options to :func:`stage2_parser`, the second installs loss/step
+hooks on the :class:`~pdpp_ros.train.stage2.Stage2Trainer` (and may attach a denoiser).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from pathlib import Path
+
+from pdpp_ros.config import load_yaml
+from pdpp_ros.model.checkpoint import CheckpointError
+from pdpp_ros.model.config import TrainConfig
+from pdpp_ros.schema import ShardDataset, ShardError
+
+
+def _common_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--data", required=True, help="training shard directory (pdpp-data sim --out ...)")
+    p.add_argument("--val", default=None, help="validation shard directory (optional)")
+    p.add_argument("--out", required=True, help="checkpoint to write (the best epoch); .last.pt next to it")
+    p.add_argument("--config", default=None, help="TrainConfig YAML (defaults: the paper's values)")
+    p.add_argument("--epochs", type=int, default=None, help="epochs (default 20, the paper's)")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None, help="AdamW learning rate (default 1e-4)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--max-val-samples", type=int, default=None, help="validate on at most this many samples")
+    p.add_argument("--resume", action="store_true", help="continue from OUT's .last.pt when it exists")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:0 ...")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
+    return p
+
+
+def stage1_parser() -> argparse.ArgumentParser:
+    return _common_parser("pdpp-train stage1", "Train the scene encoder and the ego intention tokenizer.")
+
+
+def stage2_parser() -> argparse.ArgumentParser:
+    """The stage 2 parser; extensions add their options to it (see the module docstring)."""
+    p = _common_parser("pdpp-train stage2", "Train the conditional joint predictor (tokenizer frozen).")
+    p.add_argument("--tokenizer", required=True, help="Stage 1 checkpoint (its encoder and tokenizer)")
+    return p
+
+
+def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
+    cfg = load_yaml(TrainConfig, args.config) if args.config else TrainConfig()
+    if args.epochs is not None:
+        cfg.optim.epochs = args.epochs
+    if args.batch_size is not None:
+        cfg.optim.batch_size = args.batch_size
+    if args.lr is not None:
+        cfg.optim.lr = args.lr
+    if args.seed is not None:
+        cfg.seed = args.seed
+    if args.max_val_samples is not None:
+        cfg.max_val_samples = args.max_val_samples
+    return cfg
+
+
+def _datasets(args: argparse.Namespace) -> tuple[ShardDataset, ShardDataset | None]:
+    train = ShardDataset(args.data)
+    val = ShardDataset(args.val) if args.val else None
+    return train, val
+
+
+def _ckd_extension():
+    try:
+        return importlib.import_module("pdpp_ros.train.ckd")
+    except ImportError:
+        return None
+
+
+def run_stage1(args: argparse.Namespace) -> Path:
+    from pdpp_ros.model.pdpp import PDPP
+    from pdpp_ros.train.stage1 import Stage1Trainer
+
+    cfg = train_config_from_args(args)
+    train, val = _datasets(args)
+    cfg.model.data = train.config
+    trainer = Stage1Trainer(
+        PDPP.from_config(cfg.model),
+        cfg,
+        train,
+        args.out,
+        val_data=val,
+        device=args.device,
+        resume=args.resume,
+        show_progress=not args.no_progress,
+    )
+    trainer.fit()
+    return Path(args.out)
+
+
+def build_stage2_trainer(args: argparse.Namespace):
+    """The :class:`Stage2Trainer` the stage 2 command runs (extensions' hooks installed)."""
+    from pdpp_ros.train.stage2 import Stage2Trainer, load_stage1_into
+
+    cfg = train_config_from_args(args)
+    train, val = _datasets(args)
+    model = load_stage1_into(args.tokenizer)
+    cfg.model = model.config
+    trainer = Stage2Trainer(
+        model,
+        cfg,
+        train,
+        args.out,
+        val_data=val,
+        device=args.device,
+        resume=args.resume,
+        show_progress=not args.no_progress,
+        meta={"tokenizer_checkpoint": str(args.tokenizer)},
+    )
+    ext = _ckd_extension()
+    if ext is not None and hasattr(ext, "setup_stage2"):
+        ext.setup_stage2(trainer, args)
+    return trainer
+
+
+def run_stage2(args: argparse.Namespace) -> Path:
+    build_stage2_trainer(args).fit()
+    return Path(args.out)
+
+
+def _guard(fn, args: argparse.Namespace, prog: str) -> int:
+    try:
+        fn(args)
+    except (ShardError, CheckpointError, ValueError, FileNotFoundError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def stage1_main(argv: list[str]) -> int:
+    args = stage1_parser().parse_args(argv)
+    return _guard(run_stage1, args, "pdpp-train stage1")
+
+
+def stage2_main(argv: list[str]) -> int:
+    parser = stage2_parser()
+    ext = _ckd_extension()
+    if ext is not None and hasattr(ext, "add_stage2_arguments"):
+        ext.add_stage2_arguments(parser)
+    args = parser.parse_args(argv)
+    return _guard(run_stage2, args, "pdpp-train stage2")
+
+
+def denoiser_main(argv: list[str]) -> int:
+    """Delegates to ``pdpp_ros.train.denoiser.main`` (the denoiser's own trainer)."""
+    try:
+        module = importlib.import_module("pdpp_ros.train.denoiser")
+    except ImportError as exc:
+        print(f"pdpp-train denoiser: unavailable ({exc})", file=sys.stderr)
+        return 1
+    return int(module.main(argv) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pdpp_ros.cli import train_main
+
+    return train_main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

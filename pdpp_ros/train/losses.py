@@ -1,0 +1,141 @@
+"""Losses of both stages and the simple validation metrics used while training.
+
+Stage 1 (tokenizer): winner-takes-all SmoothL1 on the endpoint token closest to the true ego
+endpoint, cross-entropy towards that token, and a hinge diversity term on pairwise token
+distances. Stage 2 (L_SUP): per agent, WTA SmoothL1 on the marginal closest (ADE) to its
+ground truth plus mode cross-entropy; selector cross-entropy towards the joint candidate with
+the lowest joint ADE. Every term is averaged over what is valid (samples with an ego future,
+agents with a future, future steps with ground truth).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from pdpp_ros.model.config import Stage1LossConfig, Stage2LossConfig
+from pdpp_ros.model.predictor import JointPrediction
+from pdpp_ros.model.tokenizer import IntentTokens
+
+
+def _item(value: Tensor) -> float:
+    return float(value.detach())
+
+
+def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    mask = mask.to(values.dtype)
+    return (values * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def stage1_loss(
+    tokens: IntentTokens, target: Tensor, valid: Tensor, cfg: Stage1LossConfig
+) -> tuple[Tensor, dict[str, float]]:
+    """tokens: endpoints (B, K, 2) + logits (B, K); target (B, 2) true ego endpoints; valid (B,) bool.
+
+    Returns the weighted loss and its parts (floats, for logging).
+    """
+    dist = (tokens.endpoints - target[:, None]).norm(dim=-1)  # (B, K)
+    best = dist.argmin(dim=-1)
+    chosen = tokens.endpoints.gather(1, best[:, None, None].expand(-1, 1, 2))[:, 0]
+    reg = F.smooth_l1_loss(chosen, target, reduction="none", beta=cfg.smooth_l1_beta_m).sum(-1)
+    cls = F.cross_entropy(tokens.logits, best, reduction="none")
+    k = tokens.endpoints.shape[1]
+    if k > 1:
+        pair = torch.cdist(tokens.endpoints, tokens.endpoints)  # (B, K, K)
+        upper = torch.triu(torch.ones(k, k, dtype=torch.bool, device=pair.device), diagonal=1)
+        div = torch.relu(cfg.div_margin_m - pair[:, upper]).mean(-1)
+    else:
+        div = torch.zeros_like(reg)
+    reg_m, cls_m, div_m = _masked_mean(reg, valid), _masked_mean(cls, valid), _masked_mean(div, valid)
+    loss = cfg.xy_weight * reg_m + cfg.cls_weight * cls_m + cfg.div_weight * div_m
+    logs = {
+        "loss": _item(loss),
+        "xy": _item(reg_m),
+        "cls": _item(cls_m),
+        "div": _item(div_m),
+        "min_fde": _item(_masked_mean(dist.min(-1).values, valid)),
+    }
+    return loss, logs
+
+
+def displacement(traj: Tensor, future: Tensor, future_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-trajectory ADE and FDE over the valid steps.
+
+    traj (..., T, 2) broadcastable against future (..., T, 2) with mask (..., T).
+    Returns (ade, fde), each (...); 0 where an agent has no valid step. The FDE is taken at the
+    last valid step.
+    """
+    err = (traj - future).norm(dim=-1)
+    m = future_mask.to(err.dtype)
+    ade = (err * m).sum(-1) / m.sum(-1).clamp(min=1.0)
+    steps = torch.arange(future_mask.shape[-1], device=err.device).expand(future_mask.shape)
+    last = torch.where(future_mask, steps, torch.full_like(steps, -1)).max(-1).values.clamp(min=0)
+    fde = err.gather(-1, torch.broadcast_to(last, err.shape[:-1])[..., None])[..., 0]
+    fde = torch.where(torch.broadcast_to(future_mask.any(-1), fde.shape), fde, torch.zeros_like(fde))
+    ade = torch.broadcast_to(ade, fde.shape)
+    return ade, fde
+
+
+def stage2_supervised_loss(
+    pred: JointPrediction, future: Tensor, future_mask: Tensor, cfg: Stage2LossConfig
+) -> tuple[Tensor, dict[str, float]]:
+    """L_SUP on a prediction for I intentions that all share the sample's ground truth.
+
+    pred: :class:`JointPrediction` with marginals (B, I, N, M, T, 2), scenes (B, I, S, N, T, 2);
+    future (B, N, T, >=2) ground truth positions (ego frame), future_mask (B, N, T).
+    Returns ``lambda_raw * L_SUP`` and its parts.
+    """
+    gt = future[..., :2].float()
+    fmask = future_mask & pred.agent_mask[..., None]
+    agent_valid = fmask.any(-1)  # (B, N)
+
+    # Marginals: WTA on the mode with the lowest ADE, per agent.
+    ade_m, _ = displacement(pred.marginals, gt[:, None, :, None], fmask[:, None, :, None])  # (B, I, N, M)
+    best = ade_m.argmin(dim=-1)  # (B, I, N)
+    b, i, n, m, t, _ = pred.marginals.shape
+    idx = best[..., None, None, None].expand(b, i, n, 1, t, 2)
+    chosen = pred.marginals.gather(3, idx)[:, :, :, 0]  # (B, I, N, T, 2)
+    step_err = F.smooth_l1_loss(
+        chosen, gt[:, None].expand_as(chosen), reduction="none", beta=cfg.smooth_l1_beta_m
+    ).sum(-1)
+    step_mask = fmask[:, None].expand(b, i, n, t)
+    weight = torch.ones(n, device=gt.device)
+    weight[0] = cfg.ego_weight
+    reg = (step_err * step_mask * weight[:, None]).sum() / (step_mask * weight[:, None]).sum().clamp(min=1.0)
+    cls_all = F.cross_entropy(pred.marginal_logits.reshape(-1, m), best.reshape(-1), reduction="none")
+    agent_w = (agent_valid[:, None].expand(b, i, n) * weight).reshape(-1)
+    cls = (cls_all * agent_w).sum() / agent_w.sum().clamp(min=1.0)
+
+    # Selector: cross-entropy towards the candidate with the lowest joint ADE.
+    ade_s, fde_s = displacement(pred.scenes, gt[:, None, None], fmask[:, None, None])  # (B, I, S, N)
+    av = agent_valid[:, None, None].to(ade_s.dtype)
+    joint_ade = (ade_s * av).sum(-1) / av.sum(-1).clamp(min=1.0)  # (B, I, S)
+    joint_fde = (fde_s * av).sum(-1) / av.sum(-1).clamp(min=1.0)
+    valid_scene = torch.isfinite(pred.scene_logits)
+    target = joint_ade.masked_fill(~valid_scene, float("inf")).argmin(-1)  # (B, I)
+    sample_valid = agent_valid.any(-1)[:, None].expand(b, i).reshape(-1)
+    sel_all = F.cross_entropy(
+        pred.scene_logits.reshape(-1, pred.scene_logits.shape[-1]), target.reshape(-1), reduction="none"
+    )
+    sel = _masked_mean(sel_all, sample_valid)
+
+    sup = cfg.marginal_reg_weight * reg + cfg.marginal_cls_weight * cls + cfg.selector_weight * sel
+    loss = cfg.raw_weight * sup
+    sv = sample_valid.reshape(b, i)
+    logs = {
+        "loss": _item(loss),
+        "marg_reg": _item(reg),
+        "marg_cls": _item(cls),
+        "selector": _item(sel),
+        "min_ade": _item(_masked_mean(joint_ade.min(-1).values, sv)),
+        "min_fde": _item(_masked_mean(joint_fde.min(-1).values, sv)),
+    }
+    return loss, logs
+
+
+def constant_velocity(past: Tensor, past_mask: Tensor, future_steps: int, dt: float) -> Tensor:
+    """Constant-velocity baseline from the current state: (B, N, T_p, 8) -> (B, N, T_f, 2)."""
+    cur = past[:, :, -1]
+    t = torch.arange(1, future_steps + 1, device=past.device, dtype=past.dtype) * dt
+    return cur[:, :, None, 0:2] + cur[:, :, None, 4:6] * t[:, None]
