@@ -167,7 +167,8 @@ class TrackHistory:
     def add_tracks(self, stamp: float, rows: TrackRows) -> Counter:
         """Buffer one tracks message (rows already sanitised, see :func:`sanitize_tracks`).
 
-        Keeps the ``max_tracked`` rows nearest the latest ego position; returns what it dropped.
+        Keeps the ``max_tracked`` rows nearest the latest ego position; returns what it dropped
+        (the caller counts it; ``self.counters`` holds the history's own events).
         """
         dropped: Counter = Counter()
         self._check_time(stamp, self._last_tracks_t)
@@ -186,7 +187,6 @@ class TrackHistory:
             buf.cls = int(rows.classes[i])
             buf.size = (float(rows.sizes[i, 0]), float(rows.sizes[i, 1]))
         self._prune(stamp)
-        self.counters.update(dropped)
         return dropped
 
     def add_ego(self, stamp: float, ego: EgoState) -> bool:

@@ -1,0 +1,391 @@
+"""``pdpp_predictor``: the ROS 2 node around :class:`pdpp_ros.ros.pipeline.Pipeline`.
+
+Thin by design: parameters (table in :mod:`params`), subscriptions that convert messages with
+:mod:`convert` and hand arrays to the pipeline, and publishers. Inputs run in one callback
+group; inference runs in its own group under a ``MultiThreadedExecutor``, woken by a guard
+condition, so a running prediction never blocks the inputs. A trigger that arrives while a
+prediction runs replaces the pending one (counted as ``triggers_replaced``).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from visualization_msgs.msg import MarkerArray
+
+from pdpp_ros.paths import default_model_path
+from pdpp_ros.ros import convert
+from pdpp_ros.ros.params import SPECS, NodeParams, validate
+from pdpp_ros.ros.pipeline import Pipeline, Prediction, Snapshot
+
+NODE_NAME = "pdpp_predictor"
+# Counted events that are not rejected inputs (normal operation, or decisions of the node).
+INFO_EVENTS = frozenset(
+    {"tracks_empty", "rows_ego_ignored", "time_jump_back", "triggers_replaced", "odometry_before_tracks"}
+)
+RELIABLE_10 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+RELIABLE_1 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED_1 = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+
+class ParameterError(ValueError):
+    """Start-up parameters that cannot be used."""
+
+
+def _descriptor(spec) -> ParameterDescriptor:
+    d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=spec.read_only)
+    if isinstance(spec.default, bool):
+        return d
+    if isinstance(spec.default, int) and spec.low is not None:
+        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    elif isinstance(spec.default, float) and spec.low is not None:
+        d.floating_point_range = [
+            FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high), step=0.0)
+        ]
+    return d
+
+
+def _load_model(path: str, device: str):
+    """A loaded PDPP or the reason it cannot be loaded (torch is imported here, lazily)."""
+    from pdpp_ros.model.pdpp import load_model
+
+    try:
+        return load_model(path, device=device), ""
+    except Exception as exc:  # a missing file, a corrupt checkpoint, an unknown device: all reported
+        return None, f"{type(exc).__name__}: {exc}"
+
+
+class PredictorNode(Node):
+    """See the module docstring; topics, QoS and diagnostics follow CONTRACT.md."""
+
+    def __init__(self, context: rclpy.Context | None = None) -> None:
+        super().__init__(NODE_NAME, context=context)
+        try:
+            for spec in SPECS:
+                self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        except Exception as exc:  # rclpy raises distinct types for type and range errors
+            raise ParameterError(str(exc)) from exc
+        values = {s.name: self.get_parameter(s.name).value for s in SPECS}
+        errors = validate(values)
+        if errors:
+            raise ParameterError("; ".join(errors))
+        self.params = NodeParams.from_values(values)
+        self.pipeline = Pipeline(None, self.params.pipeline_config())
+        self.events: Counter = Counter()  # whole-message rejections and node events
+        self._warned: dict[str, float] = {}
+        self._pending: tuple[Snapshot, Any, float] | None = None
+        self._pending_lock = threading.Lock()
+        self._model_error = ""
+        self._model_path = ""
+        self._latency_ms = float("nan")
+        self._model_ms = float("nan")
+        self._agents = 0
+        self._rejected_at_last_diag = 0
+
+        self._inputs = MutuallyExclusiveCallbackGroup()
+        self._infer = MutuallyExclusiveCallbackGroup()
+        self._diag = MutuallyExclusiveCallbackGroup()
+        self.pub_intentions = self.create_publisher(PointCloud2, "~/output/intentions", RELIABLE_10)
+        self.pub_whatif = self.create_publisher(PointCloud2, "~/output/whatif", RELIABLE_10)
+        self.pub_query = self.create_publisher(PointCloud2, "~/output/query_result", RELIABLE_10)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/output/markers", RELIABLE_1)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(
+            PointCloud2, "~/input/tracks", self._on_tracks, RELIABLE_10, callback_group=self._inputs
+        )
+        self.create_subscription(
+            Odometry, "~/input/ego_odometry", self._on_ego, RELIABLE_10, callback_group=self._inputs
+        )
+        self.create_subscription(
+            MarkerArray, "~/input/map", self._on_map, LATCHED_1, callback_group=self._inputs
+        )
+        self.create_subscription(
+            PoseArray, "~/input/intention_query", self._on_query, RELIABLE_10, callback_group=self._infer
+        )
+        self._guard = self.create_guard_condition(self._on_infer, callback_group=self._infer)
+        self._load(self.params)
+        self._retry_timer = self.create_timer(
+            self.params.model_retry_s, self._retry_model, callback_group=self._infer
+        )
+        self._diag_timer = self.create_timer(
+            self.params.diagnostics_period_s, self._publish_diagnostics, callback_group=self._diag
+        )
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _count(self, reason: str, message: str, n: int = 1) -> None:
+        """Count an event; rejections also get a warning, at most every 5 s per reason."""
+        self.events[reason] += n
+        if reason not in INFO_EVENTS:
+            self._warn(reason, message)
+
+    def _warn(self, reason: str, message: str) -> None:
+        now = time.monotonic()
+        if now - self._warned.get(reason, -1e9) >= 5.0:
+            self._warned[reason] = now
+            self.get_logger().warning(f"{reason}: {message} (counted in diagnostics)")
+
+    def _frame_ok(self, frame_id: str, what: str) -> bool:
+        if frame_id == self.params.world_frame:
+            return True
+        self._count(f"{what}_wrong_frame", f"{what} in frame {frame_id!r}, want {self.params.world_frame!r}")
+        return False
+
+    def _load(self, params: NodeParams) -> bool:
+        path = params.model or str(default_model_path())
+        model, error = _load_model(path, params.device)
+        self._model_path = path
+        if model is None:
+            self._model_error = error
+            self.pipeline.set_model(None)
+            self.get_logger().error(f"no model: {error} (retrying every {params.model_retry_s} s)")
+            return False
+        self._model_error = ""
+        self.pipeline.set_model(model, path)
+        if params.refine and model.denoiser is None:
+            self.get_logger().warning("refine=true but the model has no denoiser: predicting without it")
+        self.get_logger().info(f"model {path} loaded on {params.device}")
+        return True
+
+    def _retry_model(self) -> None:
+        if self.pipeline.model is None:
+            self._load(self.params)
+
+    # -- inputs ----------------------------------------------------------------------------
+    def _on_tracks(self, msg: PointCloud2) -> None:
+        if not self._frame_ok(msg.header.frame_id, "tracks"):
+            return
+        try:
+            rows = convert.cloud_to_tracks(msg)
+        except convert.ConvertError as exc:
+            self._count(exc.reason, str(exc))
+            return
+        if len(rows) == 0:
+            self._count("tracks_empty", "empty cloud")
+        dropped = self.pipeline.update_tracks(convert.to_sec(msg.header.stamp), rows)
+        for reason, n in dropped.items():
+            if reason not in INFO_EVENTS:
+                self._warn(reason, f"{n} tracks rows dropped")
+
+    def _on_ego(self, msg: Odometry) -> None:
+        received = time.perf_counter()
+        if not self._frame_ok(msg.header.frame_id, "ego"):
+            return
+        if not self.pipeline.seen_tracks:
+            self._count("odometry_before_tracks", "odometry before any tracks")
+        snap = self.pipeline.on_ego(convert.to_sec(msg.header.stamp), convert.odometry_to_ego(msg))
+        if snap is None or self.pipeline.model is None:
+            return
+        with self._pending_lock:
+            if self._pending is not None:
+                self._count("triggers_replaced", "a prediction was still running")
+            self._pending = (snap, msg.header.stamp, received)
+        self._guard.trigger()
+
+    def _on_map(self, msg: MarkerArray) -> None:
+        update = convert.markers_to_map(msg, self.params.world_frame)
+        for reason, n in update.ignored.items():
+            self._count(reason, f"{n} map markers ignored", n)
+        cleared = any(m.action == m.DELETEALL for m in msg.markers)
+        if update.world_map.is_empty() and msg.markers and not cleared:
+            self._count("map_unusable", "a map message without one usable polyline; the previous map is kept")
+            return
+        self.pipeline.set_map(update.world_map)
+
+    # -- inference -------------------------------------------------------------------------
+    def _on_infer(self) -> None:
+        with self._pending_lock:
+            item, self._pending = self._pending, None
+        if item is None:
+            return
+        snap, stamp, received = item
+        try:
+            pred = self.pipeline.predict_snapshot(snap)
+        except Exception as exc:  # a model failure must not take the node down
+            self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
+            return
+        self._publish_prediction(pred, stamp)
+        self._latency_ms = (time.perf_counter() - received) * 1e3
+        self._model_ms = pred.model_ms
+        self._agents = pred.num_agents
+        self.events["predictions"] += 1
+
+    def _publish_prediction(self, pred: Prediction, stamp) -> None:
+        frame = self.params.world_frame
+        self.pub_intentions.publish(
+            convert.intentions_to_cloud(stamp, frame, pred.intent_xy, pred.intent_prob)
+        )
+        self.pub_whatif.publish(convert.scenes_to_cloud(stamp, frame, self._rows(pred)))
+        if self.params.markers_enabled:
+            p = self.params
+            self.pub_markers.publish(
+                convert.prediction_markers(
+                    stamp,
+                    frame,
+                    pred.intent_xy,
+                    pred.intent_prob,
+                    pred.scenes[:, 0],
+                    line_width=p.markers_line_width,
+                    point_size=p.markers_point_size,
+                    min_alpha=p.markers_min_alpha,
+                )
+            )
+
+    def _rows(self, pred: Prediction) -> dict:
+        rows = pred.rows()
+        rows["id"] = rows["id"].copy()
+        rows["id"][rows["id"] == self.pipeline.config.ego_id] = self.params.ego_id
+        return rows
+
+    def _on_query(self, msg: PoseArray) -> None:
+        frame = self.params.world_frame
+        empty = {name: [] for name, _ in convert.SCENE_FIELDS}
+        try:
+            endpoints = convert.poses_to_endpoints(msg, frame)
+            if self.pipeline.model is None:
+                raise convert.ConvertError("query_no_model", "no model loaded")
+            snap = self.pipeline.snapshot()
+            if snap is None:
+                raise convert.ConvertError("query_no_history", "the ego has no history yet")
+            pred = self.pipeline.predict_snapshot(snap, endpoints)
+        except convert.ConvertError as exc:
+            self._count(exc.reason, str(exc))
+            # An empty result with the query's stamp tells the planner its query was refused.
+            self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, empty))
+            return
+        except Exception as exc:
+            self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
+            self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, empty))
+            return
+        self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, self._rows(pred)))
+        self.events["queries"] += 1
+
+    # -- diagnostics -----------------------------------------------------------------------
+    def counters(self) -> Counter:
+        return self.events + self.pipeline.counters
+
+    def _publish_diagnostics(self) -> None:
+        counters = self.counters()
+        rejected = sum(
+            n for k, n in counters.items() if k not in INFO_EVENTS and k not in ("predictions", "queries")
+        )
+        if self.pipeline.model is None:
+            level, message = "ERROR", f"no model ({self._model_error})"
+        elif not self.pipeline.has_map:
+            level, message = "WARN", "no map received yet; predicting without one"
+        elif rejected > self._rejected_at_last_diag:
+            level, message = (
+                "WARN",
+                f"{rejected - self._rejected_at_last_diag} inputs rejected since the last report",
+            )
+        else:
+            level, message = "OK", "predicting"
+        self._rejected_at_last_diag = rejected
+        values: dict[str, Any] = {
+            "latency_ms": f"{self._latency_ms:.2f}",
+            "model_ms": f"{self._model_ms:.2f}",
+            "agents": self._agents,
+            "inputs_rejected": rejected,
+            "model": self._model_path,
+            "model_status": "loaded" if self.pipeline.model is not None else f"error: {self._model_error}",
+            "map": "received" if self.pipeline.has_map else "missing",
+            "predictions": counters.get("predictions", 0),
+            "queries": counters.get("queries", 0),
+        }
+        for key in sorted(counters):
+            values.setdefault(key, counters[key])
+        self.pub_diag.publish(
+            convert.diagnostics(self.get_clock().now().to_msg(), NODE_NAME, level, message, values)
+        )
+
+    # -- parameters ------------------------------------------------------------------------
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Validate the whole change first; apply it only when every value is usable."""
+        values = {s.name: self.get_parameter(s.name).value for s in SPECS}
+        values.update({p.name: p.value for p in params})
+        errors = validate(values)
+        if errors:
+            return SetParametersResult(successful=False, reason="; ".join(errors))
+        new = NodeParams.from_values(values)
+        old = self.params
+        if (new.model, new.device) != (old.model, old.device):
+            model, error = _load_model(new.model or str(default_model_path()), new.device)
+            if model is None:
+                # Keep the running model (or none) and the old values: nothing half-applied.
+                return SetParametersResult(successful=False, reason=f"model not loadable: {error}")
+            self.pipeline.set_model(model, new.model or str(default_model_path()))
+            self._model_path, self._model_error = new.model or str(default_model_path()), ""
+        self.params = new
+        self.pipeline.configure(new.pipeline_config())
+        if new.diagnostics_period_s != old.diagnostics_period_s:
+            self._diag_timer.cancel()
+            self._diag_timer = self.create_timer(
+                new.diagnostics_period_s, self._publish_diagnostics, callback_group=self._diag
+            )
+        if new.model_retry_s != old.model_retry_s:
+            self._retry_timer.cancel()
+            self._retry_timer = self.create_timer(
+                new.model_retry_s, self._retry_model, callback_group=self._infer
+            )
+        return SetParametersResult(successful=True)
+
+
+USAGE = """usage: pdpp-predictor [--ros-args -p NAME:=VALUE ... --params-file FILE]
+
+Runs the ParkDiffusion++ prediction node `pdpp_predictor` (topics: see CONTRACT.md).
+Parameters:
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``pdpp-predictor`` / ``ros2 run pdpp_ros predictor``; returns the exit code."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    own = args[: args.index("--ros-args")] if "--ros-args" in args else args
+    if any(a in ("-h", "--help") for a in own):
+        print(USAGE + "\n".join(f"  {s.name} (default {s.default!r}): {s.description}" for s in SPECS))
+        return 0
+    if own:
+        print(f"pdpp-predictor: unexpected arguments {own} (parameters go after --ros-args)", file=sys.stderr)
+        return 2
+    context = rclpy.Context()
+    rclpy.init(args=["pdpp-predictor", *args], context=context)
+    node = None
+    executor = None
+    try:
+        try:
+            node = PredictorNode(context=context)
+        except ParameterError as exc:
+            print(f"pdpp-predictor: invalid parameters: {exc}", file=sys.stderr)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=3, context=context)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    return 0

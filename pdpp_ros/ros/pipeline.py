@@ -1,0 +1,292 @@
+"""The prediction core shared by the node and ``pdpp-replay`` (no ROS imports).
+
+Holds the model, the track history and the map. Inputs go in as arrays (``update_tracks``,
+``update_ego``, ``set_map``); :meth:`Pipeline.on_ego` also decides whether that odometry
+triggers a prediction (at most ``max_rate_hz``, judged on the stamps so a replay behaves like
+the live node) and returns a :class:`Snapshot` of the inputs at that instant. The model runs
+on a snapshot (:meth:`Pipeline.predict_snapshot`), so the node can take the snapshot in its
+input callback and infer in another thread without the inputs moving underneath.
+
+Flow: history -> ``AgentTracks`` -> ``schema.build_sample`` -> ``collate`` -> ``PDPP.predict``
+-> :class:`Prediction` in the world frame (``geometry.to_world``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pdpp_ros import geometry
+from pdpp_ros.ros.history import EgoState, HistoryConfig, TrackHistory, TrackRows, sanitize_tracks
+from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, build_sample, collate
+
+
+@dataclass
+class PipelineConfig:
+    """What the node's parameters set on the prediction core (defaults: CONTRACT.md)."""
+
+    ego_id: int = 0
+    ego_length: float = 4.6
+    ego_width: float = 1.9
+    max_agents: int = 16  # ego included
+    radius_m: float = 30.0
+    max_rate_hz: float = 2.5
+    stale_timeout_s: float = 2.0
+    max_tracked: int = 256  # raw agents buffered per tracks message, nearest the ego first
+    min_ego_steps: int = 2  # valid ego grid steps before the first prediction
+    publish_scenes: int = 6  # scenes per intention in a Prediction (clipped at K_scene)
+    refine: bool = False  # apply the model's denoiser, when it has one
+
+
+@dataclass
+class Snapshot:
+    """The inputs of one prediction: past-only tracks (ego row 0), the map, the stamp."""
+
+    stamp: float
+    tracks: AgentTracks
+    world_map: MapPolylines
+    has_map: bool
+
+
+@dataclass
+class Prediction:
+    """One what-if answer in the world frame (``I`` intentions, ``S`` scenes, ``N`` agents,
+    ``T`` future steps; agent 0 is the ego).
+
+    intent_xy (I, 2); intent_prob (I,) (NaN for query endpoints); scenes (I, S, N, T, 2);
+    yaw (I, S, N, T) from the direction of motion; scene_prob (I, S) summing to one over S;
+    agent_ids (N,) with the ego's id first; origin (3,) the ego pose [x, y, yaw] at ``stamp``.
+    """
+
+    stamp: float
+    intent_xy: np.ndarray
+    intent_prob: np.ndarray
+    scenes: np.ndarray
+    yaw: np.ndarray
+    scene_prob: np.ndarray
+    agent_ids: np.ndarray
+    origin: np.ndarray
+    dt: float
+    model_ms: float = 0.0
+    refined: bool = False
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.scenes.shape[2])
+
+    def rows(self) -> dict[str, np.ndarray]:
+        """Scene rows as CONTRACT.md lists them, ordered intention, scene, agent, step.
+
+        Columns intention, intention_prob, scene, scene_prob, id, step (1..T), t (s after the
+        stamp), x, y, yaw; each of length I * S * N * T.
+        """
+        i, s, n, t = self.yaw.shape
+        ii, ss, nn, tt = np.indices((i, s, n, t)).reshape(4, -1)
+        return {
+            "intention": ii,
+            "intention_prob": np.asarray(self.intent_prob, np.float64)[ii],
+            "scene": ss,
+            "scene_prob": np.asarray(self.scene_prob, np.float64)[ii, ss],
+            "id": np.asarray(self.agent_ids)[nn],
+            "step": tt + 1,
+            "t": (tt + 1) * self.dt,
+            "x": self.scenes[..., 0].reshape(-1),
+            "y": self.scenes[..., 1].reshape(-1),
+            "yaw": self.yaw.reshape(-1),
+        }
+
+
+class Pipeline:
+    """Model + history + map; thread-safe for one input thread and one inference thread."""
+
+    def __init__(self, model, config: PipelineConfig | None = None, model_name: str = "") -> None:
+        self.config = config or PipelineConfig()
+        self.model = model
+        self.model_name = model_name
+        self._counters: Counter = Counter()
+        self._lock = threading.Lock()
+        self._map = MapPolylines()
+        self._has_map = False
+        self._last_trigger: float | None = None
+        self._seen_tracks = False
+        data = model.config.data if model is not None else DataConfig()
+        self.history = TrackHistory(self._history_config(data))
+
+    @classmethod
+    def load(cls, path: str | Path, config: PipelineConfig | None = None, device: str = "cpu") -> Pipeline:
+        """A pipeline around ``load_model(path, device)`` (raises the model's ``CheckpointError``)."""
+        from pdpp_ros.model.pdpp import load_model
+
+        return cls(load_model(path, device=device), config, model_name=str(path))
+
+    def _history_config(self, data: DataConfig) -> HistoryConfig:
+        c = self.config
+        return HistoryConfig(
+            past_steps=data.past_steps,
+            dt=data.dt,
+            stale_timeout_s=c.stale_timeout_s,
+            max_tracked=c.max_tracked,
+            min_ego_steps=c.min_ego_steps,
+            ego_id=c.ego_id,
+            ego_length=c.ego_length,
+            ego_width=c.ego_width,
+        )
+
+    @property
+    def data_config(self) -> DataConfig:
+        base = self.model.config.data if self.model is not None else DataConfig()
+        return dataclasses.replace(base, max_agents=self.config.max_agents, radius_m=self.config.radius_m)
+
+    def configure(self, config: PipelineConfig) -> None:
+        """New settings; the buffered history is kept (its limits change in place)."""
+        with self._lock:
+            self.config = config
+            self.history.config = self._history_config(self.data_config)
+
+    def set_model(self, model, model_name: str = "") -> None:
+        with self._lock:
+            self.model = model
+            self.model_name = model_name
+            if model is not None:
+                self.history.config = self._history_config(self.data_config)
+
+    # -- inputs ----------------------------------------------------------------------------
+    def update_tracks(self, stamp: float, rows: TrackRows) -> Counter:
+        """Buffer one tracks message; returns (and counts) the rows it dropped, by reason."""
+        with self._lock:
+            rows, reasons = sanitize_tracks(rows, self.config.ego_id)
+            reasons.update(self.history.add_tracks(stamp, rows))
+            self._seen_tracks = True
+            self._counters.update(reasons)
+            return reasons
+
+    def update_ego(self, stamp: float, ego: EgoState) -> bool:
+        with self._lock:
+            return self.history.add_ego(stamp, ego)
+
+    def set_map(self, world_map: MapPolylines) -> None:
+        with self._lock:
+            self._map = world_map
+            self._has_map = True
+
+    @property
+    def counters(self) -> Counter:
+        """Every input event counted so far: dropped rows, time jumps, non-finite ego states."""
+        return self._counters + self.history.counters
+
+    @property
+    def has_map(self) -> bool:
+        return self._has_map
+
+    @property
+    def seen_tracks(self) -> bool:
+        return self._seen_tracks
+
+    def reset(self) -> None:
+        with self._lock:
+            self.history.clear()
+            self._last_trigger = None
+
+    # -- triggering ------------------------------------------------------------------------
+    def on_ego(self, stamp: float, ego: EgoState) -> Snapshot | None:
+        """Buffer an ego odometry and, when a prediction is due, the snapshot to predict on.
+
+        Due: the ego has history and ``1 / max_rate_hz`` has passed (on the stamps) since the
+        last triggered one; a backwards jump of the stamps restarts the count.
+        """
+        if not self.update_ego(stamp, ego):
+            return None
+        with self._lock:
+            last = self._last_trigger
+            if last is not None and stamp < last:
+                last = None  # the history was cleared by the jump as well
+            period = 1.0 / self.config.max_rate_hz
+            if last is not None and stamp - last < period - 1e-6:
+                return None
+            snap = self._snapshot_locked(stamp)
+            if snap is not None:
+                self._last_trigger = stamp
+            return snap
+
+    def snapshot(self, stamp: float | None = None) -> Snapshot | None:
+        """The inputs at ``stamp`` (default: the latest ego stamp), ``None`` without ego history."""
+        with self._lock:
+            return self._snapshot_locked(stamp)
+
+    def _snapshot_locked(self, stamp: float | None) -> Snapshot | None:
+        if stamp is None:
+            stamp = self.history.latest_ego_stamp
+            if stamp is None:
+                return None
+        tracks = self.history.tracks_at(
+            stamp, radius_m=self.config.radius_m, max_agents=self.config.max_agents
+        )
+        if tracks is None:
+            return None
+        return Snapshot(stamp=stamp, tracks=tracks, world_map=self._map, has_map=self._has_map)
+
+    # -- inference -------------------------------------------------------------------------
+    def predict(self, stamp: float | None = None) -> Prediction | None:
+        """Predict every Stage 1 intention at ``stamp``; ``None`` without ego history."""
+        snap = self.snapshot(stamp)
+        return None if snap is None else self.predict_snapshot(snap)
+
+    def query(self, stamp: float | None, endpoints_world: np.ndarray) -> Prediction | None:
+        """Scenes for explicit ego endpoints (Q, 2) in the world frame, at ``stamp`` (default:
+        the latest ego stamp); ``intent_prob`` is NaN. ``None`` without ego history."""
+        snap = self.snapshot(stamp)
+        return None if snap is None else self.predict_snapshot(snap, endpoints_world)
+
+    def predict_snapshot(self, snap: Snapshot, endpoints_world: np.ndarray | None = None) -> Prediction:
+        """Run the model on a snapshot (raises ``RuntimeError`` when no model is loaded)."""
+        model = self.model
+        if model is None:
+            raise RuntimeError("no model loaded")
+        cfg = self.config
+        sample = build_sample(
+            snap.tracks, 0, snap.world_map, self.data_config, source="live", time=snap.stamp
+        )
+        batch = collate([sample])
+        intents = None
+        if endpoints_world is not None:
+            local = geometry.to_local(np.asarray(endpoints_world, np.float64).reshape(-1, 2), sample.origin)
+            intents = torch.as_tensor(local[None], dtype=torch.float32)
+        refine = bool(cfg.refine and getattr(model, "denoiser", None) is not None)
+        t0 = time.perf_counter()
+        out = model.predict(batch, intents=intents, refine=refine).numpy()
+        model_ms = (time.perf_counter() - t0) * 1e3
+        n = sample.num_agents
+        s = max(1, min(cfg.publish_scenes, out["scenes"].shape[2]))
+        scenes_local = out["scenes"][0, :, :s, :n].astype(np.float64)  # (I, S, N, T, 2)
+        scene_prob = out["scene_prob"][0, :, :s].astype(np.float64)
+        scene_prob = scene_prob / np.maximum(scene_prob.sum(-1, keepdims=True), 1e-12)
+        origin = sample.origin
+        scenes = geometry.to_world(scenes_local, origin)
+        # Headings from the motion, starting at each agent's current pose.
+        cur_xy = geometry.to_world(sample.past[:, -1, :2].astype(np.float64), origin)  # (N, 2)
+        cur_yaw = np.arctan2(sample.past[:, -1, 3], sample.past[:, -1, 2]) + origin[2]  # (N,)
+        ext = np.concatenate(
+            [np.broadcast_to(cur_xy[:, None], scenes.shape[:2] + (n, 1, 2)), scenes], axis=-2
+        )
+        yaw = geometry.heading_from_motion(ext, np.broadcast_to(cur_yaw, scenes.shape[:3]))[..., 1:]
+        return Prediction(
+            stamp=snap.stamp,
+            intent_xy=geometry.to_world(out["intent_xy"][0].astype(np.float64), origin),
+            intent_prob=out["intent_prob"][0].astype(np.float64),
+            scenes=scenes,
+            yaw=geometry.wrap_angle(yaw),
+            scene_prob=scene_prob,
+            agent_ids=sample.agent_id.copy(),
+            origin=origin,
+            dt=self.data_config.dt,
+            model_ms=model_ms,
+            refined=refine,
+        )

@@ -1,0 +1,216 @@
+"""Shared pieces of the node tests: a simulated input stream, a tiny random checkpoint, the node
+as its own process, and a test-side rclpy graph (publishers for the inputs, subscribers for
+every output). Not a test module itself (it holds no tests)."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from pdpp_ros.schema import MapPolylines, WorldFrame
+
+REPO = Path(__file__).resolve().parents[1]
+PREDICTOR = Path(sys.executable).parent / "pdpp-predictor"
+NS = "/pdpp_predictor"
+
+
+def domain_id(offset: int = 0) -> int:
+    """A ROS_DOMAIN_ID in 1..100 unlikely to collide with other engineers' concurrent tests."""
+    return 1 + (os.getpid() * 7 + offset * 13) % 100
+
+
+def straight_stream(
+    seconds: float = 6.0, rate_hz: float = 10.0, agents: int = 5, seed: int = 0, t0: float = 50.0
+):
+    """A parking-lot-like scene: the ego drives along +x, ``agents`` others on straight lines,
+    a soft lane and a hard wall. Returns ``(MapPolylines, [WorldFrame])`` (ego id 0, row 0)."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(-15, 15, size=(agents, 2)) + np.array([10.0, 0.0])
+    heading = rng.uniform(-math.pi, math.pi, size=agents)
+    speed = rng.uniform(0.0, 2.0, size=agents)
+    classes = rng.choice([1, 1, 2, 3, 4], size=agents)
+    sizes = np.where(classes[:, None] == 3, [0.5, 0.5], [4.4, 1.8])
+    frames = []
+    for k in range(int(seconds * rate_hz)):
+        t = t0 + k / rate_hz
+        ego_xy = np.array([1.5 * (t - t0), 0.2 * math.sin(0.3 * (t - t0))])
+        ego_yaw = math.atan2(0.06 * math.cos(0.3 * (t - t0)), 1.5)
+        vel = speed[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+        xy = start + vel * (t - t0)
+        frames.append(
+            WorldFrame(
+                stamp=t,
+                ids=np.concatenate([[0], 100 + np.arange(agents)]),
+                classes=np.concatenate([[1], classes]),
+                xy=np.vstack([ego_xy, xy]),
+                yaw=np.concatenate([[ego_yaw], heading]),
+                velocity=np.vstack([[1.5 * math.cos(ego_yaw), 1.5 * math.sin(ego_yaw)], vel]),
+                sizes=np.vstack([[4.6, 1.9], sizes]),
+                ego_row=0,
+            )
+        )
+    world_map = MapPolylines(
+        soft=[np.array([[-20.0, -3.0], [40.0, -3.0]]), np.array([[-20.0, 3.0], [40.0, 3.0]])],
+        hard=[
+            np.array([[-20.0, 8.0], [40.0, 8.0]]),
+            np.array([[5.0, -6.0], [9.0, -6.0], [9.0, -8.0], [5.0, -8.0]]),
+        ],
+    )
+    return world_map, frames
+
+
+def save_tiny_model(path: Path, seed: int = 0) -> Path:
+    """A small randomly initialised checkpoint saved with the model's own save()."""
+    import torch
+
+    from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig
+    from pdpp_ros.model.pdpp import PDPP
+
+    torch.manual_seed(seed)
+    cfg = ModelConfig(
+        encoder=EncoderConfig(hidden=32, agent_layers=1, map_layers=1, heads=2),
+        predictor=PredictorConfig(token_dim=32, hidden=64, selector_hidden=64),
+    )
+    return PDPP.from_config(cfg).save(path)
+
+
+class NodeProcess:
+    """``pdpp-predictor`` as its own process in a given ROS domain; always stopped on exit."""
+
+    def __init__(
+        self, domain: int, params: dict[str, object], log_path: Path, extra_args: list[str] | None = None
+    ):
+        args = [str(PREDICTOR), "--ros-args"]
+        for name, value in params.items():
+            text = str(value).lower() if isinstance(value, bool) else str(value)
+            args += ["-p", f"{name}:={text}"]
+        args += extra_args or []
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        self.log_path = log_path
+        self._log = open(log_path, "w", encoding="utf-8")  # noqa: SIM115 (closed in stop())
+        self.proc = subprocess.Popen(args, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO)
+
+    def log(self) -> str:
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text(encoding="utf-8", errors="replace")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        self._log.close()
+        return self.proc.returncode
+
+    def __enter__(self) -> NodeProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class Graph:
+    """The test's side of the graph: input publishers and output subscribers (all recorded)."""
+
+    def __init__(self, domain: int) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        from sensor_msgs.msg import PointCloud2
+        from visualization_msgs.msg import MarkerArray
+
+        from pdpp_ros.ros.node import LATCHED_1, RELIABLE_1, RELIABLE_10
+
+        self.rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("pdpp_test_graph", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        n = self.node
+        self.pub_tracks = n.create_publisher(PointCloud2, f"{NS}/input/tracks", RELIABLE_10)
+        self.pub_ego = n.create_publisher(Odometry, f"{NS}/input/ego_odometry", RELIABLE_10)
+        self.pub_map = n.create_publisher(MarkerArray, f"{NS}/input/map", LATCHED_1)
+        self.pub_query = n.create_publisher(PoseArray, f"{NS}/input/intention_query", RELIABLE_10)
+        self.received: dict[str, list] = {
+            "intentions": [],
+            "whatif": [],
+            "query_result": [],
+            "markers": [],
+            "diag": [],
+        }
+        self.arrival: dict[str, list[float]] = {k: [] for k in self.received}
+
+        def keep(key: str) -> Callable:
+            def cb(msg) -> None:
+                self.received[key].append(msg)
+                self.arrival[key].append(time.time())
+
+            return cb
+
+        for key, mtype, qos in (
+            ("intentions", PointCloud2, RELIABLE_10),
+            ("whatif", PointCloud2, RELIABLE_10),
+            ("query_result", PointCloud2, RELIABLE_10),
+            ("markers", MarkerArray, RELIABLE_1),
+        ):
+            n.create_subscription(mtype, f"{NS}/output/{key}", keep(key), qos)
+        n.create_subscription(DiagnosticArray, "/diagnostics", keep("diag"), 10)
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=min(0.02, max(end - time.monotonic(), 0.0)))
+
+    def spin_until(self, condition: Callable[[], bool], timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if condition():
+                return True
+            self.executor.spin_once(timeout_sec=0.02)
+        return condition()
+
+    def wait_for_node(self, timeout: float = 30.0) -> bool:
+        """Until the node's subscriptions and our output subscriptions are matched."""
+        return self.spin_until(
+            lambda: (
+                self.pub_tracks.get_subscription_count() > 0
+                and self.pub_ego.get_subscription_count() > 0
+                and self.pub_query.get_subscription_count() > 0
+                and self.pub_map.get_subscription_count() > 0
+                and len(self.received["diag"]) > 0
+            ),
+            timeout,
+        )
+
+    def last_status(self, name: str = "pdpp_predictor") -> tuple[str, dict[str, str]] | None:
+        from pdpp_ros.ros.convert import diagnostic_values
+
+        for msg in reversed(self.received["diag"]):
+            got = diagnostic_values(msg, name)
+            if got is not None:
+                return got
+        return None
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
