@@ -1,0 +1,126 @@
+"""``pdpp-eval``: Table I (constant velocity, ParkDiffusion†, ParkDiffusion++) for one intention,
+plus the counterfactual table when the data carries counterfactual futures.
+
+    pdpp-eval --model CKPT --data DIR --intention gt|top1 [--json FILE] [--batch-size 64]
+              [--max-samples N] [--seed 0] [--refine] [--no-counterfactual] [--markdown]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from pdpp_ros.evaluate import tables
+from pdpp_ros.evaluate.evaluation import INTENTIONS, EvalConfig, evaluate
+from pdpp_ros.paths import default_model_path
+
+INTENTION_TEXT = {
+    "gt": "the Stage 1 token nearest the true ego endpoint",
+    "top1": "the most likely Stage 1 token",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="pdpp-eval",
+        description="Score ParkDiffusion++ and the baselines on a dataset (CONTRACT.md metrics).",
+    )
+    p.add_argument("--model", type=Path, default=None, help="checkpoint (default: the shipped model)")
+    p.add_argument("--data", type=Path, required=True, help="dataset directory (manifest.json + shards)")
+    p.add_argument("--intention", choices=INTENTIONS, default="gt", help="which ego intention conditions")
+    p.add_argument("--json", type=Path, default=None, help="write the rows to this JSON file")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--max-samples", type=int, default=None, help="score the first N samples only")
+    p.add_argument("--seed", type=int, default=0, help="seed of the ParkDiffusion† draws")
+    p.add_argument("--refine", action="store_true", help="apply the model's denoiser at inference")
+    p.add_argument("--no-counterfactual", action="store_true", help="skip the counterfactual table")
+    p.add_argument("--markdown", action="store_true", help="print Markdown tables instead of text")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def eval_main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    if args.batch_size < 1:
+        print(f"pdpp-eval: --batch-size must be >= 1, got {args.batch_size}", file=sys.stderr)
+        return 2
+    if args.max_samples is not None and args.max_samples < 1:
+        print(f"pdpp-eval: --max-samples must be >= 1, got {args.max_samples}", file=sys.stderr)
+        return 2
+    model_path = args.model or default_model_path()
+    if not model_path.is_file():
+        print(
+            f"pdpp-eval: no model checkpoint at {model_path} (train one with pdpp-train or pass --model)",
+            file=sys.stderr,
+        )
+        return 1
+
+    # Heavy imports only once the arguments are known to be sane.
+    from pdpp_ros.model.checkpoint import CheckpointError
+    from pdpp_ros.model.pdpp import load_model
+    from pdpp_ros.schema import ShardDataset, ShardError
+
+    try:
+        dataset = ShardDataset(args.data)
+    except ShardError as exc:
+        print(f"pdpp-eval: cannot read the data: {exc}", file=sys.stderr)
+        return 1
+    if len(dataset) == 0:
+        print(f"pdpp-eval: {args.data} holds no samples", file=sys.stderr)
+        return 1
+    try:
+        model = load_model(model_path, device=args.device)
+    except CheckpointError as exc:
+        print(f"pdpp-eval: cannot load the model: {exc}", file=sys.stderr)
+        return 1
+
+    config = EvalConfig(
+        intention=args.intention,
+        batch_size=args.batch_size,
+        max_samples=args.max_samples,
+        seed=args.seed,
+        refine=args.refine,
+        counterfactual=not args.no_counterfactual,
+    )
+    start = time.perf_counter()
+    try:
+        result = evaluate(model, dataset, config, progress=not args.quiet)
+    except ValueError as exc:  # data that does not fit the model, or a refine without denoiser
+        print(f"pdpp-eval: {exc}", file=sys.stderr)
+        return 1
+    seconds = time.perf_counter() - start
+
+    style = "markdown" if args.markdown else "text"
+    n = int(result.rows["pdpp"]["samples"])
+    print(
+        f"Intention {args.intention}: {INTENTION_TEXT[args.intention]}; model {model_path}; data {args.data}"
+    )
+    print(f"{n} samples scored in {seconds:.1f} s\n")
+    print(tables.table_one(result.rows, style=style))
+    if result.counterfactual is not None:
+        cf_n = int(result.counterfactual["pdpp_cf_token"]["samples"])
+        print(
+            f"\nCounterfactual futures ({cf_n} sample-goal pairs), "
+            "scored against the alternative goal's simulated future:"
+        )
+        print(tables.counterfactual_table(result.counterfactual, style=style))
+    elif not args.no_counterfactual:
+        print("\n(no counterfactual futures in this data: generate it with --counterfactuals K)")
+    if args.json is not None:
+        payload = result.to_json()
+        payload["model"] = str(model_path)
+        payload["data"] = str(args.data)
+        payload["refine"] = bool(args.refine)
+        payload["seed"] = int(args.seed)
+        try:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        except OSError as exc:
+            print(f"pdpp-eval: cannot write {args.json}: {exc}", file=sys.stderr)
+            return 1
+        print(f"\nwrote {args.json}")
+    return 0

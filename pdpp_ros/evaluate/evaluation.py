@@ -1,0 +1,268 @@
+"""Batch-level evaluation loops shared by ``pdpp-eval``, the ablations and the replay.
+
+One pass over a dataset runs :meth:`PDPP.predict` once per batch (all Stage 1 tokens, with
+marginals) and scores, per sample, the model and the two baselines under the chosen intention:
+
+- ``gt``: the Stage 1 token nearest the true ego endpoint (``SceneBatch.ego_endpoint()``);
+- ``top1``: the most likely token (index 0).
+
+Counterfactual evaluation (simulated data with ``cf_goals`` / ``cf_future``): every valid
+(sample, alternative goal) pair is one scored unit, against that goal's simulated future:
+
+- ``pdpp_cf_token``: scenes under the Stage 1 token nearest the alternative goal;
+- ``pdpp_factual_token``: scenes under the factual token (nearest the true ego endpoint,
+  whatever ``intention`` the factual table uses), i.e. what a model that ignores the ego's
+  alternatives would predict;
+- ``pdpp_cf_query``: scenes conditioned on the alternative goal itself (the planner-query path,
+  ``predict(batch, intents=cf_goals)``), when ``cf_query`` is on;
+- ``parkdiffusion_dagger``: random joints from the marginals under the counterfactual token;
+- ``cv``: constant velocity (blind to the ego's intention).
+
+Rows carry the metrics of :mod:`pdpp_ros.evaluate.metrics` (``minADE_nonego`` /
+``minFDE_nonego`` are the error of the non-ego agents alone) and ``samples`` (scored units).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from pdpp_ros.evaluate.baselines import constant_velocity_scenes, parkdiffusion_dagger
+from pdpp_ros.evaluate.metrics import (  # noqa: F401  (score_scenes/score_sample re-exported for the replay)
+    METRICS,
+    MetricAccumulator,
+    MetricConfig,
+    score_batch,
+    score_sample,
+    score_scenes,
+)
+from pdpp_ros.schema import Sample, SceneBatch, collate
+
+INTENTIONS = ("gt", "top1")
+FACTUAL_ROWS = ("cv", "parkdiffusion_dagger", "pdpp")
+CF_ROWS = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
+
+
+@dataclass
+class EvalConfig:
+    """What one evaluation pass computes."""
+
+    intention: str = "gt"  # "gt" or "top1"
+    batch_size: int = 64
+    max_samples: int | None = None  # the first N samples only
+    seed: int = 0  # ParkDiffusion† draws
+    refine: bool = False  # apply the model's denoiser at inference
+    counterfactual: bool = True  # also score counterfactual futures when the data has them
+    cf_query: bool = True  # counterfactual row conditioned on the goal itself
+    metrics: MetricConfig = field(default_factory=MetricConfig)
+
+
+@dataclass
+class EvalResult:
+    """Metric rows ``{row: {metric: value, "samples": n}}`` of one pass."""
+
+    intention: str
+    rows: dict[str, dict[str, float]]
+    counterfactual: dict[str, dict[str, float]] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-safe dict (NaN, e.g. a metric with no scored sample, becomes null)."""
+        out: dict[str, Any] = {"intention": self.intention, "rows": _clean(self.rows)}
+        if self.counterfactual is not None:
+            out["counterfactual"] = _clean(self.counterfactual)
+        return out
+
+
+def _clean(rows: dict[str, dict[str, float]]) -> dict[str, dict[str, float | int | None]]:
+    def value(name: str, v: float) -> float | int | None:
+        if name == "samples":
+            return int(v)
+        return None if v != v else float(v)
+
+    return {row: {name: value(name, v) for name, v in metrics.items()} for row, metrics in rows.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Pieces
+
+
+def batch_arrays(batch: SceneBatch) -> dict[str, np.ndarray]:
+    """The ground-truth arrays :func:`score_batch` takes, from a batch (numpy, CPU)."""
+    return {
+        "future": batch.future.cpu().numpy(),
+        "future_mask": batch.future_mask.cpu().numpy(),
+        "agent_mask": batch.agent_mask.cpu().numpy(),
+        "agent_class": batch.agent_class.cpu().numpy(),
+        "agent_size": batch.agent_size.cpu().numpy(),
+        "current": batch.past[:, :, -1].cpu().numpy(),
+        "map_hard": batch.map_hard.cpu().numpy(),
+        "map_hard_mask": batch.map_hard_mask.cpu().numpy(),
+    }
+
+
+def take(arrays: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The same arrays for the given batch rows (e.g. one row per counterfactual pair)."""
+    return {k: v[rows] for k, v in arrays.items()}
+
+
+def nearest_intention(intent_xy: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Index of the intention nearest each point: intent_xy (B, I, 2), points (B, K, 2) -> (B, K)."""
+    d = np.linalg.norm(np.asarray(intent_xy)[:, None] - np.asarray(points)[:, :, None], axis=-1)
+    return d.argmin(-1)
+
+
+def intention_index(intent_xy: np.ndarray, ego_endpoint: np.ndarray, intention: str) -> np.ndarray:
+    """(B,) the evaluated intention: ``gt`` nearest the true ego endpoint (B, 2), ``top1`` = 0."""
+    if intention == "gt":
+        return nearest_intention(intent_xy, np.asarray(ego_endpoint)[:, None])[:, 0]
+    if intention == "top1":
+        return np.zeros(len(intent_xy), np.int64)
+    raise ValueError(f"intention must be one of {INTENTIONS}, got {intention!r}")
+
+
+def iterate_batches(
+    dataset: Any, batch_size: int, max_samples: int | None = None
+) -> Iterator[tuple[np.ndarray, SceneBatch]]:
+    """(sample indices, batch) over a :class:`ShardDataset` (its fast ``batch``) or a sequence of
+    :class:`Sample`."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    total = len(dataset) if max_samples is None else min(len(dataset), max_samples)
+    for start in range(0, total, batch_size):
+        idx = np.arange(start, min(start + batch_size, total))
+        if hasattr(dataset, "batch"):
+            yield idx, dataset.batch(idx)
+        else:
+            items: Sequence[Sample] = [dataset[int(i)] for i in idx]
+            yield idx, collate(items)
+
+
+def _data_dt(model: Any, dataset: Any) -> float:
+    model_cfg = model.config.data
+    data_cfg = getattr(dataset, "config", None)
+    if data_cfg is not None:
+        for name in ("dt", "past_steps", "future_steps"):
+            if getattr(data_cfg, name) != getattr(model_cfg, name):
+                raise ValueError(
+                    f"the data has {name}={getattr(data_cfg, name)}, the model was built for "
+                    f"{name}={getattr(model_cfg, name)}"
+                )
+    return float(model_cfg.dt)
+
+
+# ----------------------------------------------------------------------------------------------
+# Loops
+
+
+def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progress: bool = True) -> EvalResult:
+    """Score the model and the baselines over ``dataset`` (see the module docstring)."""
+    from tqdm import tqdm
+
+    config = config or EvalConfig()
+    if config.intention not in INTENTIONS:
+        raise ValueError(f"intention must be one of {INTENTIONS}, got {config.intention!r}")
+    dt = _data_dt(model, dataset)
+    steps = int(model.config.data.future_steps)
+    mcfg = config.metrics
+    acc = {name: MetricAccumulator() for name in FACTUAL_ROWS}
+    cf_acc = {name: MetricAccumulator() for name in CF_ROWS if name != "pdpp_cf_query" or config.cf_query}
+    seen_cf = False
+    total = len(dataset) if config.max_samples is None else min(len(dataset), config.max_samples)
+    batches = iterate_batches(dataset, config.batch_size, config.max_samples)
+    bar = tqdm(
+        batches, total=-(-total // config.batch_size), desc="pdpp-eval", unit="batch", disable=not progress
+    )
+    for idx, batch in bar:
+        arrays = batch_arrays(batch)
+        wi = model.predict(batch, refine=config.refine, return_marginals=True).numpy()
+        rows = np.arange(len(idx))
+        chosen = intention_index(wi["intent_xy"], batch.ego_endpoint().cpu().numpy(), config.intention)
+        n_scene = wi["scenes"].shape[2]
+
+        def score(scenes: np.ndarray, probs: np.ndarray, arr: dict[str, np.ndarray], **over: np.ndarray):
+            mask = probs > 0  # absent beam candidates carry probability 0
+            return score_batch(scenes, probs, **{**arr, **over}, config=mcfg, scene_mask=mask)
+
+        scenes, probs = wi["scenes"][rows, chosen], wi["scene_prob"][rows, chosen]
+        acc["pdpp"].add(score(scenes, probs, arrays))
+        cv_scenes, cv_probs = constant_velocity_scenes(
+            batch.past.cpu().numpy(), arrays["agent_mask"], steps, dt
+        )
+        acc["cv"].add(score(cv_scenes, cv_probs, arrays))
+        pd_scenes, pd_probs = parkdiffusion_dagger(
+            wi["marginals"][rows, chosen],
+            wi["marginal_prob"][rows, chosen],
+            arrays["agent_mask"],
+            n_scene,
+            seed=config.seed,
+            sample_ids=idx,
+        )
+        acc["parkdiffusion_dagger"].add(score(pd_scenes, pd_probs, arrays))
+
+        if not (config.counterfactual and batch.cf_valid.numel() and bool(batch.cf_valid.any())):
+            continue
+        seen_cf = True
+        valid = batch.cf_valid.cpu().numpy()
+        goals = batch.cf_goals.cpu().numpy()
+        b, k = np.nonzero(valid)
+        pair = take(arrays, b)
+        cf_over = {
+            "future": batch.cf_future.cpu().numpy()[b, k],
+            "future_mask": batch.cf_future_mask.cpu().numpy()[b, k],
+        }
+        factual = intention_index(wi["intent_xy"], batch.ego_endpoint().cpu().numpy(), "gt")
+        cf_tok = nearest_intention(wi["intent_xy"], goals)[b, k]
+        cf_acc["pdpp_cf_token"].add(
+            score(wi["scenes"][b, cf_tok], wi["scene_prob"][b, cf_tok], pair, **cf_over)
+        )
+        cf_acc["pdpp_factual_token"].add(
+            score(wi["scenes"][b, factual[b]], wi["scene_prob"][b, factual[b]], pair, **cf_over)
+        )
+        cf_acc["cv"].add(score(cv_scenes[b], cv_probs[b], pair, **cf_over))
+        # One stream per goal so the draws for different goals of a sample are independent.
+        pd_scenes_cf, pd_probs_cf = parkdiffusion_dagger(
+            wi["marginals"][b, cf_tok],
+            wi["marginal_prob"][b, cf_tok],
+            pair["agent_mask"],
+            n_scene,
+            seed=config.seed,
+            sample_ids=idx[b],
+            stream=k + 1,
+        )
+        cf_acc["parkdiffusion_dagger"].add(score(pd_scenes_cf, pd_probs_cf, pair, **cf_over))
+        if config.cf_query:
+            query = torch.from_numpy(np.where(valid[..., None], goals, 0.0).astype(np.float32))
+            wq = model.predict(batch, intents=query, refine=config.refine).numpy()
+            cf_acc["pdpp_cf_query"].add(score(wq["scenes"][b, k], wq["scene_prob"][b, k], pair, **cf_over))
+    rows_out = {name: a.summary() for name, a in acc.items()}
+    cf_out = {name: a.summary() for name, a in cf_acc.items()} if seen_cf else None
+    return EvalResult(intention=config.intention, rows=rows_out, counterfactual=cf_out)
+
+
+def evaluate_model(
+    model: Any, dataset: Any, intention: str = "gt", batch_size: int = 64, **options: Any
+) -> dict[str, dict[str, float]]:
+    """Rows ``cv``, ``parkdiffusion_dagger``, ``pdpp`` under ``intention`` (no counterfactuals).
+
+    ``options``: further :class:`EvalConfig` fields (``max_samples``, ``seed``, ``refine``, ...)
+    and ``progress``.
+    """
+    progress = options.pop("progress", True)
+    cfg = EvalConfig(intention=intention, batch_size=batch_size, counterfactual=False, **options)
+    return evaluate(model, dataset, cfg, progress=progress).rows
+
+
+def evaluate_counterfactual(
+    model: Any, dataset: Any, batch_size: int = 64, **options: Any
+) -> dict[str, dict[str, float]]:
+    """The counterfactual rows (see the module docstring); ``ValueError`` if the data has none."""
+    progress = options.pop("progress", True)
+    cfg = EvalConfig(batch_size=batch_size, counterfactual=True, **options)
+    result = evaluate(model, dataset, cfg, progress=progress)
+    if result.counterfactual is None:
+        raise ValueError("the data has no counterfactual futures (generate it with --counterfactuals K)")
+    return result.counterfactual

@@ -1,0 +1,205 @@
+"""Result tables in the layouts of the paper: Table I (oracle | final metrics per model) and the
+ablation ladders of Tables III-V (sections of settings, oracle metrics), as Markdown or as
+aligned terminal text.
+
+Rows are ``(label, {metric: value})``; a metric a row lacks prints as ``-``. The best value of
+each column is bold in Markdown (lower is better except mAP), as in the paper.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+ORACLE = ("minADE", "minFDE", "minMR", "minOR", "mAP")
+FINAL = ("fADE", "fFDE", "fMR", "fOR")
+TABLE_I_GROUPS = (("oracle (min over K_scene)", ORACLE), ("final (top scene)", FINAL))
+LADDER_COLUMNS = ORACLE  # Tables III-V: minADE minFDE MR OR mAP
+CF_COLUMNS = ("minADE", "minFDE", "minADE_nonego", "minFDE_nonego", "minMR", "minOR", "mAP", "fFDE", "fOR")
+HIGHER_IS_BETTER = frozenset({"mAP"})
+
+HEADERS = {
+    "minADE": "minADE [m]",
+    "minFDE": "minFDE [m]",
+    "minMR": "minMR",
+    "minOR": "minOR",
+    "mAP": "mAP",
+    "fADE": "f-ADE [m]",
+    "fFDE": "f-FDE [m]",
+    "fMR": "f-MR",
+    "fOR": "f-OR",
+    "minADE_nonego": "others minADE [m]",
+    "minFDE_nonego": "others minFDE [m]",
+    "samples": "samples",
+}
+ROW_NAMES = {
+    "cv": "Constant velocity",
+    "parkdiffusion_dagger": "ParkDiffusion†",
+    "pdpp": "ParkDiffusion++",
+    "pdpp_cf_token": "ParkDiffusion++ (token nearest the alternative goal)",
+    "pdpp_factual_token": "ParkDiffusion++ (factual token)",
+    "pdpp_cf_query": "ParkDiffusion++ (alternative goal as query)",
+}
+TABLE_I_ORDER = ("cv", "parkdiffusion_dagger", "pdpp")
+CF_ORDER = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
+
+Row = tuple[str, Mapping[str, float]]
+
+
+def _cell(value: float | int | None, digits: int) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    if isinstance(value, int) and not isinstance(value, bool):
+        return str(value)
+    return f"{value:.{digits}f}"
+
+
+def _best(rows: Sequence[Row], column: str, digits: int) -> str | None:
+    values = [r[1].get(column) for r in rows]
+    values = [round(float(v), digits) for v in values if v is not None and not math.isnan(float(v))]
+    if len(values) < 2 or column == "samples":
+        return None
+    best = max(values) if column in HIGHER_IS_BETTER else min(values)
+    return f"{best:.{digits}f}"
+
+
+def format_table(
+    rows: Sequence[Row],
+    columns: Sequence[str],
+    style: str = "markdown",
+    groups: Sequence[tuple[str, Sequence[str]]] | None = None,
+    first_header: str = "Model",
+    digits: int = 3,
+    highlight: bool = True,
+    sections: Mapping[int, str] | None = None,
+) -> str:
+    """A table of ``rows`` over ``columns`` (metric names; :data:`HEADERS` labels them).
+
+    style: ``markdown`` (GitHub table, best values bold) or ``text`` (aligned, ``|`` between the
+    column ``groups``, each group named on a line above). ``sections`` ``{row index: title}`` puts
+    a section line before that row (the ladders' "Capacity K_intent" blocks).
+    """
+    if style not in ("markdown", "text"):
+        raise ValueError(f"style must be 'markdown' or 'text', got {style!r}")
+    columns = list(columns)
+    sections = dict(sections or {})
+    heads = [first_header] + [HEADERS.get(c, c) for c in columns]
+    best = {c: _best(rows, c, digits) for c in columns} if highlight else {}
+    body: list[list[str]] = []
+    for label, values in rows:
+        cells = [label]
+        for c in columns:
+            text = _cell(values.get(c), digits)
+            if style == "markdown" and best.get(c) is not None and text == best[c]:
+                text = f"**{text}**"
+            cells.append(text)
+        body.append(cells)
+
+    if style == "markdown":
+        lines = ["| " + " | ".join(heads) + " |", "|" + "|".join([":---"] + ["---:"] * len(columns)) + "|"]
+        for i, cells in enumerate(body):
+            if i in sections:
+                lines.append("| *" + sections[i] + "* |" + " |" * len(columns))
+            lines.append("| " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+    # Text: a group boundary after the columns closing each group.
+    breaks: set[int] = set()
+    if groups:
+        pos = 0
+        for _, cols in groups:
+            pos += len([c for c in cols if c in columns])
+            breaks.add(pos)
+    widths = [max(len(r[i]) for r in [heads] + body) for i in range(len(heads))]
+    label_w = max([widths[0]] + [len(s) + 2 for s in sections.values()])
+    widths[0] = label_w
+
+    def render(cells: list[str]) -> str:
+        out = cells[0].ljust(widths[0])
+        for i, cell in enumerate(cells[1:], start=1):
+            out += (" | " if (i - 1) in breaks or i == 1 else "  ") + cell.rjust(widths[i])
+        return out.rstrip()
+
+    lines = []
+    if groups:
+        top = " " * widths[0]
+        for name, cols in groups:
+            idx = [columns.index(c) + 1 for c in cols if c in columns]
+            if not idx:
+                continue
+            span = sum(widths[i] for i in idx) + 2 * (len(idx) - 1)
+            top += " | " + name[:span].center(span)
+        lines.append(top.rstrip())
+    lines.append(render(heads))
+    lines.append("-" * len(lines[-1]))
+    for i, cells in enumerate(body):
+        if i in sections:
+            lines.append(sections[i])
+        lines.append(render(["  " + cells[0] if sections else cells[0]] + cells[1:]))
+    return "\n".join(lines)
+
+
+def named_rows(
+    rows: Mapping[str, Mapping[str, float]], order: Sequence[str], names: Mapping[str, str] | None = None
+) -> list[Row]:
+    """Rows by key in ``order`` (missing keys skipped, extra keys appended), labelled by ``names``."""
+    names = {**ROW_NAMES, **(names or {})}
+    keys = [k for k in order if k in rows] + [k for k in rows if k not in order]
+    return [(names.get(k, k), rows[k]) for k in keys]
+
+
+def table_one(
+    rows: Mapping[str, Mapping[str, float]],
+    style: str = "markdown",
+    names: Mapping[str, str] | None = None,
+    samples: bool = True,
+    digits: int = 3,
+) -> str:
+    """Table I: constant velocity, ParkDiffusion†, ParkDiffusion++ over oracle | final metrics."""
+    columns = list(ORACLE + FINAL) + (["samples"] if samples else [])
+    groups = list(TABLE_I_GROUPS) + ([("", ("samples",))] if samples else [])
+    return format_table(
+        named_rows(rows, TABLE_I_ORDER, names), columns, style=style, groups=groups, digits=digits
+    )
+
+
+def counterfactual_table(
+    rows: Mapping[str, Mapping[str, float]],
+    style: str = "markdown",
+    names: Mapping[str, str] | None = None,
+    digits: int = 3,
+) -> str:
+    """Counterfactual rows: scenes scored against the alternative goal's simulated future."""
+    columns = list(CF_COLUMNS) + ["samples"]
+    groups = [
+        ("all agents", ("minADE", "minFDE")),
+        ("others", ("minADE_nonego", "minFDE_nonego")),
+        ("oracle", ("minMR", "minOR", "mAP")),
+        ("final", ("fFDE", "fOR")),
+        ("", ("samples",)),
+    ]
+    return format_table(
+        named_rows(rows, CF_ORDER, names),
+        columns,
+        style=style,
+        groups=groups,
+        digits=digits,
+        first_header="Method",
+    )
+
+
+def ladder_table(
+    sections: Sequence[tuple[str | None, Sequence[Row]]],
+    style: str = "markdown",
+    columns: Sequence[str] = LADDER_COLUMNS,
+    first_header: str = "Setting",
+    digits: int = 3,
+) -> str:
+    """Tables III-V: blocks of settings (``(title or None, rows)``) over the oracle metrics."""
+    rows: list[Row] = []
+    titles: dict[int, str] = {}
+    for title, block in sections:
+        if title:
+            titles[len(rows)] = title
+        rows.extend(block)
+    return format_table(rows, columns, style=style, first_header=first_header, digits=digits, sections=titles)
