@@ -65,6 +65,14 @@ def _descriptor(spec) -> ParameterDescriptor:
     return d
 
 
+def _set_threads(n: int) -> None:
+    """Torch intra-op threads; on a small shared CPU one thread beats oversubscription by far."""
+    import torch
+
+    if n > 0:
+        torch.set_num_threads(n)
+
+
 def _load_model(path: str, device: str):
     """A loaded PDPP or the reason it cannot be loaded (torch is imported here, lazily)."""
     from pdpp_ros.model.pdpp import load_model
@@ -123,6 +131,7 @@ class PredictorNode(Node):
             PoseArray, "~/input/intention_query", self._on_query, RELIABLE_10, callback_group=self._infer
         )
         self._guard = self.create_guard_condition(self._on_infer, callback_group=self._infer)
+        _set_threads(self.params.torch_threads)
         self._load(self.params)
         self._retry_timer = self.create_timer(
             self.params.model_retry_s, self._retry_model, callback_group=self._infer
@@ -337,6 +346,8 @@ class PredictorNode(Node):
             self._model_path, self._model_error = new.model or str(default_model_path()), ""
         self.params = new
         self.pipeline.configure(new.pipeline_config())
+        if new.torch_threads != old.torch_threads:
+            _set_threads(new.torch_threads)
         if new.diagnostics_period_s != old.diagnostics_period_s:
             self._diag_timer.cancel()
             self._diag_timer = self.create_timer(

@@ -1,0 +1,189 @@
+"""The ROS-free prediction core: history -> build_sample -> collate -> PDPP.predict -> world frame."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_node_helpers import save_tiny_model, straight_stream
+
+from pdpp_ros import geometry
+from pdpp_ros.ros import bags
+from pdpp_ros.ros.history import EgoState, TrackRows
+from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
+from pdpp_ros.schema import MapPolylines, WorldFrame, build_sample, collate
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread: on the shared 2-core machine oversubscription costs 40x."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory) -> Path:
+    return save_tiny_model(tmp_path_factory.mktemp("model") / "tiny.pt")
+
+
+def split(frame: WorldFrame) -> tuple[TrackRows, EgoState]:
+    e = frame.ego_row
+    return bags._frame_rows(frame), EgoState(*frame.xy[e], frame.yaw[e], *frame.velocity[e])
+
+
+def feed(pipe: Pipeline, frames: list[WorldFrame]) -> list:
+    """Tracks then odometry per frame, like the node; returns the triggered snapshots."""
+    snaps = []
+    for f in frames:
+        rows, ego = split(f)
+        pipe.update_tracks(f.stamp, rows)
+        snap = pipe.on_ego(f.stamp, ego)
+        if snap is not None:
+            snaps.append(snap)
+    return snaps
+
+
+def transform_frames(frames: list[WorldFrame], wm: MapPolylines, pose: np.ndarray):
+    """Everything moved by the rigid transform ``pose = (x, y, yaw)`` (world -> world)."""
+    out = []
+    for f in frames:
+        out.append(
+            dataclasses.replace(
+                f,
+                xy=geometry.to_world(f.xy, pose),
+                yaw=geometry.wrap_angle(f.yaw + pose[2]),
+                velocity=geometry.vectors_to_world(f.velocity, pose[2]),
+            )
+        )
+    moved = MapPolylines(
+        soft=[geometry.to_world(p, pose) for p in wm.soft], hard=[geometry.to_world(p, pose) for p in wm.hard]
+    )
+    return out, moved
+
+
+def test_prediction_contract_and_manual_inference(model_path: Path) -> None:
+    wm, frames = straight_stream(seconds=5.0, rate_hz=10.0, agents=6, seed=1)
+    pipe = Pipeline.load(model_path)
+    pipe.set_map(wm)
+    snaps = feed(pipe, frames)
+    pred = pipe.predict_snapshot(snaps[-1])
+    i, s, n, t = pred.yaw.shape
+    assert (i, s, t) == (6, 6, 10) and n == 7 and pred.scenes.shape == (i, s, n, t, 2)
+    assert pred.agent_ids[0] == 0 and set(pred.agent_ids[1:]) == set(100 + np.arange(6))
+    np.testing.assert_allclose(pred.intent_prob.sum(), 1.0, atol=1e-5)
+    np.testing.assert_allclose(pred.scene_prob.sum(-1), 1.0, atol=1e-6)
+    assert (np.diff(pred.intent_prob) <= 1e-7).all() and (np.diff(pred.scene_prob, axis=-1) <= 1e-7).all()
+    assert np.isfinite(pred.scenes).all() and np.isfinite(pred.yaw).all()
+    # Against the model run by hand on the same snapshot, mapped back with geometry.to_world.
+    sample = build_sample(snaps[-1].tracks, 0, wm, pipe.data_config)
+    raw = pipe.model.predict(collate([sample])).numpy()
+    np.testing.assert_allclose(pred.scenes, geometry.to_world(raw["scenes"][0], sample.origin), atol=1e-9)
+    np.testing.assert_allclose(
+        pred.intent_xy, geometry.to_world(raw["intent_xy"][0], sample.origin), atol=1e-9
+    )
+    now = next(f for f in frames if f.stamp == snaps[-1].stamp)
+    np.testing.assert_allclose(pred.origin[:2], now.xy[0], atol=1e-9)  # the ego at the trigger
+    # Rows: every intention x scene x agent x step, in order.
+    rows = pred.rows()
+    assert len(rows["x"]) == i * s * n * t
+    np.testing.assert_array_equal(rows["step"][:t], np.arange(1, t + 1))
+    np.testing.assert_allclose(rows["t"][:t], 0.4 * np.arange(1, t + 1))
+    assert rows["id"][0] == 0 and rows["intention"][-1] == i - 1 and rows["scene"][-1] == s - 1
+
+
+def test_rigid_motion_of_the_world_moves_the_prediction(model_path: Path) -> None:
+    """The model is ego-centric: moving the whole world must move the prediction with it."""
+    wm, frames = straight_stream(seconds=5.0, rate_hz=10.0, agents=5, seed=2)
+    pose = np.array([120.0, -45.0, 2.1])
+    moved, moved_map = transform_frames(frames, wm, pose)
+    preds = []
+    for fr, m in ((frames, wm), (moved, moved_map)):
+        pipe = Pipeline.load(model_path)
+        pipe.set_map(m)
+        preds.append(pipe.predict_snapshot(feed(pipe, fr)[-1]))
+    a, b = preds
+    np.testing.assert_allclose(b.scenes, geometry.to_world(a.scenes, pose), atol=1e-3)
+    np.testing.assert_allclose(b.intent_xy, geometry.to_world(a.intent_xy, pose), atol=1e-3)
+    np.testing.assert_allclose(geometry.wrap_angle(b.yaw - a.yaw - pose[2]), 0.0, atol=1e-2)  # short steps
+    np.testing.assert_allclose(b.scene_prob, a.scene_prob, atol=1e-5)
+
+
+def test_headings_follow_the_motion(model_path: Path) -> None:
+    wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=3, seed=3)
+    pipe = Pipeline.load(model_path)
+    pred = pipe.predict_snapshot(feed(pipe, frames)[-1])
+    d = np.diff(pred.scenes, axis=-2)  # (I, S, N, T-1, 2)
+    moving = np.hypot(d[..., 0], d[..., 1]) >= 0.05
+    want = np.arctan2(d[..., 1], d[..., 0])
+    got = pred.yaw[..., 1:]
+    assert moving.any()
+    np.testing.assert_allclose(geometry.wrap_angle(got - want)[moving], 0.0, atol=1e-6)
+
+
+def test_rate_limit_on_stamps_and_time_jump(model_path: Path) -> None:
+    wm, frames = straight_stream(seconds=4.0, rate_hz=25.0, agents=2, seed=0)
+    pipe = Pipeline.load(model_path, PipelineConfig(max_rate_hz=2.5))
+    snaps = feed(pipe, frames)
+    stamps = np.array([s.stamp for s in snaps])
+    assert len(stamps) >= 8 and (np.diff(stamps) >= 0.4 - 1e-6).all() and (np.diff(stamps) < 0.45).all()
+    # A bag loop: stamps restart; the history is cleared and triggering restarts with it.
+    again = feed(pipe, frames[:20])
+    assert pipe.counters["time_jump_back"] == 1
+    assert again and again[0].stamp == pytest.approx(frames[10].stamp)  # min_ego_steps = 2 grid steps, 0.4 s
+    assert again[0].tracks.mask[0].sum() == 2
+
+
+def test_query_uses_the_given_endpoints(model_path: Path) -> None:
+    wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=4, seed=4)
+    pipe = Pipeline.load(model_path, PipelineConfig(publish_scenes=3))
+    pipe.set_map(wm)
+    feed(pipe, frames)
+    ends = np.array([[10.0, 2.0], [3.0, -4.0]])
+    pred = pipe.query(None, ends)
+    np.testing.assert_allclose(pred.intent_xy, ends, atol=1e-5)
+    assert np.isnan(pred.intent_prob).all() and pred.scenes.shape[:2] == (2, 3)
+    np.testing.assert_allclose(pred.scene_prob.sum(-1), 1.0, atol=1e-6)  # renormalised over 3 scenes
+    assert pred.stamp == frames[-1].stamp
+
+
+def test_limits_and_failures(model_path: Path) -> None:
+    wm, frames = straight_stream(seconds=3.0, rate_hz=10.0, agents=12, seed=5)
+    pipe = Pipeline.load(model_path, PipelineConfig(max_agents=4, radius_m=1000.0, refine=True))
+    pred = pipe.predict_snapshot(feed(pipe, frames)[-1])
+    assert pred.num_agents == 4 and not pred.refined  # no denoiser in this model: refine is skipped
+    near = np.hypot(*(frames[-1].xy[1:] - frames[-1].xy[0]).T)
+    assert set(pred.agent_ids[1:]) == set(100 + np.argsort(near)[:3])
+    none = Pipeline(None)
+    assert none.predict() is None  # no ego history yet
+    feed(none, frames[:5])
+    with pytest.raises(RuntimeError, match="no model"):
+        none.predict()
+
+
+def test_bag_replay_equals_direct_feed(model_path: Path, tmp_path: Path) -> None:
+    """A bag written by write_input_bag and fed back event by event gives the same predictions."""
+    wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=3, seed=6)
+    data = bags.read_input_bag(bags.write_input_bag(tmp_path / "in", frames, wm))
+    pipe = Pipeline.load(model_path)
+    got = []
+    for kind, stamp, payload in data.events:
+        if kind == "map":
+            pipe.set_map(payload)
+        elif kind == "tracks":
+            pipe.update_tracks(stamp, payload)
+        elif (snap := pipe.on_ego(stamp, payload)) is not None:
+            got.append(pipe.predict_snapshot(snap))
+    ref = Pipeline.load(model_path)
+    ref.set_map(wm)
+    want = [ref.predict_snapshot(s) for s in feed(ref, frames)]
+    assert len(got) == len(want) > 3
+    for g, w in zip(got, want, strict=True):
+        assert g.stamp == pytest.approx(w.stamp, abs=1e-9)
+        np.testing.assert_allclose(g.scenes, w.scenes, atol=1e-4)  # float32 in the bag
+        assert math.isclose(g.origin[2], w.origin[2], abs_tol=1e-6)
