@@ -1,0 +1,26 @@
+# Parameters of the pdpp_predictor node (see CONTRACT.md). Load with
+#   pdpp-predictor --ros-args --params-file config/pdpp_predictor.yaml
+# Floating-point parameters must be written with a decimal point (30.0, not 30).
+pdpp_predictor:
+  ros__parameters:
+    world_frame: map          # the one frame of all inputs and outputs
+    ego_id: 0                 # id of the ego in the scene rows
+    ego_length: 4.6           # m
+    ego_width: 1.9            # m
+    model: ""                 # empty: the shipped models/pdpp_sim.pt (PDPP_MODEL overrides)
+    device: cpu               # cpu, cuda, cuda:N, mps
+    torch_threads: 1          # intra-op threads (0 = torch default)
+    max_agents: 16            # ego included, nearest first
+    radius_m: 30.0
+    max_rate_hz: 2.5          # predictions per second of input stamps, at most
+    stale_timeout_s: 2.0
+    max_tracked: 256          # raw agents buffered per tracks message
+    publish_scenes: 6         # scenes per intention
+    refine: false             # safety-guided denoiser at inference, when the model has one
+    model_retry_s: 5.0
+    diagnostics_period_s: 1.0
+    markers:
+      enabled: true
+      line_width: 0.15
+      point_size: 0.6
+      min_alpha: 0.15
