@@ -1,0 +1,236 @@
+"""Evaluation loops, tables and the pdpp-eval CLI on real (tiny, random) models and built samples."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pdpp_ros.cli import eval_main as console_eval_main
+from pdpp_ros.evaluate import tables
+from pdpp_ros.evaluate.cli import eval_main
+from pdpp_ros.evaluate.evaluation import (
+    CF_ROWS,
+    FACTUAL_ROWS,
+    EvalConfig,
+    evaluate,
+    evaluate_counterfactual,
+    evaluate_model,
+    intention_index,
+    nearest_intention,
+)
+from pdpp_ros.evaluate.metrics import METRICS, score_sample
+from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig, TokenizerConfig
+from pdpp_ros.model.pdpp import PDPP
+from pdpp_ros.schema import (
+    AgentTracks,
+    DataConfig,
+    MapPolylines,
+    ShardDataset,
+    build_sample,
+    collate,
+    write_shards,
+)
+
+N_SAMPLES = 24
+
+
+def tiny_model(seed: int = 0) -> PDPP:
+    torch.manual_seed(seed)
+    return PDPP.from_config(
+        ModelConfig(
+            encoder=EncoderConfig(hidden=16, agent_layers=1, map_layers=1, heads=2),
+            tokenizer=TokenizerConfig(mode_embed_dim=8, hidden=16),
+            predictor=PredictorConfig(token_dim=16, hidden=16, mode_feature_dim=8, selector_hidden=16),
+        )
+    )
+
+
+def straight_tracks(seed: int, n: int, steps: int = 20, ego_velocity=None) -> AgentTracks:
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps) * 0.4
+    start, vel = rng.uniform(-15, 15, (n, 2)), rng.uniform(-2, 2, (n, 2))
+    if ego_velocity is not None:
+        vel[0] = ego_velocity
+    classes = np.array([1, 1, 3, 2, 1, 3])[:n]
+    return AgentTracks(
+        ids=np.arange(n),
+        classes=classes,
+        sizes=np.where(classes[:, None] == 3, 0.0, [4.5, 1.9]),
+        xy=start[:, None] + vel[:, None] * t[None, :, None],
+        yaw=np.repeat(np.arctan2(vel[:, 1], vel[:, 0])[:, None], steps, 1),
+        velocity=np.repeat(vel[:, None], steps, 1),
+        mask=np.ones((n, steps), bool),
+        current=9,
+    )
+
+
+def make_samples(count: int = N_SAMPLES):
+    """Constant-velocity scenes with one or two counterfactual ego goals each (the ego turns back
+    or sideways; the other agents do not react, so their counterfactual future is the factual one)."""
+    cfg = DataConfig()
+    world_map = MapPolylines(
+        hard=[np.array([[-30.0, 6.0], [30.0, 6.0]])], soft=[np.array([[-30.0, 0], [30, 0]])]
+    )
+    out = []
+    for i in range(count):
+        n = 2 + i % 5
+        base = straight_tracks(i, n)
+        v = base.velocity[0, 0]
+        alts = [straight_tracks(i, n, ego_velocity=-v), straight_tracks(i, n, ego_velocity=[-v[1], v[0]])]
+        alts = alts[: 1 + i % 2]
+        goals = np.stack([a.xy[0, -1] for a in alts])
+        out.append(
+            build_sample(base, 0, world_map, cfg, scene_id=f"s{i}", cf_goals_world=goals, cf_tracks=alts)
+        )
+    return out
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    write_shards(make_samples(), root / "data", DataConfig(), shard_size=10)
+    tiny_model().save(root / "tiny.pt")
+    return root
+
+
+@pytest.fixture(scope="module")
+def result(files):
+    """One evaluation pass shared by the tests below (gt intention, batches of 8)."""
+    return evaluate(
+        tiny_model(), ShardDataset(files / "data"), EvalConfig(batch_size=8, seed=5), progress=False
+    )
+
+
+def test_intention_selection_by_hand():
+    tokens = np.array([[[5.0, 0.0], [0.0, 5.0], [-5.0, 0.0]]])
+    assert intention_index(tokens, np.array([[0.5, 4.0]]), "gt").tolist() == [1]
+    assert intention_index(tokens, np.array([[0.5, 4.0]]), "top1").tolist() == [0]
+    assert nearest_intention(tokens, np.array([[[-4.0, 1.0], [6.0, 1.0]]])).tolist() == [[2, 0]]
+    with pytest.raises(ValueError, match="intention"):
+        intention_index(tokens, np.zeros((1, 2)), "best")
+
+
+def test_evaluate_rows_and_constant_velocity_is_exact_on_straight_motion(result):
+    assert set(result.rows) == set(FACTUAL_ROWS)
+    for row in result.rows.values():
+        assert row["samples"] == N_SAMPLES and set(METRICS) <= set(row)
+    cv = result.rows["cv"]
+    assert cv["minADE"] < 1e-4 and cv["minFDE"] < 1e-4 and cv["minMR"] == 0.0 and cv["mAP"] == 1.0
+    assert cv["fADE"] == cv["minADE"]  # one scene
+    untrained = result.rows["pdpp"]
+    assert untrained["minADE"] > 0.5 and untrained["minADE"] <= untrained["fADE"]
+
+    cf = result.counterfactual
+    assert set(cf) == set(CF_ROWS)
+    pairs = sum(1 + i % 2 for i in range(N_SAMPLES))
+    assert all(row["samples"] == pairs for row in cf.values())
+    # the other agents do not react here: CV stays exact for them, and is wrong for the ego
+    assert cf["cv"]["minADE_nonego"] < 1e-4
+    assert cf["cv"]["minADE"] > 0.5 and cf["cv"]["minMR"] > 0.5
+
+
+def test_pdpp_row_matches_per_sample_scoring(files):
+    """The batched loop against an independent per-sample path (Sample objects, score_sample)."""
+    ds = ShardDataset(files / "data")
+    model = tiny_model()
+    rows = evaluate_model(model, ds, intention="gt", batch_size=4, max_samples=6, progress=False)
+    per = []
+    for i in range(6):
+        s = ds[i]
+        wi = model.predict(collate([s])).numpy()
+        k = int(np.linalg.norm(wi["intent_xy"][0] - s.ego_endpoint, axis=-1).argmin())
+        per.append(score_sample(wi["scenes"][0, k], wi["scene_prob"][0, k], s))
+    for name in METRICS:
+        assert rows["pdpp"][name] == pytest.approx(np.mean([p[name] for p in per]), abs=1e-5), name
+    assert rows["pdpp"]["samples"] == 6
+
+
+def test_results_do_not_depend_on_batch_size(files, result):
+    """Padding, batching and the seeded ParkDiffusion† draws give the same numbers."""
+    other = evaluate(
+        tiny_model(), ShardDataset(files / "data"), EvalConfig(batch_size=24, seed=5), progress=False
+    )
+    for table_a, table_b in ((result.rows, other.rows), (result.counterfactual, other.counterfactual)):
+        for row in table_a:
+            for name, value in table_a[row].items():
+                assert value == pytest.approx(table_b[row][name], abs=1e-6, nan_ok=True), (row, name)
+
+
+def test_counterfactual_needs_counterfactual_data(tmp_path):
+    plain = [build_sample(straight_tracks(i, 3), 0, MapPolylines(), DataConfig()) for i in range(3)]
+    result = evaluate(tiny_model(), plain, EvalConfig(batch_size=2), progress=False)
+    assert result.counterfactual is None and result.rows["pdpp"]["samples"] == 3
+    with pytest.raises(ValueError, match="counterfactual"):
+        evaluate_counterfactual(tiny_model(), plain, progress=False)
+
+
+def test_data_built_for_another_horizon_is_refused(tmp_path):
+    cfg = DataConfig(future_steps=6)
+    write_shards([build_sample(straight_tracks(0, 3), 0, MapPolylines(), cfg)], tmp_path, cfg)
+    with pytest.raises(ValueError, match="future_steps"):
+        evaluate(tiny_model(), ShardDataset(tmp_path), progress=False)
+
+
+def test_cli_prints_tables_and_writes_json(files, capsys):
+    out_json = files / "out" / "eval.json"
+    argv = ["--model", str(files / "tiny.pt"), "--data", str(files / "data"), "--intention", "top1"]
+    rc = eval_main(argv + ["--json", str(out_json), "--batch-size", "16", "--max-samples", "20", "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    for name in (
+        "Constant velocity",
+        "ParkDiffusion†",
+        "ParkDiffusion++",
+        "minADE",
+        "f-OR",
+        "Counterfactual",
+    ):
+        assert name in text
+    payload = json.loads(out_json.read_text())
+    assert payload["intention"] == "top1"
+    assert set(payload["rows"]) == {"cv", "parkdiffusion_dagger", "pdpp"}
+    assert payload["rows"]["pdpp"]["samples"] == 20
+    assert set(METRICS) <= set(payload["rows"]["cv"])
+    assert {"pdpp_cf_token", "pdpp_factual_token", "parkdiffusion_dagger", "cv"} <= set(
+        payload["counterfactual"]
+    )
+    # the console script dispatches here too
+    assert console_eval_main(argv + ["--max-samples", "4", "--no-counterfactual", "--quiet"]) == 0
+
+
+def test_cli_errors_are_clear(files, tmp_path, capsys):
+    data = ["--data", str(files / "data")]
+    assert eval_main(["--model", str(tmp_path / "none.pt")] + data) == 1
+    assert "no model checkpoint" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert eval_main(["--model", str(bad)] + data) == 1
+    err = capsys.readouterr().err
+    assert "cannot load the model" in err and "bad.pt" in err
+    assert eval_main(["--model", str(files / "tiny.pt"), "--data", str(tmp_path / "nodata")]) == 1
+    assert "manifest" in capsys.readouterr().err
+    assert eval_main(["--model", str(files / "tiny.pt")] + data + ["--batch-size", "0"]) == 2
+    with pytest.raises(SystemExit):
+        eval_main(["--model", str(files / "tiny.pt")] + data + ["--intention", "best"])
+
+
+def test_tables_layouts():
+    rows = {
+        "pdpp": {"minADE": 0.29, "minFDE": 0.56, "mAP": 0.97, "fOR": float("nan"), "samples": 10},
+        "cv": {"minADE": 0.9, "minFDE": 1.8, "mAP": 0.5, "samples": 10},
+    }
+    md = tables.table_one(rows)
+    lines = md.splitlines()
+    assert lines[0].startswith("| Model | minADE [m]") and "f-OR" in lines[0]
+    assert lines[2].startswith("| Constant velocity")  # paper order: baselines first
+    assert "**0.290**" in md and "**0.970**" in md and "**0.500**" not in md  # mAP: higher is better
+    assert "| - |" in md  # missing / NaN
+    text = tables.table_one(rows, style="text")
+    assert "oracle" in text.splitlines()[0] and "final" in text.splitlines()[0]
+    ladder = tables.ladder_table(
+        [(None, [("ParkDiffusion†", rows["cv"])]), ("Capacity K_intent", [("6", rows["pdpp"])])], style="text"
+    )
+    assert "Capacity K_intent" in ladder and "  6" in ladder
+    with pytest.raises(ValueError, match="style"):
+        tables.table_one(rows, style="html")
