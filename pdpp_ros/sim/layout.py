@@ -1,0 +1,544 @@
+"""Parking-lot layouts: generated DLP-like lots and the real DLP lot from ``parking_map.yml``.
+
+A lot is a set of parking areas (each a grid of perpendicular spots), straight aisles (lane
+centre lines) joined into a lane graph, and an entrance/exit. :func:`lot_map` turns a lot and
+its parked vehicles into the :class:`~pdpp_ros.schema.MapPolylines` the samples carry.
+Nothing here imports ROS or torch.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pdpp_ros.schema import MapPolylines
+
+NODE_MERGE_M = 1.0  # lane-graph nodes closer than this are one node
+AISLE_EXTEND_M = 8.0  # an aisle end this close to another aisle's line is joined to it
+MIN_LANE_SEGMENT_M = 4.0  # shorter DLP waypoint segments are corner helpers, not lanes
+
+
+class LayoutError(ValueError):
+    """A parking map that is missing, unreadable or inconsistent (the message names the file)."""
+
+
+@dataclass
+class ParkingArea:
+    """A rectangle of spots: ``corners`` (4, 2) top-left, top-right, bottom-right, bottom-left;
+    ``shape`` = (rows, cols); spots run along TL->TR (width) and TL->BL (depth)."""
+
+    corners: np.ndarray
+    shape: tuple[int, int]
+
+
+@dataclass
+class Aisle:
+    """A straight two-way aisle: centre line ``start`` -> ``end`` (each (2,)), half width in metres."""
+
+    start: np.ndarray
+    end: np.ndarray
+    half_width: float = 3.5
+
+    @property
+    def length(self) -> float:
+        return float(np.hypot(*(self.end - self.start)))
+
+    @property
+    def unit(self) -> np.ndarray:
+        return (self.end - self.start) / max(self.length, 1e-9)
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Left normal of the aisle direction (start -> end)."""
+        u = self.unit
+        return np.array([-u[1], u[0]])
+
+    def along(self, point: np.ndarray) -> float:
+        return float((np.asarray(point) - self.start) @ self.unit)
+
+    def lateral(self, point: np.ndarray) -> float:
+        return float((np.asarray(point) - self.start) @ self.normal)
+
+    def point(self, x: float, y: float = 0.0, direction: int = 1) -> np.ndarray:
+        """World point at distance ``x`` along the aisle and ``y`` left of the travel direction."""
+        return self.start + self.unit * x + self.normal * (y * direction)
+
+
+@dataclass
+class Lot:
+    """A parking lot (world frame, metres).
+
+    Spots (S of them): ``spot_center`` (S, 2), ``spot_yaw`` (S,) heading pointing from the aisle
+    into the spot, ``spot_size`` (S, 2) [depth, width], ``spot_aisle`` (S,) index of the aisle
+    the spot opens onto, ``spot_x`` (S,) distance of the spot's projection along that aisle,
+    ``spot_side`` (S,) +1 when the spot lies left of the aisle direction, else -1.
+    Lane graph: ``nodes`` (M, 2); ``aisle_nodes[a]`` the node ids on aisle ``a`` sorted along it.
+    """
+
+    name: str
+    areas: list[ParkingArea]
+    aisles: list[Aisle]
+    exit_aisle: int
+    exit_x: float  # the exit is at this distance along ``exit_aisle``
+    spot_center: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    spot_yaw: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    spot_size: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    spot_aisle: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    spot_x: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    spot_side: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    nodes: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    aisle_nodes: list[list[int]] = field(default_factory=list)
+    bounds: np.ndarray = field(default_factory=lambda: np.zeros(4))  # xmin, ymin, xmax, ymax
+    route_cache: dict = field(default_factory=dict, repr=False)  # shortest-path trees by start state
+
+    @property
+    def num_spots(self) -> int:
+        return int(len(self.spot_center))
+
+    @property
+    def exit_point(self) -> np.ndarray:
+        return self.aisles[self.exit_aisle].point(self.exit_x)
+
+
+# ----------------------------------------------------------------------------------------------
+# Building a lot from areas and lanes
+
+
+def _line_intersection(p0, u0, p1, u1) -> tuple[float, float] | None:
+    """Parameters (t0, t1) with p0 + t0 u0 = p1 + t1 u1, None for (near) parallel lines."""
+    den = u0[0] * u1[1] - u0[1] * u1[0]
+    if abs(den) < 1e-6:
+        return None
+    d = p1 - p0
+    t0 = (d[0] * u1[1] - d[1] * u1[0]) / den
+    t1 = (d[0] * u0[1] - d[1] * u0[0]) / den
+    return float(t0), float(t1)
+
+
+def build_lot(name: str, areas: list[ParkingArea], aisles: list[Aisle], exit_point: np.ndarray) -> Lot:
+    """Join aisles into a lane graph, cut areas into spots, attach each spot to its aisle."""
+    aisles = [Aisle(np.asarray(a.start, float), np.asarray(a.end, float), a.half_width) for a in aisles]
+    # 1. Extend aisle ends to the lines of the aisles they nearly meet; collect crossings.
+    crossings: list[list[np.ndarray]] = [[] for _ in aisles]
+    for i in range(len(aisles)):
+        for j in range(i + 1, len(aisles)):
+            a, b = aisles[i], aisles[j]
+            hit = _line_intersection(a.start, a.unit, b.start, b.unit)
+            if hit is None:
+                continue
+            ta, tb = hit
+            la, lb = a.length, b.length
+            if -AISLE_EXTEND_M <= ta <= la + AISLE_EXTEND_M and -AISLE_EXTEND_M <= tb <= lb + AISLE_EXTEND_M:
+                point = a.start + a.unit * ta
+                crossings[i].append(point)
+                crossings[j].append(point)
+    for i, a in enumerate(aisles):
+        for point in crossings[i]:
+            t = a.along(point)
+            if t < NODE_MERGE_M:  # beyond or at the start: the aisle begins at the crossing
+                a.start = point.copy()
+            elif t > a.length - NODE_MERGE_M:
+                a.end = point.copy()
+    # 2. Nodes: aisle ends and crossings, merged.
+    nodes: list[np.ndarray] = []
+
+    def node_id(point: np.ndarray) -> int:
+        for k, q in enumerate(nodes):
+            if np.hypot(*(q - point)) < NODE_MERGE_M:
+                return k
+        nodes.append(np.asarray(point, float))
+        return len(nodes) - 1
+
+    aisle_nodes: list[list[int]] = []
+    for i, a in enumerate(aisles):
+        ids = {node_id(p) for p in crossings[i]} | {node_id(a.start), node_id(a.end)}
+        aisle_nodes.append(sorted(ids, key=lambda k: a.along(nodes[k])))
+    exit_point = np.asarray(exit_point, float)
+    exit_aisle = int(np.argmin([_dist_to_aisle(a, exit_point) for a in aisles]))
+    lot = Lot(
+        name=name,
+        areas=areas,
+        aisles=aisles,
+        exit_aisle=exit_aisle,
+        exit_x=float(np.clip(aisles[exit_aisle].along(exit_point), 0, aisles[exit_aisle].length)),
+        nodes=np.array(nodes),
+        aisle_nodes=aisle_nodes,
+    )
+    _cut_spots(lot)
+    # Bounds: the areas and the aisles with their width; the exit lane may leave through them.
+    pts = [np.asarray(ar.corners, float) for ar in areas]
+    for k, a in enumerate(aisles):
+        if k != exit_aisle:
+            pts += [np.stack([a.start, a.end]) + off for off in ([a.half_width, 0], [0, a.half_width])]
+            pts += [np.stack([a.start, a.end]) - off for off in ([a.half_width, 0], [0, a.half_width])]
+    allp = np.concatenate(pts)
+    lot.bounds = np.array([*allp.min(0), *allp.max(0)])
+    return lot
+
+
+def _dist_to_aisle(a: Aisle, p: np.ndarray) -> float:
+    t = np.clip(a.along(p), 0, a.length)
+    return float(np.hypot(*(a.start + a.unit * t - p)))
+
+
+def _cut_spots(lot: Lot) -> None:
+    centers, yaws, sizes, aisle_ids, xs, sides = [], [], [], [], [], []
+    for area in lot.areas:
+        tl, tr, br, bl = np.asarray(area.corners, float)
+        rows, cols = area.shape
+        across = (tr - tl) / cols  # one spot width
+        down = (bl - tl) / rows  # one spot depth
+        for r in range(rows):
+            for c in range(cols):
+                center = tl + across * (c + 0.5) + down * (r + 0.5)
+                depth_dir = down / max(np.hypot(*down), 1e-9)
+                # The spot opens towards the aisle nearest to it along the depth direction.
+                best, best_d = -1, np.inf
+                for k, a in enumerate(lot.aisles):
+                    if abs(a.unit @ depth_dir) > 0.3:
+                        continue  # the aisle runs along the depth: not the spot's aisle
+                    x = a.along(center)
+                    if x < -1.0 or x > a.length + 1.0:
+                        continue
+                    d = abs(a.lateral(center))
+                    if d < best_d:
+                        best, best_d = k, d
+                if best < 0 or best_d > np.hypot(*down) / 2 + lot.aisles[best].half_width + 2.5:
+                    continue  # no aisle serves this spot: it is not reachable
+                a = lot.aisles[best]
+                side = 1 if a.lateral(center) > 0 else -1
+                into = a.normal * side
+                centers.append(center)
+                yaws.append(np.arctan2(into[1], into[0]))
+                sizes.append([np.hypot(*down), np.hypot(*across)])
+                aisle_ids.append(best)
+                xs.append(a.along(center))
+                sides.append(side)
+    lot.spot_center = np.array(centers).reshape(-1, 2)
+    lot.spot_yaw = np.array(yaws)
+    lot.spot_size = np.array(sizes).reshape(-1, 2)
+    lot.spot_aisle = np.array(aisle_ids, np.int64)
+    lot.spot_x = np.array(xs)
+    lot.spot_side = np.array(sides, np.int64)
+    # Aisle half widths from the spots that open onto them (the gap between rows).
+    for k, a in enumerate(lot.aisles):
+        mine = lot.spot_aisle == k
+        if mine.any():
+            gaps = np.abs([a.lateral(p) for p in lot.spot_center[mine]]) - lot.spot_size[mine, 0] / 2
+            a.half_width = float(np.clip(np.median(gaps), 2.8, 5.0))
+
+
+# ----------------------------------------------------------------------------------------------
+# Generated and real layouts
+
+
+def generate_lot(rng: np.random.Generator) -> Lot:
+    """A DLP-like lot of random size: horizontal aisles with perpendicular spots on both sides,
+    a column aisle on the left (and sometimes one in the middle), the entrance/exit at the top."""
+    n_aisles = int(rng.integers(2, 5))
+    cols_left = int(rng.integers(10, 26))
+    cols_right = int(rng.integers(8, 22)) if rng.random() < 0.5 else 0
+    width = float(rng.uniform(2.5, 2.9))
+    depth = float(rng.uniform(5.0, 5.6))
+    hw = float(rng.uniform(3.3, 3.8))
+    col_x = hw
+    x_left = 2 * hw + 0.8
+    left_w = cols_left * width
+    col2_x = x_left + left_w + hw + 0.5
+    x_right = col2_x + hw + 0.5
+    right_w = cols_right * width
+    x_end = (x_right + right_w) if cols_right else (x_left + left_w)
+
+    areas: list[ParkingArea] = []
+
+    def area(x0: float, x1: float, y_top: float, rows: int, cols: int) -> None:
+        y_bot = y_top - rows * depth
+        corners = np.array([[x0, y_top], [x1, y_top], [x1, y_bot], [x0, y_bot]])
+        areas.append(ParkingArea(corners, (rows, cols)))
+
+    spans = [(x_left, x_left + left_w, cols_left)] + ([(x_right, x_end, cols_right)] if cols_right else [])
+    y = 0.5 + depth  # top of the bottom single row
+    for x0, x1, cols in spans:
+        area(x0, x1, y, 1, cols)
+    aisle_y = []
+    for k in range(n_aisles):
+        y_aisle = y + hw
+        aisle_y.append(y_aisle)
+        if k < n_aisles - 1:
+            y = y_aisle + hw + 2 * depth
+            for x0, x1, cols in spans:
+                area(x0, x1, y, 2, cols)
+    top = aisle_y[-1]
+    entrance_x = x_left + float(rng.uniform(3.0, 8.0))
+    top_x0 = entrance_x + hw + 1.0
+    top_cols = int((x_end - top_x0) // width)
+    if top_cols > 2:
+        area(top_x0, top_x0 + top_cols * width, top + hw + depth, 1, top_cols)
+    aisles = [Aisle(np.array([col_x, ya]), np.array([x_end, ya]), hw) for ya in aisle_y]
+    aisles.append(Aisle(np.array([col_x, aisle_y[0]]), np.array([col_x, top]), hw))
+    if cols_right:
+        aisles.append(Aisle(np.array([col2_x, aisle_y[0]]), np.array([col2_x, top]), hw))
+    exit_point = np.array([entrance_x, top + hw + depth + 2.0])
+    aisles.append(Aisle(np.array([entrance_x, top]), exit_point.copy(), hw))
+    return build_lot("generated", areas, aisles, exit_point)
+
+
+def _read_yaml(path: Path) -> dict:
+    import yaml
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise LayoutError(f"{path}: parking map not found") from exc
+    except OSError as exc:
+        raise LayoutError(f"{path}: cannot read the parking map: {exc}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise LayoutError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise LayoutError(f"{path}: expected a mapping with PARKING_AREAS and WAYPOINTS")
+    return data
+
+
+def load_dlp_lot(path: str | Path) -> Lot:
+    """The real DLP lot from the data set's ``parking_map.yml`` (364 spots).
+
+    Areas come from PARKING_AREAS (4 corners TL, TR, BR, BL; ``shape`` [rows, cols]); aisles
+    from the WAYPOINTS segments longer than 4 m (shorter ones are corner-curve helpers); the
+    exit is the outer end of the ``EXT`` segment (the entrance area at x 5-25, y 70-80).
+    """
+    path = Path(path)
+    data = _read_yaml(path)
+    for key in ("PARKING_AREAS", "WAYPOINTS"):
+        if not isinstance(data.get(key), dict):
+            raise LayoutError(f"{path}: missing or malformed {key}")
+    areas: list[ParkingArea] = []
+    for name, entry in data["PARKING_AREAS"].items():
+        try:
+            corners = np.asarray(entry["bounds"], dtype=float)
+            if corners.shape != (4, 2):
+                raise ValueError(f"bounds has shape {corners.shape}, want (4, 2)")
+            for sub in entry["areas"]:
+                rows, cols = (int(v) for v in sub["shape"])
+                if rows <= 0 or cols <= 0:
+                    raise ValueError(f"shape {sub['shape']} is not positive")
+                areas.append(ParkingArea(corners, (rows, cols)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LayoutError(f"{path}: PARKING_AREAS.{name}: {exc}") from exc
+    aisles: list[Aisle] = []
+    exit_point = None
+    for name, entry in data["WAYPOINTS"].items():
+        try:
+            ends = np.asarray(entry["bounds"], dtype=float)
+            if ends.shape != (2, 2):
+                raise ValueError(f"bounds has shape {ends.shape}, want (2, 2)")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LayoutError(f"{path}: WAYPOINTS.{name}: {exc}") from exc
+        if np.hypot(*(ends[1] - ends[0])) < MIN_LANE_SEGMENT_M:
+            continue
+        aisles.append(Aisle(ends[0], ends[1], 3.5))
+        if name == "EXT":
+            exit_point = ends[int(np.argmax(ends[:, 1]))]  # the outer (top) end
+    if exit_point is None:
+        raise LayoutError(f"{path}: WAYPOINTS has no EXT (exit/entrance) segment")
+    lot = build_lot("dlp", areas, aisles, exit_point)
+    if lot.num_spots == 0:
+        raise LayoutError(f"{path}: no parking spot opens onto an aisle")
+    return lot
+
+
+# ----------------------------------------------------------------------------------------------
+# Map polylines
+
+
+def _ring(corners: np.ndarray) -> np.ndarray:
+    return np.concatenate([corners, corners[:1]])
+
+
+def lot_map(
+    lot: Lot, parked_centers: np.ndarray, parked_yaws: np.ndarray, parked_sizes: np.ndarray
+) -> MapPolylines:
+    """Soft: lot boundary, spot lines, aisle centre lines. Hard: walls (with the exit gap) and the
+    footprints of parked vehicles (closed rings), given as centres (P, 2), yaws (P,), sizes (P, 2)."""
+    from pdpp_ros import geometry
+
+    soft: list[np.ndarray] = []
+    hard: list[np.ndarray] = []
+    x0, y0, x1, y1 = lot.bounds
+    soft.append(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]))
+    for area in lot.areas:
+        tl, tr, br, bl = np.asarray(area.corners, float)
+        rows, cols = area.shape
+        for r in range(rows + 1):
+            f = r / rows
+            soft.append(np.stack([tl + (bl - tl) * f, tr + (br - tr) * f]))
+        for c in range(cols + 1):
+            f = c / cols
+            soft.append(np.stack([tl + (tr - tl) * f, bl + (br - bl) * f]))
+    for a in lot.aisles:
+        soft.append(np.stack([a.start, a.end]))
+    # Walls 0.5 m outside the boundary, open where the exit lane leaves the lot.
+    m = 0.5
+    wall = np.array(
+        [[x0 - m, y0 - m], [x1 + m, y0 - m], [x1 + m, y1 + m], [x0 - m, y1 + m], [x0 - m, y0 - m]]
+    )
+    ex = np.clip(lot.exit_point, [x0, y0], [x1, y1])  # where the exit lane crosses the boundary
+    gap = lot.aisles[lot.exit_aisle].half_width + 1.0
+    hard.extend(_cut_gap(wall, ex, gap))
+    if len(parked_centers):
+        corners = geometry.box_corners(parked_centers, parked_yaws, parked_sizes[:, 0], parked_sizes[:, 1])
+        hard.extend(_ring(c) for c in corners)
+    return MapPolylines(soft=soft, hard=hard)
+
+
+def _cut_gap(ring: np.ndarray, center: np.ndarray, half_gap: float) -> list[np.ndarray]:
+    """Split a closed polyline where it passes within ``half_gap`` of ``center`` (the exit)."""
+    from pdpp_ros import geometry
+
+    dense = geometry.resample_polyline(ring, 0.25)
+    keep = np.hypot(*(dense - center).T) > half_gap
+    pieces, current = [], []
+    for p, k in zip(dense, keep, strict=False):
+        if k:
+            current.append(p)
+        elif current:
+            pieces.append(np.array(current))
+            current = []
+    if current:
+        pieces.append(np.array(current))
+    if len(pieces) > 1 and keep[0] and keep[-1]:
+        pieces[0] = np.concatenate([pieces.pop(), pieces[0]])
+    return [geometry.resample_polyline(p, 2.0) if len(p) > 1 else p for p in pieces if len(p) > 1]
+
+
+# ----------------------------------------------------------------------------------------------
+# Routing on the lane graph
+
+
+@dataclass
+class LanePosition:
+    """A point on an aisle's centre line: ``x`` along aisle ``aisle``, travelling ``direction`` (+-1)."""
+
+    aisle: int
+    x: float
+    direction: int
+
+
+def route(
+    lot: Lot,
+    start: LanePosition,
+    goal_aisle: int,
+    goal_x: float,
+    need_before: tuple[float, float] = (0.0, 0.0),
+    turn_room: float = 5.0,
+) -> tuple[list[np.ndarray], int] | None:
+    """Shortest centre-line route from ``start`` to ``goal_x`` on ``goal_aisle`` without U-turns.
+
+    ``need_before`` = (metres of straight aisle needed before the goal when arriving in the
+    aisle's +x direction, the same arriving in -x) for the manoeuvre at the goal; crossings
+    closer than ``turn_room`` ahead of the start are driven straight through. Returns the
+    waypoints (start, nodes..., goal) and the arrival direction, or None when no route exists.
+    """
+    a0 = lot.aisles[start.aisle]
+    d0 = start.direction
+
+    def arrival_ok(x_from: float, direction: int) -> bool:
+        need = need_before[0] if direction > 0 else need_before[1]
+        return (goal_x - x_from) * direction >= need - 1e-6
+
+    best: tuple[float, list[np.ndarray], int] | None = None
+    if goal_aisle == start.aisle and (goal_x - start.x) * d0 > 0 and arrival_ok(start.x, d0):
+        # Direct, unless a node in between would be passed (fine: aisles are straight).
+        best = (abs(goal_x - start.x), [a0.point(start.x), a0.point(goal_x)], d0)
+    # First node ahead on the start aisle.
+    ahead = sorted(
+        (k for k in lot.aisle_nodes[start.aisle] if (a0.along(lot.nodes[k]) - start.x) * d0 > 0.5),
+        key=lambda k: abs(a0.along(lot.nodes[k]) - start.x),
+    )
+    passed: list[int] = []
+    while len(ahead) > 1 and abs(a0.along(lot.nodes[ahead[0]]) - start.x) < turn_room:
+        passed.append(ahead.pop(0))  # too close to turn: go straight through it
+    if ahead:
+        first = ahead[0]
+        d_first = abs(a0.along(lot.nodes[first]) - start.x)
+        came = a0.unit * d0
+        key = (first, tuple(np.round(came, 3)))
+        if key not in lot.route_cache:
+            lot.route_cache[key] = _dijkstra(lot, first, came)
+        dist, prev = lot.route_cache[key]
+        ag = lot.aisles[goal_aisle]
+        for state, (cost, _) in dist.items():
+            node, _dir_key = state
+            if node not in lot.aisle_nodes[goal_aisle]:
+                continue
+            x_n = ag.along(lot.nodes[node])
+            direction = 1 if goal_x > x_n else -1
+            arrive_dir = ag.unit * direction
+            incoming = np.array(_dir_key) if _dir_key is not None else came
+            if incoming @ arrive_dir < -0.5:
+                continue  # a U-turn at the node
+            # No node strictly between the node and the goal (else a shorter state covers it).
+            between = [
+                k
+                for k in lot.aisle_nodes[goal_aisle]
+                if (ag.along(lot.nodes[k]) - x_n) * direction > 0.5
+                and (goal_x - ag.along(lot.nodes[k])) * direction > 0.5
+            ]
+            if between or not arrival_ok(x_n, direction):
+                continue
+            total = d_first + cost + abs(goal_x - x_n)
+            if best is None or total < best[0]:
+                chain = _unwind(prev, state)
+                points = [a0.point(start.x)] + [lot.nodes[k] for k in chain] + [ag.point(goal_x)]
+                best = (total, points, direction)
+    if best is None:
+        return None
+    return best[1], best[2]
+
+
+def _dijkstra(lot: Lot, first: int, came: np.ndarray):
+    """Shortest distances over states (node, incoming direction) from ``first``; no U-turns."""
+    neighbours: dict[int, list[tuple[int, float]]] = {}
+    for ids in lot.aisle_nodes:
+        for u, v in zip(ids[:-1], ids[1:], strict=False):
+            length = float(np.hypot(*(lot.nodes[u] - lot.nodes[v])))
+            if length < 1e-6:
+                continue
+            neighbours.setdefault(u, []).append((v, length))
+            neighbours.setdefault(v, []).append((u, length))
+    start = (first, tuple(np.round(came, 3)))
+    dist: dict = {start: (0.0, None)}
+    prev: dict = {start: None}
+    heap = [(0.0, 0, start)]
+    counter = 1
+    done = set()
+    while heap:
+        cost, _, state = heapq.heappop(heap)
+        if state in done:
+            continue
+        done.add(state)
+        node, incoming = state
+        for nxt, length in sorted(neighbours.get(node, [])):
+            step = (lot.nodes[nxt] - lot.nodes[node]) / length
+            if np.asarray(incoming) @ step < -0.5:
+                continue
+            key = (nxt, tuple(np.round(step, 3)))
+            new = cost + length
+            if key not in dist or new < dist[key][0] - 1e-9:
+                dist[key] = (new, state)
+                prev[key] = state
+                heapq.heappush(heap, (new, counter, key))
+                counter += 1
+    return dist, prev
+
+
+def _unwind(prev: dict, state) -> list[int]:
+    chain = []
+    while state is not None:
+        chain.append(state[0])
+        state = prev[state]
+    return chain[::-1]

@@ -1,0 +1,636 @@
+"""Episodes: a lot, its parked cars, the ego and the other agents with their plans, simulated and
+cut into :class:`~pdpp_ros.schema.Sample` s with counterfactual ego goals.
+
+All random draws happen while the episode is built (one generator per episode, seeded by
+``(seed, episode)``); the world itself is deterministic, so re-simulating a branch with another
+ego goal changes nothing but the ego's plan and what reacts to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pdpp_ros import geometry
+from pdpp_ros.schema import (
+    AgentClass,
+    AgentTracks,
+    DataConfig,
+    MapPolylines,
+    Sample,
+    WorldFrame,
+    build_sample,
+)
+from pdpp_ros.sim.layout import LanePosition, Lot, generate_lot, load_dlp_lot, lot_map, route
+from pdpp_ros.sim.motion import (
+    Path,
+    PathBuilder,
+    PathGeometry,
+    add_route,
+    lane_start,
+    plan_from_spot,
+    plan_to_exit,
+    plan_to_spot,
+)
+from pdpp_ros.sim.world import AgentSpec, Kinematics, Recording, World, WorldState
+
+EGO_ID = 0
+
+
+@dataclass
+class SimConfig:
+    """Traffic and sampling of simulated episodes."""
+
+    sim_dt: float = 0.4  # s per world step for data sets (the bag stream uses 1 / rate)
+    max_episode_s: float = 70.0
+    occupancy: tuple[float, float] = (0.35, 0.9)  # share of spots taken by parked cars
+    arrivals_per_min: tuple[float, float] = (3.0, 9.0)  # vehicles entering the lot
+    initial_movers: tuple[int, int] = (2, 6)  # vehicles already driving at t = 0
+    leavers: float = 3.0  # mean number of parked cars that leave during an episode
+    pedestrians: float = 5.0  # mean number of pedestrians
+    cyclists: float = 0.4  # mean number of cyclists
+    truck_share: float = 0.06
+    reverse_park_share: float = 0.3
+    ego_modes: tuple[float, float, float] = (0.55, 0.3, 0.15)  # park, leave, cruise
+    sample_stride: int = 2  # model steps between samples cut from one episode
+    min_ego_speed: float = 0.5  # m/s at the current step (the ego is a moving vehicle)
+    cf_radius_m: float = 40.0  # alternative goal spots within this distance of the ego
+    exit_goal_share: float = 0.5  # chance that the exit is one of the alternative goals
+    kinematics: Kinematics = field(default_factory=Kinematics)
+    geometry: PathGeometry = field(default_factory=PathGeometry)
+
+
+_DLP_CACHE: dict[str, Lot] = {}
+
+
+def get_lot(dlp_map: str | None, rng: np.random.Generator) -> Lot:
+    """The real DLP lot (cached per process) or a freshly generated one."""
+    if dlp_map is None:
+        return generate_lot(rng)
+    key = str(dlp_map)
+    if key not in _DLP_CACHE:
+        _DLP_CACHE[key] = load_dlp_lot(key)
+    lot = _DLP_CACHE[key]
+    return lot
+
+
+@dataclass
+class Episode:
+    """A built episode: the lot, the static map, the agents, and what the ego's goal is."""
+
+    lot: Lot
+    world_map: MapPolylines
+    specs: list[AgentSpec]
+    free_spots: np.ndarray  # (S,) bool: spots nobody parks in or targets
+    ego_goal: tuple[str, int]  # ("spot", index) or ("exit", -1)
+    duration: float
+    reverse_share: float
+
+
+def _size(rng: np.random.Generator, cls: AgentClass) -> tuple[float, float, float]:
+    """length, width, max speed of a new agent."""
+    if cls == AgentClass.TRUCK_BUS:
+        return rng.uniform(6.5, 8.0), rng.uniform(2.3, 2.5), rng.uniform(2.2, 3.0)
+    if cls == AgentClass.CYCLIST:
+        return rng.uniform(1.7, 1.9), rng.uniform(0.6, 0.7), rng.uniform(3.0, 4.5)
+    if cls == AgentClass.PEDESTRIAN:
+        return 0.5, 0.5, rng.uniform(1.0, 1.5)
+    return rng.uniform(4.2, 5.0), rng.uniform(1.75, 2.0), rng.uniform(2.5, 4.0)
+
+
+class _Planner:
+    """Builds agents' paths on one lot."""
+
+    def __init__(self, lot: Lot, geo: PathGeometry) -> None:
+        self.lot = lot
+        self.geo = geo
+        ea = lot.aisles[lot.exit_aisle]
+        self.enter = LanePosition(lot.exit_aisle, lot.exit_x, 1 if lot.exit_x < ea.length / 2 else -1)
+        self.ped_offset = min(a.half_width for a in lot.aisles) - 0.45
+
+    def to_spot(self, start: LanePosition, spot: int, reverse: bool) -> Path | None:
+        b = PathBuilder()
+        lane_start(self.lot, self.geo, b, start)
+        if not plan_to_spot(self.lot, self.geo, b, start, spot, reverse):
+            return None
+        return b.build()
+
+    def to_exit(self, start: LanePosition, via: tuple[int, float] | None = None) -> Path | None:
+        b = PathBuilder()
+        lane_start(self.lot, self.geo, b, start)
+        if via is not None:
+            found = route(self.lot, start, via[0], via[1])
+            if found is None:
+                return None
+            add_route(b, self.lot, found[0], self.geo.lane_offset, self.geo.corner_radius)
+            start = LanePosition(via[0], via[1], found[1])
+        if not plan_to_exit(self.lot, self.geo, b, start):
+            return None
+        return b.build()
+
+    def leave(self, spot: int, heading: np.ndarray, target_spot: int | None, reverse: bool) -> Path | None:
+        b = PathBuilder()
+
+        def then(builder: PathBuilder, start: LanePosition) -> bool:
+            if target_spot is None:
+                return plan_to_exit(self.lot, self.geo, builder, start)
+            return plan_to_spot(self.lot, self.geo, builder, start, target_spot, reverse)
+
+        if not plan_from_spot(self.lot, self.geo, b, spot, heading, then):
+            return None
+        return b.build()
+
+    def spot_edge(self, spot: int, inset: float = 0.3) -> tuple[int, float, int, np.ndarray]:
+        a = self.lot.aisles[int(self.lot.spot_aisle[spot])]
+        side = int(self.lot.spot_side[spot])
+        x = float(self.lot.spot_x[spot]) + 0.9  # beside the car's corner, not through it
+        return int(self.lot.spot_aisle[spot]), x, side, a.point(x, side * (a.half_width + inset))
+
+    def ped_walk(self, start_spot: int | None, end_spot: int | None, rng: np.random.Generator) -> Path | None:
+        """A pedestrian from a car (or the entrance) to the entrance (or a car), on the aisle edges."""
+        lot, off = self.lot, self.ped_offset
+        b = PathBuilder()
+        if start_spot is not None:
+            aisle_id, x, _, edge = self.spot_edge(start_spot)
+            a = lot.aisles[aisle_id]
+            d = 1 if rng.random() < 0.5 else -1
+            x1 = float(np.clip(x + d * 2.5, 0.5, a.length - 0.5))
+            start = LanePosition(aisle_id, x1, d)
+            b.add(np.stack([edge, a.point(x1, -off, d)]), 1)
+        else:
+            start = self.enter
+            a = lot.aisles[start.aisle]
+            b.add(a.point(start.x, -off, start.direction)[None], 1)
+        if end_spot is None:
+            found = route(lot, start, lot.exit_aisle, lot.exit_x, turn_room=1.5)
+        else:
+            aisle_id, x, _, _ = self.spot_edge(end_spot)
+            found = route(lot, start, aisle_id, x, turn_room=1.5)
+        if found is None:
+            return None
+        add_route(b, lot, found[0], off, self.geo.ped_corner_radius)
+        if end_spot is not None:
+            b.add(np.stack([b.last, self.spot_edge(end_spot)[3]]), 1)
+        return b.build()
+
+    def ped_cross(self, spot: int, rng: np.random.Generator) -> Path | None:
+        """A pedestrian crossing the aisle in front of ``spot`` to the row opposite."""
+        aisle_id, x, side, edge = self.spot_edge(spot)
+        a = self.lot.aisles[aisle_id]
+        x2 = float(np.clip(x + rng.uniform(-6, 6), 0.5, a.length - 0.5))
+        far = a.point(x2, -side * (a.half_width + 0.3))
+        b = PathBuilder()
+        b.add(np.stack([edge, far]), 1)
+        return b.build()
+
+    def random_lane(self, rng: np.random.Generator) -> LanePosition:
+        choices = [k for k in range(len(self.lot.aisles)) if k != self.lot.exit_aisle]
+        k = int(rng.choice(choices))
+        a = self.lot.aisles[k]
+        return LanePosition(
+            k, float(rng.uniform(3.0, max(a.length - 3.0, 3.5))), 1 if rng.random() < 0.5 else -1
+        )
+
+
+def build_episode(
+    seed: int, episode: int, dlp_map: str | None, sim: SimConfig, duration: float | None = None
+) -> Episode | None:
+    """Draw one episode (None when its ego gets no feasible plan)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, episode]))
+    lot = get_lot(dlp_map, rng)
+    planner = _Planner(lot, sim.geometry)
+    n_spots = lot.num_spots
+    occupied = rng.random(n_spots) < rng.uniform(*sim.occupancy)
+    parked_yaw = lot.spot_yaw + np.where(rng.random(n_spots) < 0.3, np.pi, 0.0)  # some parked nose out
+    parked_size = np.stack([rng.uniform(4.2, 5.0, n_spots), rng.uniform(1.75, 1.95, n_spots)], 1)
+    parked_size[:, 0] = np.minimum(parked_size[:, 0], lot.spot_size[:, 0] - 0.6)
+    reserved = np.zeros(n_spots, bool)  # targeted by somebody, or a car that moves
+    specs: list[AgentSpec] = []
+    next_id = [1]
+
+    def free_spot(near: np.ndarray | None = None) -> int | None:
+        pool = np.flatnonzero(~occupied & ~reserved)
+        if len(pool) == 0:
+            return None
+        if near is not None and rng.random() < 0.6:
+            d = np.hypot(*(lot.spot_center[pool] - near).T)
+            pool = pool[np.argsort(d)[: max(8, len(pool) // 6)]]
+        return int(rng.choice(pool))
+
+    def taken_spot() -> int | None:
+        pool = np.flatnonzero(occupied & ~reserved)
+        return int(rng.choice(pool)) if len(pool) else None
+
+    # --- the ego -----------------------------------------------------------------------------
+    mode = int(rng.choice(3, p=np.asarray(sim.ego_modes) / sum(sim.ego_modes)))
+    ego_path, ego_goal, ego_hold, ego_spot_from = None, ("exit", -1), 0.0, None
+    ego_len, ego_wid, ego_vmax = _size(rng, AgentClass.CAR)
+    for _ in range(6):
+        if mode == 0:
+            spot = free_spot()
+            if spot is None:
+                break
+            start = planner.enter if rng.random() < 0.5 else planner.random_lane(rng)
+            ego_path = planner.to_spot(start, spot, rng.random() < sim.reverse_park_share)
+            ego_goal = ("spot", spot)
+        elif mode == 1:
+            spot_from = taken_spot()
+            if spot_from is None:
+                break
+            target = free_spot(lot.spot_center[spot_from]) if rng.random() < 0.3 else None
+            heading = np.array([np.cos(parked_yaw[spot_from]), np.sin(parked_yaw[spot_from])])
+            ego_path = planner.leave(spot_from, heading, target, rng.random() < sim.reverse_park_share)
+            ego_goal = ("spot", target) if target is not None else ("exit", -1)
+            ego_hold = float(rng.uniform(0.0, 1.5))
+            ego_spot_from = spot_from
+        else:
+            start = planner.enter if rng.random() < 0.4 else planner.random_lane(rng)
+            via = planner.random_lane(rng)
+            ego_path = planner.to_exit(start, via=(via.aisle, via.x))
+            ego_goal = ("exit", -1)
+        if ego_path is not None:
+            break
+    if ego_path is None:
+        return None
+    if ego_goal[0] == "spot":
+        reserved[ego_goal[1]] = True
+    if ego_spot_from is not None:
+        reserved[ego_spot_from] = True
+        occupied[ego_spot_from] = False
+    ego_start_speed = 0.0 if mode == 1 else float(min(ego_vmax, 2.5))
+    specs.append(
+        AgentSpec(
+            EGO_ID,
+            int(AgentClass.CAR),
+            ego_len,
+            ego_wid,
+            ego_vmax,
+            ego_path,
+            0.0,
+            ego_hold,
+            False,
+            False,
+            0.0,
+            ego_start_speed,
+        )
+    )
+    if duration is None:
+        duration = float(min(sim.max_episode_s, ego_path.length / 2.0 + ego_hold + 12.0))
+
+    def add(
+        cls: AgentClass,
+        path: Path | None,
+        appear: float = 0.0,
+        hold: float = 0.0,
+        vanish: bool = True,
+        start_speed: float = 0.0,
+        size=None,
+    ) -> None:
+        if path is None:
+            return
+        length, width, vmax = size if size is not None else _size(rng, cls)
+        specs.append(
+            AgentSpec(
+                next_id[0],
+                int(cls),
+                length,
+                width,
+                vmax,
+                path,
+                appear,
+                hold,
+                vanish,
+                cls == AgentClass.PEDESTRIAN,
+                0.0,
+                start_speed,
+            )
+        )
+        next_id[0] += 1
+
+    def vehicle_class() -> AgentClass:
+        return AgentClass.TRUCK_BUS if rng.random() < sim.truck_share else AgentClass.CAR
+
+    # --- vehicles already driving, arriving and leaving ---------------------------------------
+    n_movers = int(rng.integers(sim.initial_movers[0], sim.initial_movers[1] + 1))
+    ego_xy = ego_path.xy[0]
+    for _ in range(n_movers):
+        start = planner.random_lane(rng)
+        if np.hypot(*(lot.aisles[start.aisle].point(start.x) - ego_xy)) < 10.0:
+            continue  # keep clear of the ego's start
+        cls = vehicle_class()
+        if rng.random() < 0.6 and cls == AgentClass.CAR:
+            spot = free_spot(lot.aisles[start.aisle].point(start.x))
+            if spot is None:
+                continue
+            path = planner.to_spot(start, spot, rng.random() < sim.reverse_park_share)
+            if path is not None:
+                reserved[spot] = True
+            add(cls, path, vanish=False, start_speed=2.0)
+        else:
+            via = planner.random_lane(rng)
+            add(cls, planner.to_exit(start, via=(via.aisle, via.x)), start_speed=2.0)
+    rate = rng.uniform(*sim.arrivals_per_min) / 60.0
+    t = float(rng.exponential(1 / rate))
+    while t < duration:
+        cls = vehicle_class()
+        if rng.random() < 0.7 and cls == AgentClass.CAR:
+            spot = free_spot()
+            if spot is not None:
+                path = planner.to_spot(planner.enter, spot, rng.random() < sim.reverse_park_share)
+                if path is not None:
+                    reserved[spot] = True
+                add(cls, path, appear=t, vanish=False, start_speed=2.0)
+        else:
+            via = planner.random_lane(rng)
+            add(cls, planner.to_exit(planner.enter, via=(via.aisle, via.x)), appear=t, start_speed=2.0)
+        t += float(rng.exponential(1 / rate))
+    for _ in range(int(rng.poisson(sim.leavers))):
+        spot = taken_spot()
+        if spot is None:
+            break
+        heading = np.array([np.cos(parked_yaw[spot]), np.sin(parked_yaw[spot])])
+        path = planner.leave(spot, heading, None, False)
+        if path is None:
+            continue
+        reserved[spot] = True
+        occupied[spot] = False
+        size = (float(parked_size[spot, 0]), float(parked_size[spot, 1]), float(rng.uniform(2.5, 4.0)))
+        add(AgentClass.CAR, path, hold=float(rng.uniform(0.0, duration)), size=size)
+    for _ in range(int(rng.poisson(sim.cyclists))):
+        start = planner.enter if rng.random() < 0.5 else planner.random_lane(rng)
+        via = planner.random_lane(rng)
+        appear = float(rng.uniform(0, duration * 0.7)) if start is planner.enter else 0.0
+        add(
+            AgentClass.CYCLIST, planner.to_exit(start, via=(via.aisle, via.x)), appear=appear, start_speed=2.0
+        )
+    # --- pedestrians ---------------------------------------------------------------------------
+    taken = np.flatnonzero(occupied)
+    for _ in range(int(rng.poisson(sim.pedestrians))):
+        if len(taken) == 0:
+            break
+        kind = rng.random()
+        appear = 0.0 if rng.random() < 0.4 else float(rng.uniform(0, duration * 0.8))
+        spot = int(rng.choice(taken))
+        if kind < 0.4:
+            path = planner.ped_walk(spot, None, rng)
+        elif kind < 0.7:
+            path = planner.ped_walk(None, spot, rng)
+        else:
+            path = planner.ped_cross(spot, rng)
+        add(AgentClass.PEDESTRIAN, path, appear=appear, start_speed=1.0)
+
+    world_map = lot_map(lot, lot.spot_center[occupied], parked_yaw[occupied], parked_size[occupied])
+    return Episode(lot, world_map, specs, ~occupied & ~reserved, ego_goal, duration, sim.reverse_park_share)
+
+
+# ----------------------------------------------------------------------------------------------
+# Simulating and cutting samples
+
+
+def _ego_lane(world: World) -> LanePosition | None:
+    """Where the ego is on a straight lane part of its path (None during turns and manoeuvres)."""
+    path = world.paths[0]
+    s = float(world.state.s[0])
+    if s >= path.length - 1e-6:
+        return None
+    idx = int(np.clip(np.searchsorted(path.s, s, side="right") - 1, 0, len(path.s) - 1))
+    aisle = int(path.lane_aisle[idx])
+    if aisle < 0 or (idx + 1 < len(path.s) and path.lane_aisle[idx + 1] != aisle):
+        return None
+    x, y, *_ = world._eval(np.array([0]), np.array([s]))
+    lot_aisle = _LOT_OF_WORLD[id(world)].aisles[aisle]
+    return LanePosition(aisle, lot_aisle.along(np.array([x[0], y[0]])), int(path.lane_dir[idx]))
+
+
+_LOT_OF_WORLD: dict[int, Lot] = {}
+
+
+def _tracks(world: World, xy, yaw, vel, mask, current: int) -> AgentTracks:
+    sizes = np.stack([world.length, world.width], 1)
+    return AgentTracks(world.ids, world.cls, sizes, xy, yaw, vel, mask, current)
+
+
+def _crop_map(world_map: MapPolylines, boxes: dict, center: np.ndarray, radius: float) -> MapPolylines:
+    """Only the polylines whose bounding box comes within ``radius`` of ``center`` (the tiler drops
+    the others anyway; this keeps it fast)."""
+    out = MapPolylines()
+    for name in ("soft", "hard"):
+        lo, hi = boxes[name]
+        if len(lo) == 0:
+            continue
+        gap = np.maximum(np.maximum(lo - center, center - hi), 0.0)
+        near = np.flatnonzero(np.hypot(*gap.T) <= radius + 1.0)
+        setattr(out, name, [getattr(world_map, name)[k] for k in near])
+    return out
+
+
+def _boxes(world_map: MapPolylines) -> dict:
+    out = {}
+    for name in ("soft", "hard"):
+        lines = getattr(world_map, name)
+        lo = np.array([np.min(p, 0) for p in lines]).reshape(-1, 2)
+        hi = np.array([np.max(p, 0) for p in lines]).reshape(-1, 2)
+        out[name] = (lo, hi)
+    return out
+
+
+def episode_samples(
+    seed: int,
+    episode: int,
+    counterfactuals: int,
+    dlp_map: str | None,
+    config: DataConfig,
+    sim: SimConfig | None = None,
+    stats: dict | None = None,
+) -> list[Sample]:
+    """Simulate one episode and cut its samples (each with up to ``counterfactuals`` alternative
+    ego goals and every agent's future under them)."""
+    sim = sim or SimConfig()
+    ep = build_episode(seed, episode, dlp_map, sim)
+    if ep is None:
+        return []
+    substeps = max(int(round(config.dt / sim.sim_dt)), 1)
+    world = World(ep.specs, config.dt / substeps, sim.kinematics)
+    _LOT_OF_WORLD[id(world)] = ep.lot
+    tp, tf = config.past_steps, config.future_steps
+    n_rec = int(ep.duration / config.dt) + 1
+    observations = []
+    snapshots: dict[int, WorldState] = {}
+    lanes: dict[int, LanePosition] = {}
+    for c in range(n_rec):
+        if c >= tp - 1 and (c - (tp - 1)) % sim.sample_stride == 0 and c + tf < n_rec:
+            lane = _ego_lane(world)
+            if lane is not None and world.state.v[0] >= sim.min_ego_speed and world.present()[0]:
+                snapshots[c] = world.state.copy()
+                lanes[c] = lane
+        observations.append(world.observe())
+        for _ in range(substeps):
+            world.step()
+    rec = Recording.stack(observations)
+    boxes = _boxes(ep.world_map)
+    source = "sim-dlp" if dlp_map else "sim"
+    samples = []
+    for c, snap in snapshots.items():
+        sl = slice(c - tp + 1, c + tf + 1)
+        tracks = _tracks(world, rec.xy[:, sl], rec.yaw[:, sl], rec.velocity[:, sl], rec.mask[:, sl], tp - 1)
+        if not tracks.mask[0].all():
+            continue
+        goals, cf_tracks = [], []
+        if counterfactuals > 0:
+            rng = np.random.default_rng(np.random.SeedSequence([seed, episode, c]))
+            alternatives = _alternative_goals(ep, world, lanes[c], rec.xy[0, c], counterfactuals, sim, rng)
+            if alternatives:
+                # All alternative goals are simulated at once, as independent copies of the scene.
+                branched = world.branches(snap, [path for _, path in alternatives])
+                cf = Recording.stack(branched.run(tf * substeps, substeps)[1:])
+                n = world.num_agents
+                for b, (goal_xy, _) in enumerate(alternatives):
+                    rows = slice(b * n, (b + 1) * n)
+                    xy = np.concatenate([tracks.xy[:, :tp], cf.xy[rows]], 1)
+                    yaw = np.concatenate([tracks.yaw[:, :tp], cf.yaw[rows]], 1)
+                    vel = np.concatenate([tracks.velocity[:, :tp], cf.velocity[rows]], 1)
+                    mask = np.concatenate([tracks.mask[:, :tp], cf.mask[rows]], 1)
+                    cf_tracks.append(_tracks(world, xy, yaw, vel, mask, tp - 1))
+                    goals.append(goal_xy)
+        origin = rec.xy[0, c]
+        local_map = _crop_map(ep.world_map, boxes, origin, config.map_radius_m)
+        sample = build_sample(
+            tracks,
+            0,
+            local_map,
+            config,
+            source=source,
+            scene_id=f"{source}-{seed}-{episode}",
+            time=float(rec.t[c]),
+            cf_goals_world=np.array(goals) if goals else None,
+            cf_tracks=cf_tracks or None,
+        )
+        samples.append(sample)
+        if stats is not None and len(goals):
+            stats.setdefault("reacting", 0)
+            stats["reacting"] += int(_reacts(sample))
+    _LOT_OF_WORLD.pop(id(world), None)
+    return samples
+
+
+def _reacts(sample: Sample, threshold: float = 0.2) -> bool:
+    """Whether some other agent's future differs by more than ``threshold`` m between the factual
+    and a counterfactual ego goal."""
+    if sample.cf_goals.shape[0] == 0 or sample.num_agents < 2:
+        return False
+    both = sample.cf_future_mask[:, 1:] & sample.future_mask[None, 1:]
+    delta = sample.cf_future[:, 1:, :, :2] - sample.future[None, 1:, :, :2]  # (K, N-1, T_f, 2)
+    diff = np.hypot(delta[..., 0], delta[..., 1])
+    return bool((np.where(both, diff, 0.0) > threshold).any())
+
+
+def _alternative_goals(
+    ep: Episode,
+    world: World,
+    lane: LanePosition,
+    ego_xy: np.ndarray,
+    k: int,
+    sim: SimConfig,
+    rng: np.random.Generator,
+) -> list[tuple[np.ndarray, Path]]:
+    """Up to ``k`` other ego goals (free spots near the ego, the exit) with paths from its pose."""
+    lot = ep.lot
+    planner = _Planner(lot, sim.geometry)
+    candidates: list[tuple[np.ndarray, Path]] = []
+    if ep.ego_goal[0] != "exit" and rng.random() < sim.exit_goal_share:
+        path = planner.to_exit(lane)
+        if path is not None:
+            candidates.append((lot.exit_point.copy(), path))
+    free = np.flatnonzero(ep.free_spots)
+    if len(free):
+        d = np.hypot(*(lot.spot_center[free] - ego_xy).T)
+        order = free[np.argsort(d, kind="stable")]
+        order = order[d[np.argsort(d, kind="stable")] <= sim.cf_radius_m][: 3 * k]
+        picks = rng.permutation(order)
+        for spot in picks:
+            if len(candidates) >= k:
+                break
+            path = planner.to_spot(lane, int(spot), rng.random() < sim.reverse_park_share)
+            if path is not None:
+                candidates.append((lot.spot_center[int(spot)].copy(), path))
+    return candidates[:k]
+
+
+# ----------------------------------------------------------------------------------------------
+# A continuous stream (for bags)
+
+
+def stream(
+    seconds: float, seed: int, dlp_map: str | None, rate_hz: float, sim: SimConfig | None = None
+) -> tuple[MapPolylines, list[WorldFrame]]:
+    """One long episode observed at ``rate_hz``; the ego gets a new goal whenever it arrives."""
+    sim = sim or SimConfig()
+    ep = build_episode(seed, 0, dlp_map, sim, duration=seconds)
+    if ep is None:
+        raise RuntimeError(f"seed {seed}: the ego got no feasible plan")
+    world = World(ep.specs, 1.0 / rate_hz, sim.kinematics)
+    planner = _Planner(ep.lot, sim.geometry)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 1_000_003]))
+    n = int(round(seconds * rate_hz))
+    frames: list[WorldFrame] = []
+    parked_since = None
+    free = ep.free_spots.copy()
+    for k in range(n):
+        obs = world.observe()
+        rows = np.flatnonzero(obs.present)
+        ego_row = int(np.flatnonzero(rows == 0)[0]) if 0 in rows else -1
+        if ego_row >= 0:
+            frames.append(
+                WorldFrame(
+                    stamp=k / rate_hz,
+                    ids=world.ids[rows].copy(),
+                    classes=world.cls[rows].copy(),
+                    xy=obs.xy[rows],
+                    yaw=obs.yaw[rows],
+                    velocity=obs.velocity[rows],
+                    sizes=np.stack([world.length[rows], world.width[rows]], 1),
+                    ego_row=ego_row,
+                )
+            )
+        # The ego never leaves: when its plan ends it waits, then leaves for another spot.
+        if world.state.s[0] >= world.plen[0] - 1e-6:
+            parked_since = world.state.t if parked_since is None else parked_since
+            if world.state.t - parked_since > 3.0:
+                path = _next_ego_plan(ep, world, planner, free, rng)
+                if path is not None:
+                    world.set_path(0, path, 0.0)
+                    world.hold[0] = 0.0
+                parked_since = None
+        world.step()
+    return ep.world_map, frames
+
+
+def _next_ego_plan(ep: Episode, world: World, planner: _Planner, free: np.ndarray, rng) -> Path | None:
+    lot = ep.lot
+    obs = world.observe()
+    xy, yaw = obs.xy[0], obs.yaw[0]
+    d = np.hypot(*(lot.spot_center - xy).T)
+    here = int(np.argmin(d))
+    pool = np.flatnonzero(free)
+    for _ in range(8):
+        if len(pool) == 0:
+            return None
+        target = int(rng.choice(pool))
+        if d[here] < 1.0:
+            path = planner.leave(here, np.array([np.cos(yaw), np.sin(yaw)]), target, rng.random() < 0.3)
+        else:  # at the exit: come back in
+            path = None
+            world.state.gone[0] = False
+            path = planner.to_spot(planner.enter, target, rng.random() < 0.3)
+        if path is not None:
+            free[target] = False
+            if d[here] < 1.0:
+                free[here] = True
+            return path
+    return None
+
+
+def geometry_check_boxes(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Corners (..., 4, 2) of agent boxes (a small helper the tests share)."""
+    return geometry.box_corners(xy, yaw, size[..., 0], size[..., 1])

@@ -1,0 +1,418 @@
+"""The reactive multi-agent world: every agent follows its path by arc length under the same rules.
+
+Longitudinal model (all agents): speed along the path with acceleration and braking limits,
+a lateral-acceleration limit on the path's curvature, stops at cusps (gear changes) and at the
+path's end, and gaps to whatever is in the path ahead. Other agents are seen as discs (three
+along a vehicle, one for a pedestrian) now and where they will be 1 s and 2 s ahead on their
+own paths. An agent in the path now is always respected; an agent predicted to cross it is
+yielded to unless both paths conflict and this agent is the nearer one to the conflict (ties:
+the lower id goes first). Pedestrians also step aside for approaching vehicles. Vectorised
+over agents with numpy; deterministic (no random numbers are drawn while stepping).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pdpp_ros.sim.motion import Path
+
+
+@dataclass
+class Kinematics:
+    """Speed, acceleration and reaction limits (SI units; parking-lot speeds)."""
+
+    accel_max: float = 1.5  # m/s^2, vehicles
+    brake_comfort: float = 1.5  # m/s^2, planned stops
+    brake_max: float = 4.0  # m/s^2, for agents that appear in the path
+    lat_accel_max: float = 1.0  # m/s^2 on curves: v <= sqrt(a / kappa)
+    reverse_speed: float = 1.2  # m/s
+    ped_accel_max: float = 1.0
+    speed_lag_s: float = 0.6  # time constant of the speed controller
+    probe_count: int = 18
+    vehicle_probe_spacing: float = 0.7  # m: the path is checked 0 .. 12 m ahead of the bumper
+    ped_probe_spacing: float = 0.3
+    vehicle_margin: float = 0.25  # lateral clearance added to the widths in the path check
+    ped_margin: float = 0.1
+    min_gap: float = 1.0  # m kept to the agent ahead at standstill
+    time_gap: float = 0.6  # s of extra gap per m/s
+    ped_radius: float = 0.35
+    lookahead_s: tuple[float, float] = (1.0, 2.0)  # where others are predicted on their paths
+    step_aside_m: float = 0.7
+    step_aside_rate: float = 0.6  # m/s
+    step_aside_range_m: float = 3.0
+
+
+@dataclass
+class AgentSpec:
+    """What does not change while simulating: class, size, speeds, timing, the path."""
+
+    agent_id: int
+    cls: int
+    length: float
+    width: float
+    max_speed: float
+    path: Path
+    appear_at: float = 0.0  # s; before this the agent is not in the scene
+    hold_until: float = 0.0  # s; present but waiting (a parked car about to leave)
+    vanish_at_end: bool = False  # leaves the scene at the end of its path (exit, into a car)
+    is_pedestrian: bool = False
+    start_s: float = 0.0
+    start_speed: float = 0.0
+
+
+@dataclass
+class WorldState:
+    """The part of the world that changes; copied for counterfactual branches."""
+
+    t: float
+    s: np.ndarray  # (A,) arc length along each path
+    v: np.ndarray  # (A,) speed along the path, >= 0
+    lat: np.ndarray  # (A,) pedestrians' sideways offset from their path
+    lat_rate: np.ndarray  # (A,)
+    appear: np.ndarray  # (A,) appearance times (entrances postpone them while blocked)
+    gone: np.ndarray  # (A,) bool
+
+    def copy(self) -> WorldState:
+        return WorldState(
+            self.t,
+            self.s.copy(),
+            self.v.copy(),
+            self.lat.copy(),
+            self.lat_rate.copy(),
+            self.appear.copy(),
+            self.gone.copy(),
+        )
+
+
+@dataclass
+class Observation:
+    """All agents at one instant: xy (A, 2), yaw (A,), velocity (A, 2), present (A,) bool."""
+
+    t: float
+    xy: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    present: np.ndarray
+
+
+class World:
+    """Agents (row order = ``specs`` order; row 0 is the ego) stepped with a fixed ``dt``."""
+
+    def __init__(self, specs: list[AgentSpec], dt: float, kin: Kinematics | None = None) -> None:
+        self.specs = specs
+        self.dt = float(dt)
+        self.kin = kin or Kinematics()
+        n = len(specs)
+        self.ids = np.array([a.agent_id for a in specs], np.int64)
+        self.cls = np.array([a.cls for a in specs], np.int64)
+        self.length = np.array([a.length for a in specs], float)
+        self.width = np.array([a.width for a in specs], float)
+        self.vmax = np.array([a.max_speed for a in specs], float)
+        self.is_ped = np.array([a.is_pedestrian for a in specs], bool)
+        self.hold = np.array([a.hold_until for a in specs], float)
+        self.vanish = np.array([a.vanish_at_end for a in specs], bool)
+        self.paths: list[Path] = [a.path for a in specs]
+        self._index_paths()
+        self.state = WorldState(
+            t=0.0,
+            s=np.array([a.start_s for a in specs], float),
+            v=np.array([a.start_speed for a in specs], float),
+            lat=np.zeros(n),
+            lat_rate=np.zeros(n),
+            appear=np.array([a.appear_at for a in specs], float),
+            gone=np.zeros(n, bool),
+        )
+        self.entrance_blocking = np.array([a.appear_at > 0 and not a.is_pedestrian for a in specs], bool)
+        self.branch = np.zeros(n, np.int64)  # copies of the scene in one world never interact
+        self.num_agents = n
+
+    def branches(self, state: WorldState, ego_paths: list[Path]) -> World:
+        """``len(ego_paths)`` copies of this world at ``state``, stepped together but independent,
+        copy ``b`` with the ego (row 0) on ``ego_paths[b]`` from its start. Row ``r`` of copy ``b``
+        is row ``b * num_agents + r``."""
+        k, n = len(ego_paths), self.num_agents
+        w = World.__new__(World)
+        w.specs, w.dt, w.kin, w.num_agents = self.specs, self.dt, self.kin, n * k
+        for name in (
+            "ids",
+            "cls",
+            "length",
+            "width",
+            "vmax",
+            "is_ped",
+            "hold",
+            "vanish",
+            "entrance_blocking",
+        ):
+            setattr(w, name, np.tile(getattr(self, name), k))
+        w.branch = np.repeat(np.arange(k), n)
+        w.paths = [p for ego in ego_paths for p in [ego, *self.paths[1:]]]
+        w._index_paths()
+        s = np.tile(state.s, k)
+        s[::n] = 0.0
+        w.state = WorldState(
+            state.t,
+            s,
+            np.tile(state.v, k),
+            np.tile(state.lat, k),
+            np.tile(state.lat_rate, k),
+            np.tile(state.appear, k),
+            np.tile(state.gone, k),
+        )
+        return w
+
+    # -- paths --------------------------------------------------------------------------------
+
+    def _index_paths(self) -> None:
+        """Concatenate all paths so one ``np.interp`` evaluates every agent at once."""
+        gap = 10.0
+        lengths = np.array([p.length for p in self.paths])
+        self.plen = lengths
+        self.base = np.concatenate([[0.0], np.cumsum(lengths + gap)[:-1]])
+        self.G = np.concatenate([p.s + b for p, b in zip(self.paths, self.base, strict=False)])
+        self.PX = np.concatenate([p.xy[:, 0] for p in self.paths])
+        self.PY = np.concatenate([p.xy[:, 1] for p in self.paths])
+        self.HX = np.concatenate([p.heading[:, 0] for p in self.paths])
+        self.HY = np.concatenate([p.heading[:, 1] for p in self.paths])
+        self.K = np.concatenate([p.kappa for p in self.paths])
+        self.GEAR = np.concatenate([p.gear for p in self.paths]).astype(float)
+        cusps = [np.append(p.cusps(), p.length) for p in self.paths]
+        width = max(len(c) for c in cusps)
+        self.stops = np.full((len(self.paths), width), np.inf)
+        for i, c in enumerate(cusps):
+            self.stops[i, : len(c)] = c
+
+    def set_path(self, row: int, path: Path, s: float = 0.0) -> None:
+        """Give agent ``row`` a new path, continuing from arc ``s`` on it (counterfactual goals)."""
+        self.paths[row] = path
+        self._index_paths()
+        self.state.s[row] = s
+
+    def _eval(self, rows: np.ndarray, s: np.ndarray):
+        g = self.base[rows] + np.clip(s, 0.0, self.plen[rows])
+        x = np.interp(g, self.G, self.PX)
+        y = np.interp(g, self.G, self.PY)
+        hx = np.interp(g, self.G, self.HX)
+        hy = np.interp(g, self.G, self.HY)
+        norm = np.maximum(np.hypot(hx, hy), 1e-9)
+        return x, y, hx / norm, hy / norm, g
+
+    # -- observation --------------------------------------------------------------------------
+
+    def present(self) -> np.ndarray:
+        return (self.state.t + 1e-9 >= self.state.appear) & ~self.state.gone
+
+    def observe(self) -> Observation:
+        st = self.state
+        rows = np.arange(self.num_agents)
+        x, y, hx, hy, g = self._eval(rows, st.s)
+        gear = np.interp(g, self.G, self.GEAR)
+        gear = np.where(gear >= 0, 1.0, -1.0)
+        # Pedestrians: offset sideways (left of the heading) by ``lat``.
+        x = x - hy * st.lat
+        y = y + hx * st.lat
+        moving = (st.v > 0) & (st.s < self.plen)
+        vx = np.where(moving, st.v * hx * gear, 0.0) - hy * st.lat_rate
+        vy = np.where(moving, st.v * hy * gear, 0.0) + hx * st.lat_rate
+        yaw = np.arctan2(hy, hx)
+        return Observation(st.t, np.stack([x, y], -1), yaw, np.stack([vx, vy], -1), self.present())
+
+    # -- one step -----------------------------------------------------------------------------
+
+    def step(self) -> None:
+        st, kin, dt = self.state, self.kin, self.dt
+        present = self.present()
+        # Entrances: a vehicle due to enter waits while its start is blocked.
+        due = self.entrance_blocking & ~present & ~st.gone & (st.t + dt + 1e-9 >= st.appear)
+        obs_rows = np.flatnonzero(present)
+        if due.any() and len(obs_rows):
+            x0, y0, *_ = self._eval(np.flatnonzero(due), st.s[due])
+            ox, oy, *_ = self._eval(obs_rows, st.s[obs_rows])
+            same = self.branch[due][:, None] == self.branch[obs_rows][None]
+            blocked = ((np.hypot(x0[:, None] - ox[None], y0[:, None] - oy[None]) < 8.0) & same).any(1)
+            st.appear[np.flatnonzero(due)[blocked]] = st.t + 2 * dt
+        active = present & (st.t + 1e-9 >= self.hold) & (st.s < self.plen - 1e-6)
+        act = np.flatnonzero(active)
+        if len(act) and len(obs_rows):
+            v_target, hard_room, aside = self._targets(act, obs_rows)
+        else:
+            v_target = np.zeros(len(act))
+            hard_room = np.full(len(act), np.inf)
+            aside = np.zeros(len(act))
+        if len(act):
+            v = st.v[act]
+            ped = self.is_ped[act]
+            acc_max = np.where(ped, kin.ped_accel_max, kin.accel_max)
+            a = np.clip((v_target - v) / kin.speed_lag_s, -kin.brake_max, acc_max)
+            v_new = np.maximum(v + a * dt, 0.0)
+            ds = 0.5 * (v + v_new) * dt
+            # Never run into something in the path now, nor past the next stop.
+            s = st.s[act]
+            nxt = self._next_stop(act, s)
+            limit = np.minimum(nxt - s, np.maximum(hard_room, 0.0))
+            over = ds > limit
+            ds = np.where(over, limit, ds)
+            v_new = np.where(
+                over, np.minimum(v_new, 2 * np.maximum(limit, 0.0) / dt - v).clip(min=0.0), v_new
+            )
+            s_new = s + ds
+            at_stop = s_new >= nxt - 1e-3
+            s_new = np.where(at_stop, np.maximum(s_new, nxt), s_new)
+            v_new = np.where(at_stop & (nxt < self.plen[act] - 1e-6), 0.0, v_new)
+            st.s[act] = s_new
+            st.v[act] = v_new
+            # Pedestrians step aside at a limited rate.
+            rate = np.clip((aside - st.lat[act]) / dt, -kin.step_aside_rate, kin.step_aside_rate)
+            rate = np.where(ped, rate, 0.0)
+            st.lat[act] = st.lat[act] + rate * dt
+            st.lat_rate[act] = rate
+        idle = present & ~active
+        st.v[idle] = 0.0
+        st.lat_rate[idle] = 0.0
+        finished = present & self.vanish & (st.s >= self.plen - 1e-6)
+        st.gone |= finished
+        st.t = st.t + dt
+
+    def _next_stop(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
+        stops = self.stops[rows]
+        ahead = np.where(stops > s[:, None] + 1e-3, stops, np.inf)
+        return np.minimum(ahead.min(1), self.plen[rows])
+
+    def _targets(self, act: np.ndarray, obs: np.ndarray):
+        """Speed targets (len(act),), the free distance to bodies in the path now, and the
+        pedestrians' sideways targets."""
+        st, kin = self.state, self.kin
+        n_obs = len(obs)
+        # Bodies of every present agent as discs: 3 now (+ 2 predicted centres for movers).
+        ox, oy, ohx, ohy, og = self._eval(obs, st.s[obs])
+        ogear = np.where(np.interp(og, self.G, self.GEAR) >= 0, 1.0, -1.0)
+        olat = st.lat[obs]
+        ox, oy = ox - ohy * olat, oy + ohx * olat
+        o_ped = self.is_ped[obs]
+        half = np.maximum(self.length[obs] - self.width[obs], 0.0) / 2
+        offs = np.stack([-half, np.zeros_like(half), half], 1)  # (O, 3)
+        rad = np.where(o_ped, kin.ped_radius, self.width[obs] / 2)
+        o_next = self._next_stop(obs, st.s[obs])
+        moving = (st.v[obs] > 0.3) & (st.s[obs] < self.plen[obs]) & (st.t >= self.hold[obs])
+        taus = np.asarray(kin.lookahead_s, float)
+        ps = np.minimum(st.s[obs][:, None] + st.v[obs][:, None] * taus[None], o_next[:, None])  # (O, 2)
+        prx, pry, *_ = self._eval(np.repeat(obs, len(taus)), ps.ravel())
+        nan = np.where(moving, 0.0, np.nan)[:, None]
+        disc_x = np.concatenate([ox[:, None] + ohx[:, None] * offs, prx.reshape(ps.shape) + nan], 1)  # (O, 5)
+        disc_y = np.concatenate([oy[:, None] + ohy[:, None] * offs, pry.reshape(ps.shape) + nan], 1)
+        # The active agents are a subset of the present ones.
+        ai = np.searchsorted(obs, act)
+        ped = o_ped[ai]
+        s_act = st.s[act]
+        a_x, a_y, a_hx, a_hy, a_gear = (
+            ox[ai] + ohy[ai] * olat[ai],
+            oy[ai] - ohx[ai] * olat[ai],
+            ohx[ai],
+            ohy[ai],
+            ogear[ai],
+        )
+        spacing = np.where(ped, kin.ped_probe_spacing, kin.vehicle_probe_spacing)
+        dk = spacing[:, None] * np.arange(kin.probe_count)[None]  # (I, K)
+        front = np.where(ped, 0.0, self.length[act] / 2)
+        nxt = o_next[ai]
+        reach = front + dk[:, -1]
+        # Candidate pairs: only agents that can be within reach of the probes.
+        sep = np.hypot(a_x[:, None] - ox[None], a_y[:, None] - oy[None])
+        near = sep < reach[:, None] + self.length[obs][None] / 2 + st.v[obs][None] * taus[-1] + 1.0
+        near &= ai[:, None] != np.arange(n_obs)[None]
+        near &= self.branch[act][:, None] == self.branch[obs][None]
+        near &= ~(ped[:, None] & o_ped[None])  # pedestrians do not block pedestrians
+        pi, pj = np.nonzero(near)
+        d_cur = np.full((len(act), n_obs), np.inf)
+        d_pred = np.full((len(act), n_obs), np.inf)
+        probe_s = s_act[:, None] + front[:, None] + dk
+        valid = probe_s <= nxt[:, None] + front[:, None] + 1e-6
+        if len(pi):
+            rows_i = np.unique(pi)
+            sel = np.zeros(len(act), np.int64)
+            sel[rows_i] = np.arange(len(rows_i))
+            px, py, *_ = self._eval(np.repeat(act[rows_i], kin.probe_count), probe_s[rows_i].ravel())
+            px = px.reshape(len(rows_i), -1)[sel[pi]]  # (P, K)
+            py = py.reshape(len(rows_i), -1)[sel[pi]]
+            margin = np.where(ped, kin.ped_margin, kin.vehicle_margin)
+            body = np.where(ped, kin.ped_radius, self.width[act] / 2) + margin
+            thr2 = ((body[pi] + rad[pj]) ** 2)[:, None, None]
+            d2 = (px[:, :, None] - disc_x[pj][:, None]) ** 2 + (py[:, :, None] - disc_y[pj][:, None]) ** 2
+            hit = (d2 < thr2) & valid[pi][:, :, None]
+            first = np.where(hit, dk[pi][:, :, None], np.inf).min(1)  # (P, 5)
+            d_cur[pi, pj] = first[:, :3].min(1)
+            d_pred[pi, pj] = first[:, 3:].min(1)
+        # Conflict resolution: a predicted crossing is yielded to unless this agent is nearer.
+        d_any = np.minimum(d_cur, d_pred)
+        big = np.full((n_obs, n_obs), np.inf)
+        big[ai] = d_any
+        other_d = big[:, ai].T  # (I, O): how far the other is from us along its path
+        mutual = np.isfinite(other_d) & np.isfinite(d_any)
+        goes_first = (d_any < other_d) | ((d_any == other_d) & (act[:, None] < obs[None, :]))
+        d_pred = np.where(mutual & goes_first, np.inf, d_pred)
+        # Speed of what is ahead along our motion (for following a moving agent).
+        m_ax, m_ay = a_hx * a_gear, a_hy * a_gear
+        vel_o = st.v[obs] * moving
+        v_along = np.maximum(
+            m_ax[:, None] * (ohx * ogear * vel_o)[None] + m_ay[:, None] * (ohy * ogear * vel_o)[None], 0.0
+        )
+        gap = kin.min_gap * np.where(ped, 0.5, 1.0) + kin.time_gap * st.v[act] * ~ped
+        brake = kin.brake_comfort
+        room_cur = d_cur - gap[:, None]
+        v_cur = np.where(room_cur <= 0, 0.0, v_along + np.sqrt(2 * brake * np.maximum(room_cur, 0.0)))
+        v_pred = np.sqrt(2 * brake * np.maximum(d_pred - gap[:, None], 0.0))
+        v_obst = np.minimum(v_cur.min(1), v_pred.min(1))
+        # Path limits: speed, reversing, curvature ahead, the next stop.
+        v_lim = np.where(a_gear < 0, np.minimum(self.vmax[act], kin.reverse_speed), self.vmax[act])
+        g_probe = self.base[act][:, None] + np.minimum(probe_s, self.plen[act][:, None])
+        kappa = np.interp(g_probe, self.G, self.K)
+        v_curve = np.sqrt(kin.lat_accel_max / np.maximum(kappa, 1e-3) + 2 * brake * dk)
+        v_curve = np.where(valid & ~ped[:, None], v_curve, np.inf).min(1)
+        v_stop = np.sqrt(2 * brake * np.maximum(nxt - s_act, 0.0))
+        v_target = np.minimum(np.minimum(v_lim, v_curve), np.minimum(v_stop, v_obst))
+        hard_room = (d_cur - 0.3).min(1)
+        # Pedestrians step aside (to their right) for vehicles near them now or soon.
+        aside = np.zeros(len(act))
+        if ped.any():
+            veh = ~o_ped & moving
+            if veh.any():
+                pk = np.flatnonzero(ped)
+                d = np.hypot(a_x[pk, None, None] - disc_x[veh][None], a_y[pk, None, None] - disc_y[veh][None])
+                close = np.nan_to_num(d, nan=np.inf).min(axis=(1, 2)) < kin.step_aside_range_m
+                aside[pk] = np.where(close, -kin.step_aside_m, 0.0)
+        return v_target, hard_room, aside
+
+    # -- running ------------------------------------------------------------------------------
+
+    def run(self, steps: int, record_every: int) -> list[Observation]:
+        """Advance ``steps`` steps, observing before the first and after every ``record_every``."""
+        out = [self.observe()]
+        for k in range(1, steps + 1):
+            self.step()
+            if k % record_every == 0:
+                out.append(self.observe())
+        return out
+
+
+@dataclass
+class Recording:
+    """Observations stacked over time: xy (A, T, 2), yaw (A, T), velocity (A, T, 2), mask (A, T)."""
+
+    t: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    mask: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    @staticmethod
+    def stack(observations: list[Observation]) -> Recording:
+        return Recording(
+            t=np.array([o.t for o in observations]),
+            xy=np.stack([o.xy for o in observations], 1),
+            yaw=np.stack([o.yaw for o in observations], 1),
+            velocity=np.stack([o.velocity for o in observations], 1),
+            mask=np.stack([o.present for o in observations], 1),
+        )
