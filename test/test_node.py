@@ -1,0 +1,227 @@
+"""The node on a real graph: ``pdpp-predictor`` as its own process (own ROS domain), fed a
+simulated scene by this test's publishers; every contract rule is checked on what comes out,
+a planner-style query gets its answer, and the predictions equal the offline pipeline's."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from test_node_helpers import REPO, Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
+
+from pdpp_ros.ros import bags, convert
+from pdpp_ros.ros.history import EgoState, TrackRows
+from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
+
+EGO_ID = 7
+RATE_HZ = 10.0
+SCENE_TYPES = {
+    "intention": 2,
+    "intention_prob": 7,
+    "scene": 2,
+    "scene_prob": 7,
+    "id": 6,
+    "step": 2,
+    "t": 7,
+    "x": 7,
+    "y": 7,
+    "yaw": 7,
+}
+QUERY_STAMP = (4321, 123_000_000)
+QUERY_ENDS = np.array([[12.0, 1.0], [6.0, -5.0], [3.0, 6.0]])
+
+
+def with_ego_row(rows: TrackRows, ego: EgoState) -> TrackRows:
+    """The tracker also reports the ego (id = EGO_ID): the node must ignore that row."""
+    extra = TrackRows(
+        ids=np.array([EGO_ID]),
+        classes=np.array([1]),
+        xy=np.array([[ego.x, ego.y]]),
+        yaw=np.array([ego.yaw]),
+        velocity=np.array([[ego.vx, ego.vy]]),
+        sizes=np.array([[4.6, 1.9]]),
+    )
+    return TrackRows(
+        *(np.concatenate([getattr(rows, f), getattr(extra, f)]) for f in rows.__dataclass_fields__)
+    )
+
+
+def frame_inputs(frame):
+    e = frame.ego_row
+    ego = EgoState(*frame.xy[e], frame.yaw[e], *frame.velocity[e])
+    return with_ego_row(bags._frame_rows(frame), ego), ego
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("node")
+    model = save_tiny_model(tmp / "tiny.pt")
+    world_map, frames = straight_stream(seconds=5.0, rate_hz=RATE_HZ, agents=6, seed=11)
+    dom = domain_id(1)
+    params = {"model": str(model), "ego_id": EGO_ID, "diagnostics_period_s": 0.2, "max_agents": 16}
+    extra = ["--params-file", str(REPO / "config" / "pdpp_predictor.yaml")]
+    # The YAML gives the defaults; -p values given before it would be overridden, so pass them after.
+    with NodeProcess(dom, {}, tmp / "node.log", extra_args=extra + _p(params)) as node:
+        graph = Graph(dom)
+        try:
+            assert graph.wait_for_node(40.0), node.log()
+            graph.pub_map.publish(convert.map_to_markers(world_map, frames[0].stamp, "map"))
+            graph.spin_for(0.2)
+            odom_stamps = []
+            for f in frames:
+                rows, ego = frame_inputs(f)
+                graph.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", rows))
+                graph.spin_for(0.03)  # tracks before odometry, as the offline replay feeds them
+                odo = convert.ego_to_odometry(f.stamp, "map", "base_link", ego)
+                graph.pub_ego.publish(odo)
+                odom_stamps.append(convert.to_nsec(odo.header.stamp))
+                graph.spin_for(0.06)
+            expected = int(5.0 * 2.5) - 2
+            graph.spin_until(lambda: len(graph.received["whatif"]) >= expected, 20.0)
+            query = convert.endpoints_to_poses(0.0, "map", QUERY_ENDS)
+            query.header.stamp.sec, query.header.stamp.nanosec = QUERY_STAMP
+            graph.pub_query.publish(query)
+            graph.spin_until(lambda: graph.received["query_result"], 20.0)
+            graph.spin_for(0.5)  # a fresh diagnostics message after the last prediction
+            yield {
+                "graph": graph,
+                "frames": frames,
+                "map": world_map,
+                "model": model,
+                "odom_stamps": odom_stamps,
+                "log": node.log,
+                "alive": node.alive(),
+            }
+        finally:
+            graph.close()
+
+
+def _p(params: dict) -> list[str]:
+    out = []
+    for k, v in params.items():
+        out += ["-p", f"{k}:={v}"]
+    return out
+
+
+def decode(msg) -> dict[str, np.ndarray]:
+    return convert.cloud_fields(msg)
+
+
+def test_outputs_follow_the_contract(run) -> None:
+    g = run["graph"]
+    assert run["alive"], run["log"]()
+    whatifs, intents = g.received["whatif"], g.received["intentions"]
+    assert len(whatifs) >= 8, f"only {len(whatifs)} predictions\n{run['log']()}"
+    stamps = [convert.to_nsec(m.header.stamp) for m in whatifs]
+    assert set(stamps) <= set(run["odom_stamps"])  # stamp = the odometry that triggered it
+    assert (np.diff(stamps) >= 0.4e9 - 1e3).all()  # max_rate_hz = 2.5 on the stamps
+    by_stamp = {convert.to_nsec(m.header.stamp): m for m in intents}
+    for msg in whatifs:
+        assert msg.header.frame_id == "map" and msg.height == 1
+        assert {f.name: f.datatype for f in msg.fields} == SCENE_TYPES
+        rows = decode(msg)
+        n_int, n_scene = int(rows["intention"].max()) + 1, int(rows["scene"].max()) + 1
+        ids = np.unique(rows["id"])
+        assert EGO_ID in ids and len(ids) == 7  # ego + 6 agents, the tracker's ego row ignored
+        assert (n_int, n_scene) == (6, 6)
+        assert msg.width == n_int * n_scene * len(ids) * 10
+        combos = set(zip(rows["intention"], rows["scene"], rows["id"], rows["step"], strict=True))
+        assert len(combos) == msg.width  # every intention x scene x agent x step, once
+        assert set(rows["step"]) == set(range(1, 11))
+        np.testing.assert_allclose(rows["t"], 0.4 * rows["step"], atol=1e-6)
+        for name in ("x", "y", "yaw", "scene_prob", "intention_prob"):
+            assert np.isfinite(rows[name]).all(), name
+        for k in range(n_int):
+            sel = rows["intention"] == k
+            per_scene = {
+                int(s): float(p) for s, p in zip(rows["scene"][sel], rows["scene_prob"][sel], strict=True)
+            }
+            assert math.isclose(sum(per_scene.values()), 1.0, abs_tol=1e-5)
+            assert all(per_scene[s] >= per_scene[s + 1] - 1e-7 for s in range(n_scene - 1))  # 0 = most likely
+        # The matching intentions message.
+        im = by_stamp[convert.to_nsec(msg.header.stamp)]
+        assert im.header.frame_id == "map"
+        assert [(f.name, f.datatype) for f in im.fields] == [
+            ("intention", 2),
+            ("x", 7),
+            ("y", 7),
+            ("prob", 7),
+        ]
+        ic = decode(im)
+        np.testing.assert_array_equal(ic["intention"], np.arange(6))
+        assert (
+            math.isclose(float(ic["prob"].sum()), 1.0, abs_tol=1e-5) and (np.diff(ic["prob"]) <= 1e-7).all()
+        )
+        for k in range(n_int):
+            np.testing.assert_allclose(rows["intention_prob"][rows["intention"] == k], ic["prob"][k])
+
+
+def test_markers(run) -> None:
+    g = run["graph"]
+    assert g.received["markers"]
+    m = g.received["markers"][-1]
+    assert m.markers[0].action == 3  # DELETEALL before each update
+    spheres = [x for x in m.markers if x.ns == "intentions"]
+    lines = [x for x in m.markers if x.type == 4]
+    assert len(spheres) == 6 and len(lines) == 6 * 7  # each intention's top scene, every agent
+    assert all(x.header.frame_id == "map" for x in m.markers[1:])
+    assert spheres[0].color.a == pytest.approx(1.0) and min(s.color.a for s in spheres) < 1.0
+    assert len({(round(s.color.r, 3), round(s.color.g, 3), round(s.color.b, 3)) for s in spheres}) == 6
+
+
+def test_diagnostics(run) -> None:
+    level, values = run["graph"].last_status()
+    assert level == "OK", values
+    for key in ("latency_ms", "agents", "inputs_rejected", "model"):
+        assert key in values
+    assert values["model"] == str(run["model"]) and values["agents"] == "7"
+    assert values["inputs_rejected"] == "0" and int(values["rows_ego_ignored"]) == len(run["frames"])
+    assert 0.0 < float(values["latency_ms"]) < 5000.0
+    assert int(values["predictions"]) == len(run["graph"].received["whatif"])
+
+
+def offline(run) -> tuple[Pipeline, dict]:
+    torch.set_num_threads(1)
+    pipe = Pipeline.load(run["model"], PipelineConfig(ego_id=EGO_ID))
+    pipe.set_map(run["map"])
+    preds = {}
+    for f in run["frames"]:
+        rows, ego = frame_inputs(f)
+        # The same messages the node got, decoded the same way (float32 clouds), no graph.
+        rows = convert.cloud_to_tracks(convert.tracks_to_cloud(f.stamp, "map", rows))
+        ego = convert.odometry_to_ego(convert.ego_to_odometry(f.stamp, "map", "base_link", ego))
+        pipe.update_tracks(convert.to_sec(convert.time_msg(f.stamp)), rows)
+        snap = pipe.on_ego(convert.to_sec(convert.time_msg(f.stamp)), ego)
+        if snap is not None:
+            preds[convert.to_nsec(convert.time_msg(f.stamp))] = pipe.predict_snapshot(snap)
+    return pipe, preds
+
+
+def test_node_equals_offline_inference(run) -> None:
+    pipe, preds = offline(run)
+    whatifs = run["graph"].received["whatif"]
+    for msg in whatifs:
+        rows = decode(msg)
+        want = preds[convert.to_nsec(msg.header.stamp)].rows()
+        for name in ("intention", "scene", "id", "step"):
+            np.testing.assert_array_equal(rows[name], want[name].astype(rows[name].dtype), err_msg=name)
+        for name in ("x", "y", "yaw", "scene_prob", "intention_prob", "t"):
+            np.testing.assert_allclose(rows[name], want[name].astype(np.float32), atol=1e-5, err_msg=name)
+    # The query: answered with the query's stamp, the planner's endpoints, NaN intention probs.
+    res = run["graph"].received["query_result"][-1]
+    assert (res.header.stamp.sec, res.header.stamp.nanosec) == QUERY_STAMP and res.header.frame_id == "map"
+    rows = decode(res)
+    assert np.isnan(rows["intention_prob"]).all()
+    assert res.width == 3 * 6 * 7 * 10 and set(rows["intention"]) == {0, 1, 2}
+    want = pipe.query(None, QUERY_ENDS).rows()
+    for name in ("x", "y", "yaw", "scene_prob"):
+        np.testing.assert_allclose(rows[name], want[name].astype(np.float32), atol=1e-5, err_msg=name)
+
+
+def test_launch_file_names_the_node_and_yaml() -> None:
+    """No `launch` package in this environment: check the file compiles and wires what it must."""
+    src = (REPO / "launch" / "pdpp_predictor.launch.py").read_text(encoding="utf-8")
+    compile(src, "pdpp_predictor.launch.py", "exec")
+    assert '"executable": "predictor"' in src and '"pdpp_predictor.yaml"' in src and '"pdpp_predictor"' in src
