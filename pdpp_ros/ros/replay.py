@@ -697,7 +697,14 @@ def replay_main(argv: list[str]) -> int:
     p.add_argument("--figures", type=int, default=4, help="what-if figures to draw")
     p.add_argument("--force", action="store_true", help="replace an existing output bag / report")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--torch-threads", type=int, default=1, help="torch intra-op threads (the node's default: 1)"
+    )
     args = p.parse_args(argv)
+    if args.torch_threads > 0:
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
     model = args.model or default_model_path()
     if not args.realtime and not Path(model).exists():
         print(f"pdpp-replay: no model at {model} (train one or give --model CKPT)", file=sys.stderr)

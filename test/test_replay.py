@@ -1,0 +1,217 @@
+"""pdpp-replay on a real bag written from a DLP scene in the exact JSON layout, with a real
+(tiny, randomly initialised) checkpoint: outputs, scores, determinism, bad bags, live = offline."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pdpp_ros.datasets import cli as data_cli
+from pdpp_ros.datasets.fixtures import FixtureAgent, write_dlp_scene
+from pdpp_ros.ros import bags, convert, replay
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_node_helpers import NodeProcess, domain_id, save_tiny_model  # noqa: E402
+
+PARKING_MAP = Path("/work/shared/data/dlp/parking_map.yml")
+SECONDS = 6.0
+FRAMES = int(SECONDS * 25)
+
+
+def _agents() -> list[FixtureAgent]:
+    """Constant-velocity agents on the lot's lanes (so constant velocity predicts them exactly)."""
+    t = np.arange(FRAMES) / 25.0
+    zero = np.zeros_like(t)
+
+    def line(x0: float, y0: float, vx: float, vy: float) -> np.ndarray:
+        return np.stack([x0 + vx * t, y0 + vy * t], -1)
+
+    return [
+        FixtureAgent("Car", (4.7, 2.0), 0, line(20, 64.95, 2.0, 0.0), zero),  # the ego
+        FixtureAgent("Car", (4.5, 1.9), 0, line(35, 46.82, -1.5, 0.0), zero + np.pi),
+        FixtureAgent("Car", (4.5, 1.9), 0, line(8, 64.95, 2.0, 0.0), zero),
+        FixtureAgent("Pedestrian", (0.6, 0.6), 0, line(30, 58, 0.0, 1.0), zero + np.pi / 2),
+        FixtureAgent(
+            "Medium Vehicle", (5.2, 2.4), 0, line(80.18, 40, 0.0, 2.5), zero + np.pi / 2
+        ),  # > 30 m away
+    ]
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    if not PARKING_MAP.exists():
+        pytest.skip("real DLP parking map not available")
+    tmp = tmp_path_factory.mktemp("replay")
+    root = tmp / "dlp"
+    obstacles = [{"type": "Car", "size": [4.7, 2.0], "coords": [40.0, 58.0], "heading": -1.57}]
+    tokens = write_dlp_scene(root, "DJI_0007", _agents(), obstacles, FRAMES)
+    bag = tmp / "in_bag"
+    argv = ["--root", str(root), "--scene", "DJI_0007", "--out", str(bag), "--parking-map", str(PARKING_MAP)]
+    assert data_cli.bag_dlp_main(argv + ["--ego", tokens["0"]]) == 0
+    model = save_tiny_model(tmp / "tiny.pt")
+    return {"tmp": tmp, "bag": bag, "model": model}
+
+
+def _run(setup: dict[str, Path], name: str, *extra: str) -> tuple[int, Path, Path]:
+    out, report = setup["tmp"] / f"{name}_bag", setup["tmp"] / f"{name}_report"
+    argv = [str(setup["bag"]), "--out", str(out), "--report", str(report), "--model", str(setup["model"])]
+    return replay.replay_main(argv + ["--quiet", *extra]), out, report
+
+
+def _whatif(out_bag: Path) -> dict[int, dict[str, np.ndarray]]:
+    return {
+        m.stamp_ns: convert.cloud_fields(m.msg)
+        for m in bags.read_bag(out_bag, topics=["/pdpp/output/whatif"])
+    }
+
+
+def test_offline_replay_outputs_and_scores(setup: dict[str, Path], capsys: pytest.CaptureFixture) -> None:
+    rc, out, report_dir = _run(setup, "offline", "--figures", "2")
+    printed = capsys.readouterr().out
+    assert rc == 0
+    assert "Constant velocity" in printed and "predictions/s" in printed
+    topics = bags.bag_topics(out)
+    assert topics == replay.OUTPUT_TOPICS
+    # A prediction per 0.4 s (max_rate_hz 2.5) once the ego has 2 grid steps: at 0.4, 0.8, ... 5.6 s.
+    whatif = _whatif(out)
+    assert len(whatif) == 14
+    stamps = np.array(sorted(whatif)) * 1e-9
+    assert np.allclose(np.diff(stamps), 0.4, atol=1e-6)
+    rows = next(iter(whatif.values()))
+    # 6 intentions x 6 scenes x 4 agents x 10 steps; the ego is id 0, the others keep their ids,
+    # the van (id 5) is beyond radius_m.
+    assert len(rows["x"]) == 6 * 6 * 4 * 10
+    assert set(rows["id"].tolist()) == {0, 2, 3, 4}
+    report = json.loads((report_dir / "report.json").read_text())
+    assert set(report) == {"gt", "top1", "cv", "meta"}
+    for block in ("gt", "top1", "cv"):
+        assert set(report[block]) == set(replay.REPORT_KEYS)
+        # Scored: predictions whose ego has its full 4 s future in the bag (0.4 .. 1.6 s, and 1.96 s
+        # is the last frame): 4 of 14.
+        assert report[block]["samples"] == 4
+    assert report["meta"]["predictions"] == 14 and report["meta"]["scored"] == 4
+    # Every agent moves at constant velocity: the baseline is exact, which checks that the
+    # recorded future is looked up at the right stamps, ids and frame.
+    assert report["cv"]["minADE"] == pytest.approx(0.0, abs=1e-3)
+    assert report["cv"]["minMR"] == 0.0 and report["cv"]["mAP"] == 1.0
+    assert report["gt"]["minADE"] <= report["gt"]["fADE"] + 1e-9
+    assert report["gt"]["minADE"] > 0.01  # an untrained model is not exact
+    assert (report_dir / "report.md").read_text().count("|") > 20
+    assert len(report["meta"]["figures"]) == 2
+    assert all((report_dir / f).stat().st_size > 10_000 for f in report["meta"]["figures"])
+    assert not list(setup["tmp"].glob("*.partial"))
+
+
+def test_scoring_uses_the_gt_token_and_the_recorded_future(setup: dict[str, Path]) -> None:
+    inp = bags.read_input_bag(setup["bag"])
+    pipeline = replay.Pipeline.load(setup["model"], replay.PipelineConfig(ego_length=4.7, ego_width=2.0))
+    run = replay.run_offline(inp, pipeline, progress=False)
+    gt = replay.GroundTruth.from_input_bag(inp)
+    snap, pred = run.pairs[0]
+    scored = replay.score_prediction(pred, snap, gt, pipeline.data_config)
+    assert scored is not None
+    # The ego's recorded future: 2 m/s along +x from its current pose, in the ego frame.
+    assert np.allclose(scored.sample.future[0, :, 0], 0.8 * np.arange(1, 11), atol=1e-3)
+    assert np.allclose(scored.sample.future[0, :, 1], 0.0, atol=1e-3)
+    end = scored.sample.to_world(scored.sample.future[0, -1, :2])
+    assert scored.gt_intention == int(np.linalg.norm(pred.intent_xy - end, axis=-1).argmin())
+    # The last predictions have no complete ego future: not scored.
+    assert replay.score_prediction(run.pairs[-1][1], run.pairs[-1][0], gt, pipeline.data_config) is None
+
+
+def test_offline_replay_is_deterministic(setup: dict[str, Path]) -> None:
+    rc1, out1, _ = _run(setup, "det1", "--figures", "0")
+    rc2, out2, _ = _run(setup, "det2", "--figures", "0")
+    assert rc1 == rc2 == 0
+    a, b = _whatif(out1), _whatif(out2)
+    assert a.keys() == b.keys()
+    for k in a:
+        for col in ("x", "y", "yaw", "scene_prob", "id"):
+            assert np.array_equal(a[k][col], b[k][col])
+
+
+def test_existing_outputs_are_refused_without_force(setup: dict[str, Path], capsys) -> None:
+    rc, out, report = _run(setup, "again", "--figures", "0")
+    assert rc == 0
+    stamp = (report / "report.json").stat().st_mtime_ns
+    assert _run(setup, "again", "--figures", "0")[0] == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (report / "report.json").stat().st_mtime_ns == stamp
+
+
+def _bad_bag_case(setup: dict[str, Path], kind: str) -> Path:
+    path = setup["tmp"] / f"bad_{kind}"
+    if kind == "truncated":
+        import shutil
+
+        shutil.copytree(setup["bag"], path)
+        mcap = next(path.glob("*.mcap"))
+        data = mcap.read_bytes()
+        mcap.write_bytes(data[: len(data) // 2])
+    elif kind == "missing_topics":
+        inp = bags.read_input_bag(setup["bag"])
+        msg = convert.map_to_markers(inp.world_map, 1.0, "map")
+        bags.write_bag(path, [(bags.MAP_TOPIC, 1.0, msg)])
+    elif kind == "wrong_type":
+        from nav_msgs.msg import Odometry
+
+        bags.write_bag(path, [(bags.TRACKS_TOPIC, 1.0, Odometry()), (bags.EGO_TOPIC, 1.0, Odometry())])
+    elif kind == "not_a_bag":
+        path.mkdir()
+        (path / "notes.txt").write_text("hello")
+    return path
+
+
+@pytest.mark.parametrize("kind", ["truncated", "missing_topics", "wrong_type", "not_a_bag"])
+def test_bad_bags_fail_cleanly(setup: dict[str, Path], kind: str, capsys: pytest.CaptureFixture) -> None:
+    bad = _bad_bag_case(setup, kind)
+    out, report = setup["tmp"] / f"bad_out_{kind}", setup["tmp"] / f"bad_report_{kind}"
+    argv = [str(bad), "--out", str(out), "--report", str(report), "--model", str(setup["model"]), "--quiet"]
+    assert replay.replay_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pdpp-replay: ") and str(bad) in err
+    assert not out.exists() and not (report / "report.json").exists()
+    assert not list(setup["tmp"].glob("*.partial"))
+
+
+def test_missing_model_is_a_clear_error(setup: dict[str, Path], capsys: pytest.CaptureFixture) -> None:
+    argv = [str(setup["bag"]), "--out", str(setup["tmp"] / "nm"), "--report", str(setup["tmp"] / "nmr")]
+    assert replay.replay_main(argv + ["--model", str(setup["tmp"] / "nope.pt"), "--quiet"]) == 2
+    assert "no model at" in capsys.readouterr().err
+
+
+def test_realtime_replay_matches_offline(setup: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    domain = domain_id(41)
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    rc, off_bag, _ = _run(setup, "ref", "--figures", "0")
+    assert rc == 0
+    offline = _whatif(off_bag)
+    inp = bags.read_input_bag(setup["bag"])
+    params = {"model": str(setup["model"]), "ego_length": inp.ego_size[0], "ego_width": inp.ego_size[1]}
+    with NodeProcess(domain, params, setup["tmp"] / "node.log") as node:
+        rc, live_bag, live_report = _run(setup, "live", "--realtime", "--figures", "1", "--wait", "60")
+        assert rc == 0, node.log()[-3000:]
+    # The node publishes in real time and may skip a trigger while busy; every prediction it made
+    # equals the offline one at the same stamp (identical inputs, identical code path).
+    live = {
+        convert.to_nsec(m.msg.header.stamp): convert.cloud_fields(m.msg)
+        for m in bags.read_bag(live_bag, topics=["/pdpp/output/whatif"])
+    }
+    offline_by_stamp = {
+        convert.to_nsec(m.msg.header.stamp): convert.cloud_fields(m.msg)
+        for m in bags.read_bag(off_bag, topics=["/pdpp/output/whatif"])
+    }
+    assert len(offline) == len(offline_by_stamp) == 14
+    assert len(live) >= 10 and set(live) <= set(offline_by_stamp)
+    for stamp, rows in live.items():
+        ref = offline_by_stamp[stamp]
+        assert np.array_equal(rows["id"], ref["id"])
+        assert np.allclose(rows["x"], ref["x"], atol=1e-4) and np.allclose(rows["y"], ref["y"], atol=1e-4)
+        assert np.allclose(rows["scene_prob"], ref["scene_prob"], atol=1e-5)
+    report = json.loads((live_report / "report.json").read_text())
+    assert report["meta"]["mode"] == "realtime" and report["cv"]["minADE"] == pytest.approx(0.0, abs=1e-3)
+    assert set(bags.bag_topics(live_bag)) == set(replay.OUTPUT_TOPICS)
