@@ -118,6 +118,9 @@ def test_evaluate_rows_and_constant_velocity_is_exact_on_straight_motion(result)
     cv = result.rows["cv"]
     assert cv["minADE"] < 1e-4 and cv["minFDE"] < 1e-4 and cv["minMR"] == 0.0 and cv["mAP"] == 1.0
     assert cv["fADE"] == cv["minADE"]  # one scene
+    # the recorded futures are the CV scenes here, so their overlap rate is the CV row's
+    assert result.ground_truth_or["samples"] == N_SAMPLES
+    assert result.ground_truth_or["OR"] == pytest.approx(cv["fOR"])
     untrained = result.rows["pdpp"]
     assert untrained["minADE"] > 0.5 and untrained["minADE"] <= untrained["fADE"]
 
@@ -191,6 +194,7 @@ def test_cli_prints_tables_and_writes_json(files, capsys):
     assert payload["intention"] == "top1"
     assert set(payload["rows"]) == {"cv", "parkdiffusion_dagger", "pdpp"}
     assert payload["rows"]["pdpp"]["samples"] == 20
+    assert payload["ground_truth"]["samples"] == 20 and 0 <= payload["ground_truth"]["OR"] <= 1
     assert set(METRICS) <= set(payload["rows"]["cv"])
     assert {"pdpp_cf_token", "pdpp_factual_token", "parkdiffusion_dagger", "cv"} <= set(
         payload["counterfactual"]

@@ -274,6 +274,10 @@ def test_batch_equals_per_sample_and_accumulator():
         acc.add(one)
     summary = acc.summary()
     assert summary["samples"] == b
+    plain = M.MetricAccumulator()
+    plain.add({"OR": np.array([1.0, 0.0, 0.0])})
+    plain.add({"OR": 1.0})
+    assert plain.summary() == {"OR": 0.5, "samples": 4}
     assert summary["minADE"] == pytest.approx(np.mean(batch["minADE"]))
     assert 0 < np.mean(batch["minOR"]) + np.mean(batch["fOR"])  # the random scenes do collide
 

@@ -101,6 +101,12 @@ def eval_main(argv: list[str]) -> int:
     )
     print(f"{n} samples scored in {seconds:.1f} s\n")
     print(tables.table_one(result.rows, style=style))
+    if result.ground_truth_or is not None:
+        ref = result.ground_truth_or
+        print(
+            f"(overlap rate of the recorded futures themselves: {ref['OR']:.3f} "
+            f"over {int(ref['samples'])} samples)"
+        )
     if result.counterfactual is not None:
         cf_n = int(result.counterfactual["pdpp_cf_token"]["samples"])
         print(

@@ -68,12 +68,17 @@ class EvalResult:
     intention: str
     rows: dict[str, dict[str, float]]
     counterfactual: dict[str, dict[str, float]] | None = None
+    # The overlap rate of the recorded futures themselves (samples whose agents all have a
+    # complete future): the floor the OR columns can be read against.
+    ground_truth_or: dict[str, float] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-safe dict (NaN, e.g. a metric with no scored sample, becomes null)."""
         out: dict[str, Any] = {"intention": self.intention, "rows": _clean(self.rows)}
         if self.counterfactual is not None:
             out["counterfactual"] = _clean(self.counterfactual)
+        if self.ground_truth_or is not None:
+            out["ground_truth"] = _clean({"gt": self.ground_truth_or})["gt"]
         return out
 
 
@@ -170,6 +175,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
     mcfg = config.metrics
     acc = {name: MetricAccumulator() for name in FACTUAL_ROWS}
     cf_acc = {name: MetricAccumulator() for name in CF_ROWS if name != "pdpp_cf_query" or config.cf_query}
+    gt_acc = MetricAccumulator()
     seen_cf = False
     total = len(dataset) if config.max_samples is None else min(len(dataset), config.max_samples)
     batches = iterate_batches(dataset, config.batch_size, config.max_samples)
@@ -202,6 +208,14 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             sample_ids=idx,
         )
         acc["parkdiffusion_dagger"].add(score(pd_scenes, pd_probs, arrays))
+        complete = np.flatnonzero((arrays["future_mask"] | ~arrays["agent_mask"][..., None]).all((1, 2)))
+        if complete.size:
+            part = take(arrays, complete)
+            gt_scenes = np.where(
+                part["agent_mask"][:, None, :, None, None], part["future"][:, None, ..., :2], 0.0
+            )
+            overlap = score(gt_scenes, np.ones((complete.size, 1)), part)["fOR"]
+            gt_acc.add({"OR": overlap})
 
         if not (config.counterfactual and batch.cf_valid.numel() and bool(batch.cf_valid.any())):
             continue
@@ -240,7 +254,8 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             cf_acc["pdpp_cf_query"].add(score(wq["scenes"][b, k], wq["scene_prob"][b, k], pair, **cf_over))
     rows_out = {name: a.summary() for name, a in acc.items()}
     cf_out = {name: a.summary() for name, a in cf_acc.items()} if seen_cf else None
-    return EvalResult(intention=config.intention, rows=rows_out, counterfactual=cf_out)
+    gt_or = gt_acc.summary() if gt_acc.samples else None
+    return EvalResult(intention=config.intention, rows=rows_out, counterfactual=cf_out, ground_truth_or=gt_or)
 
 
 def evaluate_model(

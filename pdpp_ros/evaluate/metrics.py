@@ -497,8 +497,10 @@ class MetricAccumulator:
         self.samples = 0
 
     def add(self, scores: dict[str, np.ndarray | float]) -> None:
-        scored = np.atleast_1d(np.asarray(scores.get("scored", True), bool))
-        self.samples += int(scored.sum())
+        if "scored" in scores:
+            self.samples += int(np.asarray(scores["scored"], bool).sum())
+        else:  # every row counts: as many as the values have
+            self.samples += max((np.atleast_1d(np.asarray(v)).size for v in scores.values()), default=0)
         for name, value in scores.items():
             if name == "scored":
                 continue
