@@ -238,3 +238,24 @@ def test_tables_layouts():
     assert "Capacity K_intent" in ladder and "  6" in ladder
     with pytest.raises(ValueError, match="style"):
         tables.table_one(rows, style="html")
+
+
+def test_evaluate_on_simulated_parking_data():
+    """Real simulator samples with counterfactual rollouts (pdpp_ros.sim) through the whole loop."""
+    from pdpp_ros.sim import generate_samples
+
+    samples = list(generate_samples(10, seed=11, counterfactuals=2))
+    result = evaluate(tiny_model(), samples, EvalConfig(batch_size=5), progress=False)
+    assert all(row["samples"] == 10 for row in result.rows.values())
+    pairs = sum(s.cf_goals.shape[0] for s in samples)
+    assert pairs > 0 and all(row["samples"] == pairs for row in result.counterfactual.values())
+    complete = sum(bool(s.future_mask.all()) for s in samples)
+    if complete:
+        assert result.ground_truth_or["samples"] == complete
+    # an untrained model is worse than constant velocity on real motion
+    assert result.rows["cv"]["minADE"] < result.rows["pdpp"]["minADE"]
+    for row in list(result.rows.values()) + list(result.counterfactual.values()):
+        for name in METRICS:
+            assert np.isfinite(row[name]), name
+        for name in ("minMR", "minOR", "mAP", "fMR", "fOR"):
+            assert 0.0 <= row[name] <= 1.0
