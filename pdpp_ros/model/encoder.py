@@ -37,7 +37,7 @@ class SceneContext:
     map_summary (B, D): the global map summary m.
     context (B, D): fused scene context c from [f~_0; social; m].
     agent_mask (B, N) bool: real agents. agent_pos (B, N, 2): current positions (ego frame, m).
-    agent_heading (B, N, 2): current [cos yaw, sin yaw].
+    agent_heading (B, N, 2): current [cos yaw, sin yaw]; agent_vel (B, N, 2): current velocity (m/s).
     map_soft (B, P_s, D), map_soft_mask (B, P_s); map_hard (B, P_h, D), map_hard_mask (B, P_h):
     embedded map pieces (a piece is real when any of its points is).
     """
@@ -50,6 +50,7 @@ class SceneContext:
     agent_mask: Tensor
     agent_pos: Tensor
     agent_heading: Tensor
+    agent_vel: Tensor
     map_soft: Tensor
     map_soft_mask: Tensor
     map_hard: Tensor
@@ -88,8 +89,32 @@ def mlp(sizes: list[int], final_activation: bool = False) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def agent_local_states(past: Tensor, past_mask: Tensor) -> Tensor:
+    """Each agent's history in its own frame at the current step: (B, N, T_p, 8) -> (B, N, T_p, 8).
+
+    Positions relative to the current position and rotated by the current heading, headings
+    relative to it, velocities and accelerations rotated likewise; masked steps are zero.
+    An agent-centric history makes motion features independent of where the agent is in the
+    ego frame (its pose enters separately), which is what lets one network serve every agent.
+    """
+    cur = past[:, :, -1:]  # (B, N, 1, 8)
+    c, s = cur[..., 2], cur[..., 3]
+
+    def rot(v: Tensor) -> Tensor:
+        return torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], dim=-1)
+
+    heading = torch.stack(
+        [past[..., 2] * c + past[..., 3] * s, past[..., 3] * c - past[..., 2] * s], dim=-1
+    )  # cos, sin of (yaw_t - yaw_now)
+    local = torch.cat(
+        [rot(past[..., 0:2] - cur[..., 0:2]), heading, rot(past[..., 4:6]), rot(past[..., 6:8])], dim=-1
+    )
+    return local * past_mask.unsqueeze(-1)
+
+
 class AgentHistoryEncoder(nn.Module):
-    """(B, N, T_p, 8) states + (B, N, T_p) mask -> (B, N, D): Conv1D over time, then a GRU."""
+    """(B, N, T_p, 8) states + (B, N, T_p) mask -> (B, N, D): Conv1D over time, then a GRU, on the
+    agent-centric history; plus an embedding of the agent's current pose in the ego frame."""
 
     def __init__(self, cfg: EncoderConfig) -> None:
         super().__init__()
@@ -101,14 +126,16 @@ class AgentHistoryEncoder(nn.Module):
         # +1 channel: the validity flag, so a masked (zeroed) step is not read as "at the origin".
         self.conv = nn.Conv1d(STATE_DIM + 1, cfg.hidden, cfg.conv_kernel, padding=cfg.conv_kernel // 2)
         self.gru = nn.GRU(cfg.hidden, cfg.hidden, batch_first=True)
+        self.pose = mlp([STATE_DIM, cfg.hidden, cfg.hidden])  # current ego-frame state -> feature
 
     def forward(self, past: Tensor, past_mask: Tensor) -> Tensor:
         b, n, t, _ = past.shape
         valid = past_mask.unsqueeze(-1).to(past.dtype)
-        x = torch.cat([past / self.state_scale * valid, valid], dim=-1).reshape(b * n, t, -1)
+        local = agent_local_states(past, past_mask) / self.state_scale
+        x = torch.cat([local, valid], dim=-1).reshape(b * n, t, -1)
         x = torch.relu(self.conv(x.transpose(1, 2))).transpose(1, 2)  # (B*N, T_p, D)
         _, h = self.gru(x)  # the last step is the current one, always valid for real agents
-        return h[-1].reshape(b, n, -1)
+        return h[-1].reshape(b, n, -1) + self.pose(past[:, :, -1] / self.state_scale * valid[:, :, -1])
 
 
 class MapStreamEncoder(nn.Module):
@@ -216,6 +243,7 @@ class SceneEncoder(nn.Module):
             agent_mask=agent_mask,
             agent_pos=current[..., 0:2] * agent_mask.unsqueeze(-1),
             agent_heading=current[..., 2:4] * agent_mask.unsqueeze(-1),
+            agent_vel=current[..., 4:6] * agent_mask.unsqueeze(-1),
             map_soft=soft,
             map_soft_mask=soft_mask,
             map_hard=hard,

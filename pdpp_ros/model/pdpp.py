@@ -44,7 +44,9 @@ class PDPP(nn.Module):
         self.encoder = SceneEncoder(config.encoder)
         self.scene_encoder = None if config.share_encoder else SceneEncoder(config.encoder)
         self.tokenizer = IntentTokenizer(config.tokenizer, config.encoder)
-        self.predictor = ConditionalJointPredictor(config.predictor, config.encoder, config.data.future_steps)
+        self.predictor = ConditionalJointPredictor(
+            config.predictor, config.encoder, config.data.future_steps, config.data.dt
+        )
         self.denoiser: nn.Module | None = None
         self.denoiser_config: dict[str, Any] | None = None
         self.meta: dict[str, Any] = {}  # training metadata of a loaded checkpoint

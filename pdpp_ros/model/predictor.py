@@ -105,10 +105,11 @@ class ExposureGate(nn.Module):
 class ConditionalJointPredictor(nn.Module):
     """(:class:`SceneContext`, intents (B, I, 2)) -> :class:`JointPrediction`."""
 
-    def __init__(self, cfg: PredictorConfig, enc: EncoderConfig, future_steps: int) -> None:
+    def __init__(self, cfg: PredictorConfig, enc: EncoderConfig, future_steps: int, dt: float) -> None:
         super().__init__()
         self.cfg = cfg
         self.future_steps = future_steps
+        self.dt = dt
         self.scale = enc.position_scale_m
         d = enc.hidden
         ctx_dim = 4 * d  # h_i = [f~_i; map_i; f_social; m]
@@ -179,12 +180,15 @@ class ConditionalJointPredictor(nn.Module):
         m, t, f = cfg.num_modes, self.future_steps, cfg.mode_feature_dim
         out = self.marginal_head(x).reshape(b, i, n, m, 2 * t + 1 + f)
         steps = out[..., : 2 * t].reshape(b, i, n, m, t, 2)
-        local = steps.cumsum(dim=-2) * self.scale / t  # per-step displacements, agent frame, metres
+        local = steps.cumsum(dim=-2) * self.scale / t  # per-step residual displacements, agent frame, metres
         c, s = cos[..., None, None], sin[..., None, None]  # (B, 1, N, 1, 1)
         world = torch.stack(
             [c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1
         )
-        marginals = (world + pos[:, None, :, None, None]) * mask[:, None, :, None, None, None]
+        # Residual on constant velocity: an untrained head already predicts CV, training learns the rest.
+        horizon = torch.arange(1, t + 1, device=pos.device, dtype=pos.dtype) * self.dt
+        cv = pos[:, :, None] + ctx.agent_vel[:, :, None] * horizon[:, None]  # (B, N, T, 2)
+        marginals = (world + cv[:, None, :, None]) * mask[:, None, :, None, None, None]
         marginal_logits = out[..., 2 * t]
         mode_features = out[..., 2 * t + 1 :]
 
