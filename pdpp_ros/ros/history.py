@@ -229,34 +229,34 @@ class TrackHistory:
         return stamp - c.dt * np.arange(c.past_steps - 1, -1, -1, dtype=np.float64)
 
     def _resample(self, buf: _Buffer, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States (T, 5) [x, y, yaw, vx, vy] at ``times`` and their mask (T,)."""
+        """States (T, 5) [x, y, yaw, vx, vy] at ``times`` and their mask (T,), vectorised over T.
+
+        Between two observations: linear interpolation (yaw along the short arc), unless they
+        are more than ``max_gap_s`` apart. After the last one: held with constant velocity for
+        at most ``hold_s``. Before the first one: invalid.
+        """
         s = np.asarray(buf.samples, dtype=np.float64)  # (M, 6)
-        t = s[:, 0]
+        t, vals = s[:, 0], s[:, 1:].copy()
+        vals[:, 2] = np.unwrap(vals[:, 2])
+        m = len(t)
+        j = np.searchsorted(t, times, side="right")  # t[j-1] <= time < t[j]
         out = np.zeros((len(times), 5))
         mask = np.zeros(len(times), bool)
-        yaw = np.unwrap(s[:, 3])
-        j = np.searchsorted(t, times, side="right")  # t[j-1] <= time < t[j]
-        for k, tk in enumerate(times):
-            jj = j[k]
-            if jj == 0:
-                continue  # before the first observation
-            if jj == len(t):
-                # After the last observation: hold it with constant velocity for a moment.
-                dt = tk - t[-1]
-                if dt > self.config.hold_s + 1e-9:
-                    continue
-                x, y, _, vx, vy = s[-1, 1:]
-                out[k] = [x + vx * dt, y + vy * dt, yaw[-1], vx, vy]
-                mask[k] = True
-                continue
+        if m > 1:
+            jj = np.clip(j, 1, m - 1)
             t0, t1 = t[jj - 1], t[jj]
-            if t1 - t0 > self.config.max_gap_s:
-                continue
-            w = (tk - t0) / (t1 - t0)
-            row = (1 - w) * s[jj - 1, 1:] + w * s[jj, 1:]
-            row[2] = (1 - w) * yaw[jj - 1] + w * yaw[jj]
-            out[k] = row
-            mask[k] = True
+            inner = (j > 0) & (j < m) & (t1 - t0 <= self.config.max_gap_s)
+            w = ((times - t0) / np.maximum(t1 - t0, 1e-12))[:, None]
+            out = np.where(inner[:, None], (1 - w) * vals[jj - 1] + w * vals[jj], out)
+            mask |= inner
+        dt = times - t[-1]
+        after = (j == m) & (dt <= self.config.hold_s + 1e-9)
+        if after.any():
+            held = np.repeat(vals[-1:], len(times), axis=0)
+            held[:, 0] += held[:, 3] * dt
+            held[:, 1] += held[:, 4] * dt
+            out = np.where(after[:, None], held, out)
+            mask |= after
         out[:, 2] = geometry.wrap_angle(out[:, 2])
         return out, mask
 

@@ -1,0 +1,309 @@
+"""End-to-end latency of the running node against the model alone, on the same inputs.
+
+    .venv/bin/python benchmarks/node_latency.py [--model PATH] [--seconds 30] [--agents 16] [--out FILE.json]
+
+Starts ``pdpp-predictor`` as its own process (its own ROS domain), publishes tracks and ego
+odometry at 25 Hz with wall-clock stamps, and measures, in this process, the time from the
+odometry stamp to the arrival of the what-if cloud it triggered (conversion, history, model,
+serialisation and DDS, both ways). Then it feeds the same inputs to the pipeline in-process
+and times ``PDPP.predict`` alone on every triggered snapshot. Prints percentiles and the
+share of the end-to-end time spent outside the model. Goals (CONTRACT/issue 5, 2-core CPU):
+p95 end-to-end <= 100 ms; outside the model <= 25 % of the model time.
+
+Like the node tests this script talks to a real graph, so it imports rclpy (the package's
+code outside ``pdpp_ros/ros`` does not).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+NS = "/pdpp_predictor"
+
+
+def make_frames(seconds: float, rate_hz: float, agents: int, seed: int = 0):
+    """Ego driving through a lot, ``agents - 1`` others within 25 m: (map, per-frame generator)."""
+    from pdpp_ros.schema import MapPolylines, WorldFrame
+
+    rng = np.random.default_rng(seed)
+    others = agents - 1
+    start = rng.uniform(-20, 20, size=(others, 2))
+    heading = rng.uniform(-math.pi, math.pi, size=others)
+    speed = rng.uniform(0.0, 1.5, size=others)
+    world_map = MapPolylines(
+        soft=[np.array([[x, -30.0], [x, 30.0]]) for x in np.arange(-30.0, 31.0, 3.0)],
+        hard=[np.array([[-30.0, y], [30.0, y]]) for y in (-12.0, 12.0)],
+    )
+
+    def frame(t: float) -> WorldFrame:
+        vel = speed[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+        xy = start + vel * (t % 10.0)  # wrap so agents stay near the ego for long runs
+        ego_xy = np.array([1.0 * (t % 10.0) - 5.0, 0.0])
+        return WorldFrame(
+            stamp=t,
+            ids=np.arange(agents),
+            classes=np.ones(agents, np.int64),
+            xy=np.vstack([ego_xy, xy]),
+            yaw=np.concatenate([[0.0], heading]),
+            velocity=np.vstack([[1.0, 0.0], vel]),
+            sizes=np.tile([4.5, 1.8], (agents, 1)),
+            ego_row=0,
+        )
+
+    return world_map, frame
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, np.float64)
+    if len(a) == 0:
+        return {"n": 0}
+    return {
+        "n": int(len(a)),
+        "p50": float(np.percentile(a, 50)),
+        "p90": float(np.percentile(a, 90)),
+        "p95": float(np.percentile(a, 95)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+    }
+
+
+def resolve_model(path: str | None, tmp: Path) -> tuple[Path, str]:
+    from pdpp_ros.paths import default_model_path
+
+    if path:
+        return Path(path), "given"
+    shipped = default_model_path()
+    if shipped.exists():
+        return shipped, "shipped"
+    from pdpp_ros.model.pdpp import PDPP
+
+    out = tmp / "random_default_config.pt"
+    PDPP.from_config().save(out)  # the default (paper-sized) config, untrained: same cost
+    return out, "random init, default ModelConfig (no shipped model yet)"
+
+
+def run_node_benchmark(
+    model: Path, seconds: float, agents: int, rate_hz: float, domain: int, log: Path
+) -> dict:
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    from sensor_msgs.msg import PointCloud2
+    from visualization_msgs.msg import MarkerArray
+
+    from pdpp_ros.ros import bags, convert
+    from pdpp_ros.ros.history import EgoState
+    from pdpp_ros.ros.node import LATCHED_1, RELIABLE_10
+
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
+    cmd = [str(Path(sys.executable).parent / "pdpp-predictor"), "--ros-args", "-p", f"model:={model}"]
+    cmd += ["-p", "diagnostics_period_s:=0.5", "-p", f"max_agents:={agents}"]
+    with open(log, "w", encoding="utf-8") as logf:
+        proc = subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("pdpp_latency_bench", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    arrivals: list[tuple[int, float]] = []  # (stamp ns, arrival wall time)
+    model_ms: list[float] = []
+    replaced = [0]
+    node.create_subscription(
+        PointCloud2,
+        f"{NS}/output/whatif",
+        lambda m: arrivals.append((convert.to_nsec(m.header.stamp), time.time())),
+        RELIABLE_10,
+    )
+
+    def on_diag(msg) -> None:
+        got = convert.diagnostic_values(msg, "pdpp_predictor")
+        if got and got[1].get("model_ms", "nan") != "nan":
+            model_ms.append(float(got[1]["model_ms"]))
+            replaced[0] = int(got[1].get("triggers_replaced", 0))
+
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    pub_tracks = node.create_publisher(PointCloud2, f"{NS}/input/tracks", RELIABLE_10)
+    pub_ego = node.create_publisher(Odometry, f"{NS}/input/ego_odometry", RELIABLE_10)
+    pub_map = node.create_publisher(MarkerArray, f"{NS}/input/map", LATCHED_1)
+    world_map, frame_at = make_frames(seconds, rate_hz, agents)
+    fed: list = []
+    try:
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end and pub_ego.get_subscription_count() == 0:
+            ex.spin_once(timeout_sec=0.05)
+        if pub_ego.get_subscription_count() == 0:
+            raise RuntimeError(f"the node did not come up; see {log}")
+        pub_map.publish(convert.map_to_markers(world_map, time.time(), "map"))
+        t_start = time.time()
+        warm_until = t_start + 2.0  # the first predictions pay for lazy initialisation
+        period = 1.0 / rate_hz
+        k = 0
+        while time.time() - t_start < seconds + 2.0:
+            now = time.time()
+            f = frame_at(now - t_start)
+            stamp = convert.time_msg(now)
+            e = f.ego_row
+            rows = bags._frame_rows(f)
+            ego = EgoState(*f.xy[e], f.yaw[e], *f.velocity[e])
+            pub_tracks.publish(convert.tracks_to_cloud(stamp, "map", rows))
+            pub_ego.publish(convert.ego_to_odometry(stamp, "map", "base_link", ego))
+            fed.append((convert.to_sec(stamp), rows, ego))
+            k += 1
+            next_t = t_start + k * period
+            while time.time() < next_t:
+                ex.spin_once(timeout_sec=max(0.0, next_t - time.time()))
+        deadline = time.time() + 2.0
+        while time.time() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    e2e = [(arr - ns * 1e-9) * 1e3 for ns, arr in arrivals if ns * 1e-9 >= warm_until]
+    return {
+        "e2e_ms": e2e,
+        "node_model_ms": model_ms[4:],
+        "fed": fed,
+        "map": world_map,
+        "predictions": len(arrivals),
+        "triggers_replaced": replaced[0],
+    }
+
+
+def model_only(model: Path, fed: list, world_map, agents: int, repeats: int) -> dict:
+    """The same inputs through the pipeline in-process: model time, and pipeline time without it."""
+    import torch
+
+    from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
+    from pdpp_ros.schema import build_sample, collate
+
+    torch.set_num_threads(1)  # as the node (torch_threads = 1)
+    pipe = Pipeline.load(model, PipelineConfig(max_agents=agents))
+    pipe.set_map(world_map)
+    snaps = []
+    prep_ms: list[float] = []
+    for stamp, rows, ego in fed:
+        t0 = time.perf_counter()
+        pipe.update_tracks(stamp, rows)
+        snap = pipe.on_ego(stamp, ego)
+        if snap is not None:
+            sample = build_sample(snap.tracks, 0, snap.world_map, pipe.data_config)
+            collate([sample])
+            prep_ms.append((time.perf_counter() - t0) * 1e3)
+            snaps.append(snap)
+    snaps = snaps[-repeats:]
+    batches = [collate([build_sample(s.tracks, 0, s.world_map, pipe.data_config)]) for s in snaps]
+    for b in batches[:3]:
+        pipe.model.predict(b)  # warm-up
+    times = []
+    for b in batches:
+        t0 = time.perf_counter()
+        out = pipe.model.predict(b)
+        times.append((time.perf_counter() - t0) * 1e3)
+    total = []
+    for s in snaps:
+        t0 = time.perf_counter()
+        pipe.predict_snapshot(s)
+        total.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "model_ms": times,
+        "pipeline_ms": total,
+        "prep_ms": prep_ms,
+        "agents": int(out.agent_mask.sum()),
+        "k_intent": int(out.intent_xy.shape[1]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--model", help="checkpoint (default: the shipped model, else a random default-config one)"
+    )
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--agents", type=int, default=16, help="agents per prediction, ego included")
+    ap.add_argument("--rate-hz", type=float, default=25.0, help="input rate (tracks and odometry)")
+    ap.add_argument("--domain", type=int, default=1 + os.getpid() % 100)
+    ap.add_argument("--out", type=Path, help="write the figures as JSON here")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        model, origin = resolve_model(args.model, Path(tmp))
+        node = run_node_benchmark(
+            model, args.seconds, args.agents, args.rate_hz, args.domain, Path(tmp) / "node.log"
+        )
+        if not node["e2e_ms"]:
+            print((Path(tmp) / "node.log").read_text(encoding="utf-8"), file=sys.stderr)
+            print("no predictions arrived", file=sys.stderr)
+            return 1
+        alone = model_only(model, node["fed"], node["map"], args.agents, repeats=len(node["e2e_ms"]))
+    e2e, mod = percentiles(node["e2e_ms"]), percentiles(alone["model_ms"])
+    node_mod = percentiles(node["node_model_ms"])
+    outside = e2e["p50"] - mod["p50"]
+    report = {
+        "model": str(model),
+        "model_origin": origin,
+        "agents": alone["agents"],
+        "k_intent": alone["k_intent"],
+        "predictions": node["predictions"],
+        "triggers_replaced": node["triggers_replaced"],
+        "cpu_count": os.cpu_count(),
+        "load_avg_1m": os.getloadavg()[0],
+        "end_to_end_ms": e2e,
+        "model_only_ms": mod,
+        "node_reported_model_ms": node_mod,
+        "pipeline_ms": percentiles(alone["pipeline_ms"]),
+        "history_and_sample_ms": percentiles(alone["prep_ms"]),
+        "outside_model_ms_p50": outside,
+        "outside_over_model_p50": outside / mod["p50"],
+        "goals": {
+            "p95_e2e_le_100ms": e2e["p95"] <= 100.0,
+            "outside_le_25pct_of_model": outside / mod["p50"] <= 0.25,
+        },
+    }
+    print(f"model: {model} ({origin}); {report['agents']} agents, K_intent = {report['k_intent']}")
+    print(f"machine: {os.cpu_count()} CPUs, 1-min load average {report['load_avg_1m']:.2f} (shared)")
+    print(f"{'':24s} {'n':>4s} {'p50':>8s} {'p90':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s}  (ms)")
+    for name, key in (
+        ("end-to-end (DDS)", "end_to_end_ms"),
+        ("model only", "model_only_ms"),
+        ("model, inside the node", "node_reported_model_ms"),
+        ("pipeline (in-process)", "pipeline_ms"),
+        ("history + sample", "history_and_sample_ms"),
+    ):
+        p = report[key]
+        if p.get("n"):
+            cols = " ".join(f"{p[k]:8.2f}" for k in ("p50", "p90", "p95", "p99", "max"))
+            print(f"{name:24s} {p['n']:4d} {cols}")
+    print(
+        f"outside the model (p50 end-to-end - p50 model): {outside:.2f} ms = "
+        f"{100 * report['outside_over_model_p50']:.0f}% of the model time; "
+        f"goals: p95 <= 100 ms {'met' if report['goals']['p95_e2e_le_100ms'] else 'NOT met'}, "
+        f"outside <= 25% {'met' if report['goals']['outside_le_25pct_of_model'] else 'NOT met'}"
+    )
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
