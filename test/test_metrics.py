@@ -314,3 +314,58 @@ def test_bad_inputs_name_the_field():
         score([gt * np.nan], [1.0], gt, cur=cur)
     with pytest.raises(ValueError, match="scenes has shape"):
         M.score_batch(gt, np.ones(1), gt, None, None, None, None, cur, None, None)
+
+
+def brute_force_overlaps(scenes, yaw, classes, sizes, hard, hard_mask):
+    """Reference overlap_k for one sample by plain loops over the geometry module (no pruning)."""
+    s_count, n, t_count = scenes.shape[:3]
+    out = np.zeros(s_count, bool)
+    ped = classes == PED
+    for s in range(s_count):
+        for t in range(t_count):
+            boxes = [
+                geometry.box_corners(
+                    scenes[s, a, t], yaw[s, a, t], *(sizes[a] if sizes[a].min() > 0 else (4.5, 1.8))
+                )
+                for a in range(n)
+            ]
+            for i in range(n):
+                if ped[i]:
+                    continue
+                for j in range(n):
+                    if j == i or (not ped[j] and j < i):
+                        continue
+                    if ped[j]:
+                        r = (sizes[j].max() if sizes[j].max() > 0 else 0.5) / 2
+                        edges = geometry.point_segment_distance(
+                            scenes[s, j, t], boxes[i], np.roll(boxes[i], -1, 0)
+                        )
+                        inside = geometry.polygon_hits_polyline(boxes[i], scenes[s, j, t][None])
+                        hit = inside or edges.min() <= r + 1e-9
+                    else:
+                        hit = bool(geometry.polygons_intersect(boxes[i], boxes[j]))
+                    out[s] |= hit
+                for p in range(len(hard)):
+                    out[s] |= geometry.polygon_hits_polyline(boxes[i], hard[p], hard_mask[p])
+    return out
+
+
+def test_vectorised_overlaps_match_brute_force():
+    rng = np.random.default_rng(7)
+    b, s, n, t = 6, 3, 6, 5
+    start = rng.uniform(-16, 16, (b, 1, n, 1, 2))
+    scenes = start + np.cumsum(rng.normal(0, 0.8, (b, s, n, t, 2)), 3)
+    cur = np.concatenate([start[:, 0, :, 0], np.ones((b, n, 1)), np.zeros((b, n, 1))], -1)
+    yaw = M.predicted_headings(scenes, cur)
+    classes = rng.choice([CAR, PED, int(AgentClass.UNKNOWN), int(AgentClass.CYCLIST)], (b, n))
+    sizes = np.where(classes[..., None] == PED, 0.0, rng.uniform(1.0, 4.0, (b, n, 2)))
+    sizes[0, 0] = 0.0  # a vehicle of unknown size
+    hard = rng.uniform(-20, 20, (b, 6, 1, 2)) + np.cumsum(rng.normal(0, 1.0, (b, 6, 4, 2)), 2)
+    hard_mask = np.ones((b, 6, 4), bool)
+    hard_mask[:, :3, 2:] = False
+    hard_mask[:, 3, 1:] = False  # single points
+    fast = M.scene_overlaps(scenes, yaw, classes, sizes, np.ones((b, n), bool), hard, hard_mask)
+    for k in range(b):
+        ref = brute_force_overlaps(scenes[k], yaw[k], classes[k], sizes[k], hard[k], hard_mask[k])
+        np.testing.assert_array_equal(fast[k], ref)
+    assert 0.2 < fast.mean() < 0.8, fast.mean()  # both outcomes are exercised
