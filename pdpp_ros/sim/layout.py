@@ -42,29 +42,42 @@ class Aisle:
     end: np.ndarray
     half_width: float = 3.5
 
+    def __post_init__(self) -> None:
+        self.start = np.asarray(self.start, float)
+        self.end = np.asarray(self.end, float)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Recompute the cached direction after ``start`` or ``end`` changed."""
+        d = self.end - self.start
+        self._length = float(np.hypot(d[0], d[1]))
+        self._unit = d / max(self._length, 1e-9)
+        self._normal = np.array([-self._unit[1], self._unit[0]])
+
     @property
     def length(self) -> float:
-        return float(np.hypot(*(self.end - self.start)))
+        return self._length
 
     @property
     def unit(self) -> np.ndarray:
-        return (self.end - self.start) / max(self.length, 1e-9)
+        return self._unit
 
     @property
     def normal(self) -> np.ndarray:
         """Left normal of the aisle direction (start -> end)."""
-        u = self.unit
-        return np.array([-u[1], u[0]])
+        return self._normal
 
     def along(self, point: np.ndarray) -> float:
-        return float((np.asarray(point) - self.start) @ self.unit)
+        p = np.asarray(point)
+        return float((p[0] - self.start[0]) * self._unit[0] + (p[1] - self.start[1]) * self._unit[1])
 
     def lateral(self, point: np.ndarray) -> float:
-        return float((np.asarray(point) - self.start) @ self.normal)
+        p = np.asarray(point)
+        return float((p[0] - self.start[0]) * self._normal[0] + (p[1] - self.start[1]) * self._normal[1])
 
     def point(self, x: float, y: float = 0.0, direction: int = 1) -> np.ndarray:
         """World point at distance ``x`` along the aisle and ``y`` left of the travel direction."""
-        return self.start + self.unit * x + self.normal * (y * direction)
+        return self.start + self._unit * x + self._normal * (y * direction)
 
 
 @dataclass
@@ -142,6 +155,7 @@ def build_lot(name: str, areas: list[ParkingArea], aisles: list[Aisle], exit_poi
                 a.start = point.copy()
             elif t > a.length - NODE_MERGE_M:
                 a.end = point.copy()
+            a.refresh()
     # 2. Nodes: aisle ends and crossings, merged.
     nodes: list[np.ndarray] = []
 
@@ -281,6 +295,9 @@ def generate_lot(rng: np.random.Generator) -> Lot:
     aisles.append(Aisle(np.array([col_x, aisle_y[0]]), np.array([col_x, top]), hw))
     if cols_right:
         aisles.append(Aisle(np.array([col2_x, aisle_y[0]]), np.array([col2_x, top]), hw))
+    if rng.random() < 0.8:  # most lots close the aisles into loops at the far end
+        end_x = x_end + hw + 0.5
+        aisles.append(Aisle(np.array([end_x, aisle_y[0]]), np.array([end_x, top]), hw))
     exit_point = np.array([entrance_x, top + hw + depth + 2.0])
     aisles.append(Aisle(np.array([entrance_x, top]), exit_point.copy(), hw))
     return build_lot("generated", areas, aisles, exit_point)
@@ -435,19 +452,21 @@ def route(
     goal_x: float,
     need_before: tuple[float, float] = (0.0, 0.0),
     turn_room: float = 5.0,
+    corner_room: float = 0.0,
 ) -> tuple[list[np.ndarray], int] | None:
     """Shortest centre-line route from ``start`` to ``goal_x`` on ``goal_aisle`` without U-turns.
 
     ``need_before`` = (metres of straight aisle needed before the goal when arriving in the
     aisle's +x direction, the same arriving in -x) for the manoeuvre at the goal; crossings
-    closer than ``turn_room`` ahead of the start are driven straight through. Returns the
+    closer than ``turn_room`` ahead of the start are driven straight through; ``corner_room`` is
+    added to the need when the goal aisle is entered at a crossing (the turn's arc). Returns the
     waypoints (start, nodes..., goal) and the arrival direction, or None when no route exists.
     """
     a0 = lot.aisles[start.aisle]
     d0 = start.direction
 
-    def arrival_ok(x_from: float, direction: int) -> bool:
-        need = need_before[0] if direction > 0 else need_before[1]
+    def arrival_ok(x_from: float, direction: int, extra: float = 0.0) -> bool:
+        need = (need_before[0] if direction > 0 else need_before[1]) + extra
         return (goal_x - x_from) * direction >= need - 1e-6
 
     best: tuple[float, list[np.ndarray], int] | None = None
@@ -488,7 +507,7 @@ def route(
                 if (ag.along(lot.nodes[k]) - x_n) * direction > 0.5
                 and (goal_x - ag.along(lot.nodes[k])) * direction > 0.5
             ]
-            if between or not arrival_ok(x_n, direction):
+            if between or not arrival_ok(x_n, direction, corner_room):
                 continue
             total = d_first + cost + abs(goal_x - x_n)
             if best is None or total < best[0]:

@@ -23,7 +23,7 @@ class PathGeometry:
 
     lane_offset: float = 1.4  # vehicles keep right of the aisle centre line (two-way aisles)
     corner_radius: float = 4.5  # radius of turns at aisle crossings
-    shift_length: float = 10.0  # length of a swing across the aisle before/after a spot
+    shift_length: float = 8.0  # length of a swing across the aisle before/after a spot
     spot_clearance: float = 1.0  # the car is straight this far before the spot's edge
     ped_edge: float = 0.8  # pedestrians walk this far inside the aisle's edge
     ped_corner_radius: float = 1.0
@@ -115,14 +115,16 @@ class PathBuilder:
 
 
 def _densify(points: np.ndarray) -> np.ndarray:
+    """Points every ``POINT_SPACING_M`` (at most) along a polyline, the given points kept."""
     if len(points) < 2:
         return points
-    out = [points[:1]]
-    for a, b in zip(points[:-1], points[1:], strict=False):
-        n = max(int(np.ceil(np.hypot(*(b - a)) / POINT_SPACING_M)), 1)
-        f = np.arange(1, n + 1)[:, None] / n
-        out.append(a + (b - a) * f)
-    return np.concatenate(out)
+    seg = np.diff(points, axis=0)
+    counts = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / POINT_SPACING_M).astype(np.int64), 1)
+    owner = np.repeat(np.arange(len(seg)), counts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    frac = (np.arange(len(owner)) - starts[owner] + 1) / counts[owner]
+    out = points[owner] + seg[owner] * frac[:, None]
+    return np.concatenate([points[:1], out])
 
 
 def _arc(start: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
@@ -320,12 +322,12 @@ def plan_to_spot(
     a, x_a, lateral = _spot_geometry(lot, spot)
     side_u = int(lot.spot_side[spot])
     mans = {d: park_manoeuvre(geo, a.half_width, lateral, side_u * d, reverse) for d in (1, -1)}
-    need = tuple(-mans[d].lane_before + geo.corner_radius + 0.5 for d in (1, -1))
+    need = tuple(-mans[d].lane_before + 0.5 for d in (1, -1))
     for d in (1, -1):
         room = (a.length - x_a) if d > 0 else x_a
         if room < mans[d].room_after:
             need = tuple(np.inf if dd == d else v for dd, v in zip((1, -1), need, strict=False))
-    found = route(lot, start, int(lot.spot_aisle[spot]), x_a, need_before=need)  # type: ignore[arg-type]
+    found = route(lot, start, int(lot.spot_aisle[spot]), x_a, need_before=need, corner_room=geo.corner_radius)  # type: ignore[arg-type]
     if found is None:
         return False
     waypoints, d = found

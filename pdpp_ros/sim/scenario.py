@@ -50,6 +50,8 @@ class SimConfig:
     leavers: float = 3.0  # mean number of parked cars that leave during an episode
     pedestrians: float = 5.0  # mean number of pedestrians
     cyclists: float = 0.4  # mean number of cyclists
+    follower_share: float = 0.7  # chance of a vehicle entering/driving right behind the ego
+    ego_interactions: float = 3.0  # mean number of cars backing out / people crossing on the ego's route
     truck_share: float = 0.06
     reverse_park_share: float = 0.3
     ego_modes: tuple[float, float, float] = (0.55, 0.3, 0.15)  # park, leave, cruise
@@ -225,6 +227,7 @@ def build_episode(
     # --- the ego -----------------------------------------------------------------------------
     mode = int(rng.choice(3, p=np.asarray(sim.ego_modes) / sum(sim.ego_modes)))
     ego_path, ego_goal, ego_hold, ego_spot_from = None, ("exit", -1), 0.0, None
+    ego_start: LanePosition | None = None
     ego_len, ego_wid, ego_vmax = _size(rng, AgentClass.CAR)
     for _ in range(6):
         if mode == 0:
@@ -234,6 +237,7 @@ def build_episode(
             start = planner.enter if rng.random() < 0.5 else planner.random_lane(rng)
             ego_path = planner.to_spot(start, spot, rng.random() < sim.reverse_park_share)
             ego_goal = ("spot", spot)
+            ego_start = start
         elif mode == 1:
             spot_from = taken_spot()
             if spot_from is None:
@@ -244,11 +248,13 @@ def build_episode(
             ego_goal = ("spot", target) if target is not None else ("exit", -1)
             ego_hold = float(rng.uniform(0.0, 1.5))
             ego_spot_from = spot_from
+            ego_start = None
         else:
             start = planner.enter if rng.random() < 0.4 else planner.random_lane(rng)
             via = planner.random_lane(rng)
             ego_path = planner.to_exit(start, via=(via.aisle, via.x))
             ego_goal = ("exit", -1)
+            ego_start = start
         if ego_path is not None:
             break
     if ego_path is None:
@@ -311,6 +317,26 @@ def build_episode(
     def vehicle_class() -> AgentClass:
         return AgentClass.TRUCK_BUS if rng.random() < sim.truck_share else AgentClass.CAR
 
+    # --- a vehicle following the ego (it reacts to how the ego slows, turns or stops) --------
+    if ego_start is not None and rng.random() < sim.follower_share:
+        ea = lot.aisles[ego_start.aisle]
+        cls = vehicle_class()
+        if ego_start is planner.enter:
+            start, appear = planner.enter, float(rng.uniform(2.5, 5.0))
+        else:
+            back = ego_start.x - ego_start.direction * float(rng.uniform(9.0, 15.0))
+            start, appear = LanePosition(ego_start.aisle, back, ego_start.direction), 0.0
+        if 0.0 <= start.x <= ea.length:
+            spot = free_spot(ego_path.xy[-1]) if rng.random() < 0.6 else None
+            if spot is not None:
+                path = planner.to_spot(start, spot, rng.random() < sim.reverse_park_share)
+                if path is not None:
+                    reserved[spot] = True
+                add(cls, path, appear=appear, vanish=False, start_speed=2.0)
+            else:
+                via = planner.random_lane(rng)
+                add(cls, planner.to_exit(start, via=(via.aisle, via.x)), appear=appear, start_speed=2.0)
+
     # --- vehicles already driving, arriving and leaving ---------------------------------------
     n_movers = int(rng.integers(sim.initial_movers[0], sim.initial_movers[1] + 1))
     ego_xy = ego_path.xy[0]
@@ -364,6 +390,36 @@ def build_episode(
         add(
             AgentClass.CYCLIST, planner.to_exit(start, via=(via.aisle, via.x)), appear=appear, start_speed=2.0
         )
+    # --- interactions seeded along the ego's route --------------------------------------------
+    # Parked cars that back out, and pedestrians that cross, near where the ego will pass and at
+    # about the time it passes; whether they yield, wait or go depends on the ego.
+    for _ in range(int(rng.poisson(sim.ego_interactions))):
+        s_k = float(rng.uniform(5.0, max(ego_path.length - 2.0, 6.0)))
+        idx = min(int(np.searchsorted(ego_path.s, s_k)), len(ego_path.s) - 1)
+        aisle = int(ego_path.lane_aisle[idx])
+        if aisle < 0:
+            continue
+        x_k = lot.aisles[aisle].along(ego_path.xy[idx])
+        t_k = ego_hold + s_k / 2.5  # rough time the ego passes there
+        near = np.flatnonzero(
+            (lot.spot_aisle == aisle) & (np.abs(lot.spot_x - x_k) < 10.0) & occupied & ~reserved
+        )
+        if len(near) == 0:
+            continue
+        spot = int(rng.choice(near))
+        if rng.random() < 0.55:
+            heading = np.array([np.cos(parked_yaw[spot]), np.sin(parked_yaw[spot])])
+            path = planner.leave(spot, heading, None, False)
+            if path is None:
+                continue
+            reserved[spot] = True
+            occupied[spot] = False
+            size = (float(parked_size[spot, 0]), float(parked_size[spot, 1]), float(rng.uniform(2.5, 4.0)))
+            add(AgentClass.CAR, path, hold=max(0.0, t_k - float(rng.uniform(0.0, 4.0))), size=size)
+        else:
+            path = planner.ped_cross(spot, rng)
+            appear = max(0.0, t_k - float(rng.uniform(1.0, 5.0)))
+            add(AgentClass.PEDESTRIAN, path, appear=appear, start_speed=1.0)
     # --- pedestrians ---------------------------------------------------------------------------
     taken = np.flatnonzero(occupied)
     for _ in range(int(rng.poisson(sim.pedestrians))):
@@ -411,28 +467,46 @@ def _tracks(world: World, xy, yaw, vel, mask, current: int) -> AgentTracks:
     return AgentTracks(world.ids, world.cls, sizes, xy, yaw, vel, mask, current)
 
 
-def _crop_map(world_map: MapPolylines, boxes: dict, center: np.ndarray, radius: float) -> MapPolylines:
-    """Only the polylines whose bounding box comes within ``radius`` of ``center`` (the tiler drops
-    the others anyway; this keeps it fast)."""
-    out = MapPolylines()
-    for name in ("soft", "hard"):
-        lo, hi = boxes[name]
-        if len(lo) == 0:
-            continue
-        gap = np.maximum(np.maximum(lo - center, center - hi), 0.0)
-        near = np.flatnonzero(np.hypot(*gap.T) <= radius + 1.0)
-        setattr(out, name, [getattr(world_map, name)[k] for k in near])
-    return out
+class MapTiler:
+    """:func:`pdpp_ros.geometry.tile_polylines` for one static map and many origins, vectorised.
 
+    The polylines are resampled and cut into pieces once (in the world frame, exactly as the
+    tiler does); :meth:`tile` then only moves, ranks and crops them, and returns the same
+    ``(pieces, mask)`` as ``geometry.tile_polylines`` with the same arguments.
+    """
 
-def _boxes(world_map: MapPolylines) -> dict:
-    out = {}
-    for name in ("soft", "hard"):
-        lines = getattr(world_map, name)
-        lo = np.array([np.min(p, 0) for p in lines]).reshape(-1, 2)
-        hi = np.array([np.max(p, 0) for p in lines]).reshape(-1, 2)
-        out[name] = (lo, hi)
-    return out
+    def __init__(self, polylines: list[np.ndarray], config: DataConfig, max_pieces: int) -> None:
+        self.radius = config.map_radius_m
+        self.max_pieces = max_pieces
+        self.points = config.piece_points
+        step = self.points - 1
+        pieces, counts = [], []
+        for line in polylines:
+            line = np.asarray(line, dtype=np.float64)
+            if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
+                continue
+            dense = geometry.resample_polyline(line, config.piece_spacing_m)
+            for start in range(0, max(len(dense) - 1, 1), step):
+                piece = dense[start : start + self.points]
+                padded = np.zeros((self.points, 2))
+                padded[: len(piece)] = piece
+                pieces.append(padded)
+                counts.append(len(piece))
+        self.pieces = np.array(pieces).reshape(-1, self.points, 2)
+        self.valid = np.arange(self.points)[None] < np.array(counts, np.int64)[:, None]
+
+    def tile(self, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = np.zeros((self.max_pieces, self.points, 2), dtype=np.float32)
+        mask = np.zeros((self.max_pieces, self.points), dtype=bool)
+        if len(self.pieces) == 0:
+            return out, mask
+        local = geometry.to_local(self.pieces, origin)
+        dist = np.where(self.valid, np.hypot(local[..., 0], local[..., 1]), np.inf).min(1)
+        near = np.flatnonzero(dist <= self.radius)
+        order = near[np.argsort(dist[near], kind="stable")][: self.max_pieces]
+        out[: len(order)] = np.where(self.valid[order, :, None], local[order], 0.0)
+        mask[: len(order)] = self.valid[order]
+        return out, mask
 
 
 def episode_samples(
@@ -468,7 +542,8 @@ def episode_samples(
         for _ in range(substeps):
             world.step()
     rec = Recording.stack(observations)
-    boxes = _boxes(ep.world_map)
+    soft_tiler = MapTiler(ep.world_map.soft, config, config.max_soft_pieces)
+    hard_tiler = MapTiler(ep.world_map.hard, config, config.max_hard_pieces)
     source = "sim-dlp" if dlp_map else "sim"
     samples = []
     for c, snap in snapshots.items():
@@ -480,6 +555,8 @@ def episode_samples(
         if counterfactuals > 0:
             rng = np.random.default_rng(np.random.SeedSequence([seed, episode, c]))
             alternatives = _alternative_goals(ep, world, lanes[c], rec.xy[0, c], counterfactuals, sim, rng)
+            if not alternatives:
+                continue  # counterfactuals were asked for: keep only samples that have some
             if alternatives:
                 # All alternative goals are simulated at once, as independent copies of the scene.
                 branched = world.branches(snap, [path for _, path in alternatives])
@@ -493,12 +570,10 @@ def episode_samples(
                     mask = np.concatenate([tracks.mask[:, :tp], cf.mask[rows]], 1)
                     cf_tracks.append(_tracks(world, xy, yaw, vel, mask, tp - 1))
                     goals.append(goal_xy)
-        origin = rec.xy[0, c]
-        local_map = _crop_map(ep.world_map, boxes, origin, config.map_radius_m)
         sample = build_sample(
             tracks,
             0,
-            local_map,
+            MapPolylines(),  # tiled below, the same way but faster
             config,
             source=source,
             scene_id=f"{source}-{seed}-{episode}",
@@ -506,6 +581,8 @@ def episode_samples(
             cf_goals_world=np.array(goals) if goals else None,
             cf_tracks=cf_tracks or None,
         )
+        sample.map_soft, sample.map_soft_mask = soft_tiler.tile(sample.origin)
+        sample.map_hard, sample.map_hard_mask = hard_tiler.tile(sample.origin)
         samples.append(sample)
         if stats is not None and len(goals):
             stats.setdefault("reacting", 0)
@@ -525,6 +602,17 @@ def _reacts(sample: Sample, threshold: float = 0.2) -> bool:
     return bool((np.where(both, diff, 0.0) > threshold).any())
 
 
+def _divergence(factual: Path, s0: float, other: Path, reach: float) -> float:
+    """Arc length after which ``other`` (from its start) leaves ``factual`` (from ``s0``) by > 0.75 m."""
+    d = np.arange(0.0, reach, 1.0)
+    fx = np.interp(s0 + d, factual.s, factual.xy[:, 0])
+    fy = np.interp(s0 + d, factual.s, factual.xy[:, 1])
+    ox = np.interp(d, other.s, other.xy[:, 0])
+    oy = np.interp(d, other.s, other.xy[:, 1])
+    apart = np.flatnonzero(np.hypot(fx - ox, fy - oy) > 0.75)
+    return float(d[apart[0]]) if len(apart) else np.inf
+
+
 def _alternative_goals(
     ep: Episode,
     world: World,
@@ -533,28 +621,47 @@ def _alternative_goals(
     k: int,
     sim: SimConfig,
     rng: np.random.Generator,
+    horizon_m: float = 20.0,
 ) -> list[tuple[np.ndarray, Path]]:
-    """Up to ``k`` other ego goals (free spots near the ego, the exit) with paths from its pose."""
+    """Up to ``k`` other ego goals (free spots near the ego, the exit) with paths from its pose,
+    preferring goals whose paths leave the factual one within ``horizon_m`` (so the ego's future
+    differs within the sample's horizon)."""
     lot = ep.lot
     planner = _Planner(lot, sim.geometry)
-    candidates: list[tuple[np.ndarray, Path]] = []
-    if ep.ego_goal[0] != "exit" and rng.random() < sim.exit_goal_share:
+    factual, s0 = world.paths[0], float(world.state.s[0])
+    found: list[tuple[float, np.ndarray, Path]] = []
+    if ep.ego_goal[0] != "exit":
         path = planner.to_exit(lane)
         if path is not None:
-            candidates.append((lot.exit_point.copy(), path))
+            found.append((_divergence(factual, s0, path, horizon_m), lot.exit_point.copy(), path))
     free = np.flatnonzero(ep.free_spots)
     if len(free):
-        d = np.hypot(*(lot.spot_center[free] - ego_xy).T)
-        order = free[np.argsort(d, kind="stable")]
-        order = order[d[np.argsort(d, kind="stable")] <= sim.cf_radius_m][: 3 * k]
-        picks = rng.permutation(order)
-        for spot in picks:
-            if len(candidates) >= k:
-                break
+        heading = factual.heading[min(np.searchsorted(factual.s, s0), len(factual.s) - 1)]
+        rel = lot.spot_center[free] - ego_xy
+        ahead = rel @ heading
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        ok = (dist <= sim.cf_radius_m) & (ahead > 2.0)
+        # Spots on the ego's aisle a few metres to one horizon ahead first: the ego turns off
+        # towards them within the sample's future.
+        same = lot.spot_aisle[free] == lane.aisle
+        pref = (
+            np.where(same & (ahead > 4.0) & (ahead < horizon_m + 6.0), 0.0, 1.0) + rng.random(len(free)) * 0.9
+        )
+        order = free[ok][np.argsort(pref[ok], kind="stable")][: 4 * k + 4]
+        built = 0
+        for spot in order:  # infeasible spots fail fast (no route); stop after a few real paths
             path = planner.to_spot(lane, int(spot), rng.random() < sim.reverse_park_share)
             if path is not None:
-                candidates.append((lot.spot_center[int(spot)].copy(), path))
-    return candidates[:k]
+                found.append(
+                    (_divergence(factual, s0, path, horizon_m), lot.spot_center[int(spot)].copy(), path)
+                )
+                built += 1
+                if built >= k + 2:
+                    break
+    # Goals that diverge within the horizon first (random among them), then the others.
+    keys = [(0 if np.isfinite(div) else 1, rng.random()) for div, _, _ in found]
+    chosen = [found[i] for i in sorted(range(len(found)), key=lambda i: keys[i])][:k]
+    return [(goal, path) for _, goal, path in chosen]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,147 @@
+"""``pdpp-data sim`` and ``pdpp-bag sim``: simulated data sets and bags."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that returns exit code 2 with a message instead of raising SystemExit deep inside."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        raise _UsageError(f"{self.prog}: error: {message}")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from exc
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from exc
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from exc
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
+    return value
+
+
+def _check_map(path: str | None) -> str | None:
+    """A readable DLP map or a clear error (raised as _UsageError)."""
+    if path is None:
+        return None
+    from pdpp_ros.sim.layout import LayoutError, load_dlp_lot
+
+    try:
+        load_dlp_lot(path)
+    except LayoutError as exc:
+        raise _UsageError(f"--dlp-map: {exc}") from exc
+    return str(path)
+
+
+def data_sim_main(argv: list[str]) -> int:
+    """pdpp-data sim --out DIR --samples N --seed S [--counterfactuals K] [--dlp-map PATH] [--plot PNG]"""
+    parser = _Parser(prog="pdpp-data sim", description="Simulate a parking-lot data set and write shards.")
+    parser.add_argument("--out", required=True, help="output directory for shards and manifest.json")
+    parser.add_argument("--samples", required=True, type=_positive_int, help="number of samples")
+    parser.add_argument("--seed", required=True, type=int, help="random seed (the data depend on it only)")
+    parser.add_argument(
+        "--counterfactuals", type=_non_negative_int, default=0, help="alternative ego goals K"
+    )
+    parser.add_argument("--dlp-map", default=None, help="DLP parking_map.yml: simulate the real DLP lot")
+    parser.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--shard-size", type=_positive_int, default=2048)
+    parser.add_argument("--plot", default=None, help="also draw the first sample to this PNG")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    try:
+        args = parser.parse_args(argv)
+        dlp_map = _check_map(args.dlp_map)
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise _UsageError(f"--out: {out} exists and is not a directory")
+    except _UsageError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    from pdpp_ros.schema import ShardDataset
+    from pdpp_ros.sim.dataset import write_dataset
+
+    start = time.perf_counter()
+    try:
+        manifest = write_dataset(
+            out,
+            args.samples,
+            args.seed,
+            counterfactuals=args.counterfactuals,
+            dlp_map=dlp_map,
+            workers=args.workers,
+            progress=not args.quiet,
+            shard_size=args.shard_size,
+        )
+    except OSError as exc:
+        print(f"pdpp-data sim: cannot write {out}: {exc}", file=sys.stderr)
+        return 1
+    elapsed = time.perf_counter() - start
+    print(
+        f"wrote {args.samples} samples to {manifest.parent} in {elapsed:.1f} s ({args.samples / elapsed:.1f} samples/s)"
+    )
+    if args.plot:
+        from pdpp_ros.evaluate.figures import draw_sample
+
+        draw_sample(ShardDataset(out)[0], args.plot)
+        print(f"drew sample 0 to {args.plot}")
+    return 0
+
+
+def bag_sim_main(argv: list[str]) -> int:
+    """pdpp-bag sim --out BAG --seconds T --seed S [--dlp-map PATH]"""
+    parser = _Parser(
+        prog="pdpp-bag sim", description="Write a rosbag2 (MCAP) of a continuous simulation at 25 Hz."
+    )
+    parser.add_argument("--out", required=True, help="output bag (a rosbag2 folder, or a .mcap file)")
+    parser.add_argument("--seconds", required=True, type=_positive_float, help="simulated duration")
+    parser.add_argument("--seed", required=True, type=int)
+    parser.add_argument("--dlp-map", default=None, help="DLP parking_map.yml: simulate the real DLP lot")
+    parser.add_argument("--rate", type=_positive_float, default=25.0, help="frames per second (default 25)")
+    try:
+        args = parser.parse_args(argv)
+        dlp_map = _check_map(args.dlp_map)
+        if Path(args.out).exists():
+            raise _UsageError(f"--out: {args.out} already exists (rosbag2 will not overwrite it)")
+    except _UsageError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    from pdpp_ros.sim.stream import simulate_stream
+
+    world_map, frames = simulate_stream(args.seconds, args.seed, dlp_map=dlp_map, rate_hz=args.rate)
+    try:
+        from pdpp_ros.ros.bags import write_input_bag
+    except ImportError as exc:
+        print(f"pdpp-bag sim: the ROS bag writer is not available: {exc}", file=sys.stderr)
+        return 1
+    write_input_bag(args.out, frames, world_map, ego_id=0, world_frame="map")
+    print(f"wrote {len(frames)} frames ({args.seconds:g} s at {args.rate:g} Hz) to {args.out}")
+    return 0
