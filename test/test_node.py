@@ -9,13 +9,13 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_node_helpers import REPO, Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
+from test_node_helpers import REPO, Graph, NodeProcess, domain_id, save_tiny_model, sim_stream
 
 from pdpp_ros.ros import bags, convert
 from pdpp_ros.ros.history import EgoState, TrackRows
 from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
 
-EGO_ID = 7
+EGO_ID = 999_999  # not an id the simulator uses
 RATE_HZ = 10.0
 SCENE_TYPES = {
     "intention": 2,
@@ -30,7 +30,7 @@ SCENE_TYPES = {
     "yaw": 7,
 }
 QUERY_STAMP = (4321, 123_000_000)
-QUERY_ENDS = np.array([[12.0, 1.0], [6.0, -5.0], [3.0, 6.0]])
+QUERY_OFFSETS = np.array([[12.0, 1.0], [6.0, -5.0], [3.0, 6.0]])  # from the ego's last position
 
 
 def with_ego_row(rows: TrackRows, ego: EgoState) -> TrackRows:
@@ -58,7 +58,7 @@ def frame_inputs(frame):
 def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("node")
     model = save_tiny_model(tmp / "tiny.pt")
-    world_map, frames = straight_stream(seconds=5.0, rate_hz=RATE_HZ, agents=6, seed=11)
+    world_map, frames = sim_stream(seconds=5.0, rate_hz=RATE_HZ, seed=11)
     dom = domain_id(1)
     params = {"model": str(model), "ego_id": EGO_ID, "diagnostics_period_s": 0.2, "max_agents": 16}
     extra = ["--params-file", str(REPO / "config" / "pdpp_predictor.yaml")]
@@ -80,7 +80,8 @@ def run(tmp_path_factory):
                 graph.spin_for(0.06)
             expected = int(5.0 * 2.5) - 2
             graph.spin_until(lambda: len(graph.received["whatif"]) >= expected, 20.0)
-            query = convert.endpoints_to_poses(0.0, "map", QUERY_ENDS)
+            ends = frames[-1].xy[frames[-1].ego_row] + QUERY_OFFSETS
+            query = convert.endpoints_to_poses(0.0, "map", ends)
             query.header.stamp.sec, query.header.stamp.nanosec = QUERY_STAMP
             graph.pub_query.publish(query)
             graph.spin_until(lambda: graph.received["query_result"], 20.0)
@@ -91,6 +92,7 @@ def run(tmp_path_factory):
                 "map": world_map,
                 "model": model,
                 "odom_stamps": odom_stamps,
+                "query_ends": ends,
                 "log": node.log,
                 "alive": node.alive(),
             }
@@ -124,7 +126,7 @@ def test_outputs_follow_the_contract(run) -> None:
         rows = decode(msg)
         n_int, n_scene = int(rows["intention"].max()) + 1, int(rows["scene"].max()) + 1
         ids = np.unique(rows["id"])
-        assert EGO_ID in ids and len(ids) == 7  # ego + 6 agents, the tracker's ego row ignored
+        assert EGO_ID in ids and 3 <= len(ids) <= 16  # the ego, the tracker's ego row ignored
         assert (n_int, n_scene) == (6, 6)
         assert msg.width == n_int * n_scene * len(ids) * 10
         combos = set(zip(rows["intention"], rows["scene"], rows["id"], rows["step"], strict=True))
@@ -165,7 +167,8 @@ def test_markers(run) -> None:
     assert m.markers[0].action == 3  # DELETEALL before each update
     spheres = [x for x in m.markers if x.ns == "intentions"]
     lines = [x for x in m.markers if x.type == 4]
-    assert len(spheres) == 6 and len(lines) == 6 * 7  # each intention's top scene, every agent
+    n_agents = len(np.unique(convert.cloud_fields(g.received["whatif"][-1])["id"]))
+    assert len(spheres) == 6 and len(lines) == 6 * n_agents  # each intention's top scene, every agent
     assert all(x.header.frame_id == "map" for x in m.markers[1:])
     assert spheres[0].color.a == pytest.approx(1.0) and min(s.color.a for s in spheres) < 1.0
     assert len({(round(s.color.r, 3), round(s.color.g, 3), round(s.color.b, 3)) for s in spheres}) == 6
@@ -176,7 +179,8 @@ def test_diagnostics(run) -> None:
     assert level == "OK", values
     for key in ("latency_ms", "agents", "inputs_rejected", "model"):
         assert key in values
-    assert values["model"] == str(run["model"]) and values["agents"] == "7"
+    n_agents = len(np.unique(convert.cloud_fields(run["graph"].received["whatif"][-1])["id"]))
+    assert values["model"] == str(run["model"]) and values["agents"] == str(n_agents)
     assert values["inputs_rejected"] == "0" and int(values["rows_ego_ignored"]) == len(run["frames"])
     assert 0.0 < float(values["latency_ms"]) < 5000.0
     assert int(values["predictions"]) == len(run["graph"].received["whatif"])
@@ -214,8 +218,8 @@ def test_node_equals_offline_inference(run) -> None:
     assert (res.header.stamp.sec, res.header.stamp.nanosec) == QUERY_STAMP and res.header.frame_id == "map"
     rows = decode(res)
     assert np.isnan(rows["intention_prob"]).all()
-    assert res.width == 3 * 6 * 7 * 10 and set(rows["intention"]) == {0, 1, 2}
-    want = pipe.query(None, QUERY_ENDS).rows()
+    assert res.width == 3 * 6 * len(np.unique(rows["id"])) * 10 and set(rows["intention"]) == {0, 1, 2}
+    want = pipe.query(None, run["query_ends"]).rows()
     for name in ("x", "y", "yaw", "scene_prob"):
         np.testing.assert_allclose(rows[name], want[name].astype(np.float32), atol=1e-5, err_msg=name)
 

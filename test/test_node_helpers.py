@@ -67,6 +67,13 @@ def straight_stream(
     return world_map, frames
 
 
+def sim_stream(seconds: float, rate_hz: float, seed: int):
+    """The simulator's parking lot (``pdpp_ros.sim.simulate_stream``): ``(MapPolylines, [WorldFrame])``."""
+    from pdpp_ros.sim import simulate_stream
+
+    return simulate_stream(seconds, seed, rate_hz=rate_hz)
+
+
 def save_tiny_model(path: Path, seed: int = 0) -> Path:
     """A small randomly initialised checkpoint saved with the model's own save()."""
     import torch
