@@ -233,9 +233,14 @@ class TrackHistory:
 
         Between two observations: linear interpolation (yaw along the short arc), unless they
         are more than ``max_gap_s`` apart. After the last one: held with constant velocity for
-        at most ``hold_s``. Before the first one: invalid.
+        at most ``hold_s``. Before the first one: invalid. Observations after ``times[-1]``
+        are ignored, so a history asked later (inference in another thread) gives the same
+        answer as at the trigger.
         """
         s = np.asarray(buf.samples, dtype=np.float64)  # (M, 6)
+        s = s[: int(np.searchsorted(s[:, 0], times[-1] + 1e-9, side="right"))]
+        if len(s) == 0:
+            return np.zeros((len(times), 5)), np.zeros(len(times), bool)
         t, vals = s[:, 0], s[:, 1:].copy()
         vals[:, 2] = np.unwrap(vals[:, 2])
         m = len(t)
@@ -272,8 +277,9 @@ class TrackHistory:
         """Past-only :class:`AgentTracks` on the grid ending at ``stamp``; the ego is row 0.
 
         Only the ``max_agents - 1`` agents nearest the ego within ``radius_m`` (by their latest
-        observation) are resampled, so a crowded cloud costs nothing extra. ``None`` while the
-        ego has fewer than ``min_ego_steps`` valid steps.
+        observation up to ``stamp``) are resampled, so a crowded cloud costs nothing extra.
+        Observations after ``stamp`` are ignored. ``None`` while the ego has fewer than
+        ``min_ego_steps`` valid steps.
         """
         times = self.grid(stamp)
         if not self.ego.samples:
@@ -282,10 +288,16 @@ class TrackHistory:
         if ego_mask.sum() < self.config.min_ego_steps or not ego_mask[-1]:
             return None
         ego_xy = ego_states[-1, :2]
-        ids = np.array(list(self.agents), dtype=np.int64)
+        ids, last = [], []
+        for agent_id, buf in self.agents.items():
+            for sample in reversed(buf.samples):  # usually the last one
+                if sample[0] <= stamp + 1e-9:
+                    ids.append(agent_id)
+                    last.append(sample[1:3])
+                    break
+        ids = np.array(ids, dtype=np.int64)
         if len(ids):
-            last = np.array([self.agents[int(i)].samples[-1][1:3] for i in ids])
-            dist = np.hypot(*(last - ego_xy).T)
+            dist = np.hypot(*(np.array(last) - ego_xy).T)
             order = np.argsort(dist, kind="stable")
             order = order[dist[order] <= radius_m]
             if max_agents is not None:

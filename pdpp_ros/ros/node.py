@@ -31,12 +31,23 @@ from visualization_msgs.msg import MarkerArray
 from pdpp_ros.paths import default_model_path
 from pdpp_ros.ros import convert
 from pdpp_ros.ros.params import SPECS, NodeParams, validate
-from pdpp_ros.ros.pipeline import Pipeline, Prediction, Snapshot
+from pdpp_ros.ros.pipeline import Pipeline, Prediction
 
 NODE_NAME = "pdpp_predictor"
 # Counted events that are not rejected inputs (normal operation, or decisions of the node).
 INFO_EVENTS = frozenset(
-    {"tracks_empty", "rows_ego_ignored", "time_jump_back", "triggers_replaced", "odometry_before_tracks"}
+    {
+        "tracks_empty",
+        "rows_ego_ignored",
+        "time_jump_back",
+        "triggers_replaced",
+        "triggers_dropped",
+        "odometry_before_tracks",
+        "received_tracks",
+        "received_ego",
+        "received_map",
+        "received_queries",
+    }
 )
 RELIABLE_10 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
 RELIABLE_1 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -101,7 +112,7 @@ class PredictorNode(Node):
         self.pipeline = Pipeline(None, self.params.pipeline_config())
         self.events: Counter = Counter()  # whole-message rejections and node events
         self._warned: dict[str, float] = {}
-        self._pending: tuple[Snapshot, Any, float] | None = None
+        self._pending: tuple[float, Any, float] | None = None  # stamp (s), stamp message, receipt time
         self._pending_lock = threading.Lock()
         self._model_error = ""
         self._model_path = ""
@@ -182,6 +193,7 @@ class PredictorNode(Node):
 
     # -- inputs ----------------------------------------------------------------------------
     def _on_tracks(self, msg: PointCloud2) -> None:
+        self.events["received_tracks"] += 1
         if not self._frame_ok(msg.header.frame_id, "tracks"):
             return
         try:
@@ -198,20 +210,22 @@ class PredictorNode(Node):
 
     def _on_ego(self, msg: Odometry) -> None:
         received = time.perf_counter()
+        self.events["received_ego"] += 1
         if not self._frame_ok(msg.header.frame_id, "ego"):
             return
         if not self.pipeline.seen_tracks:
             self._count("odometry_before_tracks", "odometry before any tracks")
-        snap = self.pipeline.on_ego(convert.to_sec(msg.header.stamp), convert.odometry_to_ego(msg))
-        if snap is None or self.pipeline.model is None:
+        stamp = convert.to_sec(msg.header.stamp)
+        if not self.pipeline.due(stamp, convert.odometry_to_ego(msg)) or self.pipeline.model is None:
             return
         with self._pending_lock:
             if self._pending is not None:
                 self._count("triggers_replaced", "a prediction was still running")
-            self._pending = (snap, msg.header.stamp, received)
+            self._pending = (stamp, msg.header.stamp, received)
         self._guard.trigger()
 
     def _on_map(self, msg: MarkerArray) -> None:
+        self.events["received_map"] += 1
         update = convert.markers_to_map(msg, self.params.world_frame)
         for reason, n in update.ignored.items():
             self._count(reason, f"{n} map markers ignored", n)
@@ -227,7 +241,11 @@ class PredictorNode(Node):
             item, self._pending = self._pending, None
         if item is None:
             return
-        snap, stamp, received = item
+        stamp_s, stamp, received = item
+        snap = self.pipeline.snapshot(stamp_s)
+        if snap is None:  # the history was cleared (time jump) since the trigger
+            self._count("triggers_dropped", "history cleared before the prediction ran")
+            return
         try:
             pred = self.pipeline.predict_snapshot(snap)
         except Exception as exc:  # a model failure must not take the node down
@@ -267,6 +285,7 @@ class PredictorNode(Node):
         return rows
 
     def _on_query(self, msg: PoseArray) -> None:
+        self.events["received_queries"] += 1
         frame = self.params.world_frame
         empty = {name: [] for name, _ in convert.SCENE_FIELDS}
         try:
@@ -378,6 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     if own:
         print(f"pdpp-predictor: unexpected arguments {own} (parameters go after --ros-args)", file=sys.stderr)
         return 2
+    # Shorter GIL slices: input callbacks get in between the model's Python steps sooner.
+    sys.setswitchinterval(0.001)
     context = rclpy.Context()
     rclpy.init(args=["pdpp-predictor", *args], context=context)
     node = None

@@ -196,25 +196,31 @@ class Pipeline:
             self._last_trigger = None
 
     # -- triggering ------------------------------------------------------------------------
-    def on_ego(self, stamp: float, ego: EgoState) -> Snapshot | None:
-        """Buffer an ego odometry and, when a prediction is due, the snapshot to predict on.
+    def due(self, stamp: float, ego: EgoState) -> bool:
+        """Buffer an ego odometry; ``True`` when it triggers a prediction.
 
         Due: the ego has history and ``1 / max_rate_hz`` has passed (on the stamps) since the
-        last triggered one; a backwards jump of the stamps restarts the count.
+        last triggered one; a backwards jump of the stamps restarts the count. Cheap: the
+        node calls it in its input callback and builds the snapshot in the inference thread
+        (:meth:`snapshot` ignores inputs newer than the stamp, so the result is the same).
         """
         if not self.update_ego(stamp, ego):
-            return None
+            return False
         with self._lock:
             last = self._last_trigger
             if last is not None and stamp < last:
                 last = None  # the history was cleared by the jump as well
             period = 1.0 / self.config.max_rate_hz
             if last is not None and stamp - last < period - 1e-6:
-                return None
-            snap = self._snapshot_locked(stamp)
-            if snap is not None:
-                self._last_trigger = stamp
-            return snap
+                return False
+            if self.history.ego_steps(stamp) < self.config.min_ego_steps:
+                return False
+            self._last_trigger = stamp
+            return True
+
+    def on_ego(self, stamp: float, ego: EgoState) -> Snapshot | None:
+        """:meth:`due` and, when due, the :class:`Snapshot` at ``stamp`` (replay and tests)."""
+        return self.snapshot(stamp) if self.due(stamp, ego) else None
 
     def snapshot(self, stamp: float | None = None) -> Snapshot | None:
         """The inputs at ``stamp`` (default: the latest ego stamp), ``None`` without ego history."""
