@@ -74,8 +74,9 @@ def sim_stream(seconds: float, rate_hz: float, seed: int):
     return simulate_stream(seconds, seed, rate_hz=rate_hz)
 
 
-def save_tiny_model(path: Path, seed: int = 0) -> Path:
-    """A small randomly initialised checkpoint saved with the model's own save()."""
+def save_tiny_model(path: Path, seed: int = 0, denoiser: bool = False) -> Path:
+    """A small randomly initialised checkpoint saved with the model's own save() (with a
+    small attached safety denoiser when ``denoiser``)."""
     import torch
 
     from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig
@@ -86,7 +87,13 @@ def save_tiny_model(path: Path, seed: int = 0) -> Path:
         encoder=EncoderConfig(hidden=32, agent_layers=1, map_layers=1, heads=2),
         predictor=PredictorConfig(token_dim=32, hidden=64, selector_hidden=64),
     )
-    return PDPP.from_config(cfg).save(path)
+    model = PDPP.from_config(cfg)
+    if denoiser:
+        from pdpp_ros.model.denoiser import DenoiserConfig, SafetyDenoiser
+
+        den = SafetyDenoiser(model.encoder, DenoiserConfig(hidden=32, layers=1, heads=2))
+        model.attach_denoiser(den, den.config_dict())
+    return model.save(path)
 
 
 class NodeProcess:

@@ -187,3 +187,47 @@ def test_bag_replay_equals_direct_feed(model_path: Path, tmp_path: Path) -> None
         assert g.stamp == pytest.approx(w.stamp, abs=1e-9)
         np.testing.assert_allclose(g.scenes, w.scenes, atol=1e-4)  # float32 in the bag
         assert math.isclose(g.origin[2], w.origin[2], abs_tol=1e-6)
+
+
+def test_refine_uses_the_models_denoiser(tmp_path: Path) -> None:
+    path = save_tiny_model(tmp_path / "with_denoiser.pt", denoiser=True)
+    wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=4, seed=7)
+    preds = []
+    for refine in (False, True):
+        pipe = Pipeline.load(path, PipelineConfig(refine=refine))
+        pipe.set_map(wm)
+        preds.append(pipe.predict_snapshot(feed(pipe, frames)[-1]))
+    raw, refined = preds
+    assert not raw.refined and refined.refined
+    assert np.isfinite(refined.scenes).all() and refined.scenes.shape == raw.scenes.shape
+    assert np.abs(refined.scenes - raw.scenes).max() > 1e-4  # the denoiser moved the scenes
+    np.testing.assert_allclose(refined.intent_xy, raw.intent_xy)  # the intentions are not refined
+
+
+def test_snapshot_ignores_inputs_newer_than_its_stamp(model_path: Path) -> None:
+    """The node builds the snapshot in its inference thread, after more inputs may have come:
+    the answer must equal the snapshot taken at the trigger. The tracker here lags the
+    odometry by 0.05 s and reports no velocity, so holding its last row (correct) and
+    interpolating towards a newer one (wrong) give different states."""
+    wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=4, seed=8)
+    pipe = Pipeline.load(model_path)
+
+    def run(chunk: list[WorldFrame]) -> list:
+        snaps = []
+        for f in chunk:
+            rows, ego = split(f)
+            rows.velocity[:] = 0.0
+            pipe.update_tracks(f.stamp - 0.05, rows)
+            if (snap := pipe.on_ego(f.stamp, ego)) is not None:
+                snaps.append(snap)
+        return snaps
+
+    at_trigger = run(frames[:30])[-1]
+    run(frames[30:36])
+    later = pipe.snapshot(at_trigger.stamp)
+    moved = [a for a in range(1, len(later.tracks.ids)) if np.ptp(later.tracks.xy[a, :, 0]) > 0.1]
+    assert moved  # some agents move, so the two readings would differ
+    for name in ("ids", "xy", "yaw", "velocity", "mask"):
+        np.testing.assert_array_equal(
+            getattr(later.tracks, name), getattr(at_trigger.tracks, name), err_msg=name
+        )
