@@ -202,9 +202,15 @@ def tile_polylines(
     pieces: list[Array] = []
     dists: list[float] = []
     step = points_per_piece - 1
+    center = np.asarray(origin, dtype=np.float64)[:2]
     for line in polylines:
         line = np.asarray(line, dtype=np.float64)
         if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
+            continue
+        # Quick reject (same result, far cheaper on large maps): resampled points lie on the
+        # segments, inside the bounding box, so a box farther than ``radius`` yields no piece.
+        gap = np.maximum(np.maximum(line.min(0) - center, center - line.max(0)), 0.0)
+        if gap[0] * gap[0] + gap[1] * gap[1] > (radius + 1e-6) ** 2:
             continue
         local = to_local(resample_polyline(line, spacing), origin)
         for start in range(0, max(len(local) - 1, 1), step):

@@ -79,8 +79,24 @@ def test_real_parking_map_has_364_spots_lanes_and_a_boundary() -> None:
     assert "R1L" in pm.lanes and np.allclose(pm.lanes["R1L"][[0, -1]], [[80.45, 64.95], [9.09, 64.95]])
     assert len(pm.lanes["R1L"]) == 27
     world = dlp.map_polylines(pm, [])
-    # 364 spot outlines + boundary + the lanes of non-zero length (EXTL/EXTR are points).
-    assert len(world.soft) == 364 + 1 + len(pm.lanes) - 2
+    # Per grid: rows + 1 lines and one serpentine through the separators; then the boundary and
+    # the lanes of non-zero length (EXTL/EXTR are points).
+    grid_lines = sum(rows + 2 for _, rows, _ in pm.grids)
+    assert len(pm.grids) == 9 and grid_lines == 3 + 4 * 6 + 3 * 2  # A, H, I have one row; B-G two
+    assert len(world.soft) == grid_lines + 1 + len(pm.lanes) - 2
+    # Every spot edge lies on the slot lines (its corners and midpoints are on them), and the
+    # painted length is that of the grid's unique edges (no edge twice).
+    a = np.concatenate([line[:-1] for line in world.soft[:grid_lines]])
+    b = np.concatenate([line[1:] for line in world.soft[:grid_lines]])
+    edge_points = np.concatenate([pm.spots, (pm.spots + np.roll(pm.spots, -1, axis=1)) / 2], axis=1)
+    dist = geometry.point_segment_distance(edge_points.reshape(-1, 1, 2), a[None], b[None]).min(-1)
+    assert dist.max() < 1e-9
+    area_a = world.soft[:3]  # area A: 1 row, 42 cols -> 2 lines + serpentine
+    painted = sum(float(np.hypot(*np.diff(line, axis=0).T).sum()) for line in area_a)
+    height, width = 73.73 - 68.51, 138.42 - 28.53
+    assert painted == pytest.approx(
+        2 * width + 43 * height + width, rel=1e-9
+    )  # serpentine legs retrace edges
     assert not world.hard
 
 
@@ -122,7 +138,7 @@ def test_read_scene_tracks_signed_velocity_and_map(dlp_root: Path) -> None:
     assert np.allclose(ped.velocity[5:-5], [0.0, 1.2], atol=1e-6)
     assert np.allclose(forward.size, [4.7, 2.0])
     assert len(rec.world_map.hard) == 2
-    assert len(rec.world_map.soft) > 364
+    assert len(rec.world_map.soft) == len(dlp.map_polylines(dlp.read_parking_map(PARKING_MAP), []).soft)
     assert rec.find_track(forward.name[:8]) is forward
     with pytest.raises(DatasetError, match="no agent"):
         rec.find_track("ffffffffffff")

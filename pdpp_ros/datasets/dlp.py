@@ -16,7 +16,7 @@ each :class:`Track` keeps its agent token as ``name``.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -80,20 +80,28 @@ def scene_names(root: str | Path) -> list[str]:
 @dataclass
 class ParkingMap:
     """``parking_map.yml``: spots (S, 4, 2) corners [TL, TR, BR, BL] with their area name,
-    lanes {name: (n, 2) polyline}, and the lot size (x, y) in metres."""
+    lanes {name: (n, 2) polyline}, the lot size (x, y) in metres, and the spot grids
+    (bounds (4, 2) [TL, TR, BR, BL], rows, cols) they were cut from."""
 
     spots: np.ndarray
     spot_area: list[str]
     lanes: dict[str, np.ndarray]
     size: tuple[float, float]
+    grids: list[tuple[np.ndarray, int, int]] = field(default_factory=list)
 
 
-def _grid_spots(bounds: np.ndarray, rows: int, cols: int) -> np.ndarray:
-    """A quadrilateral [TL, TR, BR, BL] cut into rows x cols spots (bilinear), (rows*cols, 4, 2)."""
+def _bilinear(bounds: np.ndarray):
     tl, tr, br, bl = bounds
 
     def at(u: float, v: float) -> np.ndarray:
         return (1 - v) * ((1 - u) * tl + u * tr) + v * ((1 - u) * bl + u * br)
+
+    return at
+
+
+def _grid_spots(bounds: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """A quadrilateral [TL, TR, BR, BL] cut into rows x cols spots (bilinear), (rows*cols, 4, 2)."""
+    at = _bilinear(bounds)
 
     out = []
     for r in range(rows):
@@ -116,7 +124,7 @@ def read_parking_map(path: str | Path) -> ParkingMap:
     size = _field(data, "MAP_SIZE", where)
     try:
         lot = (float(size["x"]), float(size["y"]))
-        spots, spot_area = [], []
+        spots, spot_area, grids = [], [], []
         for name, area in _field(data, "PARKING_AREAS", where).items():
             bounds = np.asarray(area["bounds"], np.float64).reshape(4, 2)
             for sub in area["areas"]:
@@ -127,6 +135,7 @@ def read_parking_map(path: str | Path) -> ParkingMap:
                     else np.asarray(sub["coords"], np.float64).reshape(4, 2)
                 )
                 grid = _grid_spots(sub_bounds, rows, cols)
+                grids.append((sub_bounds, rows, cols))
                 spots.append(grid)
                 spot_area += [str(name)] * len(grid)
         lanes = {}
@@ -135,7 +144,23 @@ def read_parking_map(path: str | Path) -> ParkingMap:
             lanes[str(name)] = np.linspace(a, b, max(int(wp.get("nums", 2)), 2))
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise DatasetError(f"{path}: unexpected parking map layout ({type(exc).__name__}: {exc})") from exc
-    return ParkingMap(np.concatenate(spots) if spots else np.zeros((0, 4, 2)), spot_area, lanes, lot)
+    return ParkingMap(np.concatenate(spots) if spots else np.zeros((0, 4, 2)), spot_area, lanes, lot, grids)
+
+
+def slot_lines(bounds: np.ndarray, rows: int, cols: int) -> list[np.ndarray]:
+    """The painted lines of a rows x cols spot grid, each drawn once: the rows + 1 lines along
+    the grid and one serpentine through the cols + 1 separators (its legs between separators
+    run along the first and last of those lines). Few long polylines instead of one outline
+    per spot keep map tiling cheap and leave no edge twice in the map pieces."""
+    at = _bilinear(bounds)
+    lines = [np.stack([at(0.0, r / rows), at(1.0, r / rows)]) for r in range(rows + 1)]
+    snake = []
+    for c in range(cols + 1):
+        u = c / cols
+        ends = [at(u, 0.0), at(u, 1.0)]
+        snake += ends if c % 2 == 0 else ends[::-1]
+    lines.append(np.asarray(snake))
+    return lines
 
 
 def obstacle_footprints(obstacles: dict[str, Any], where: str = "obstacles") -> list[np.ndarray]:
@@ -151,8 +176,9 @@ def obstacle_footprints(obstacles: dict[str, Any], where: str = "obstacles") -> 
 
 
 def map_polylines(parking: ParkingMap, obstacles: list[np.ndarray]) -> MapPolylines:
-    """Soft: spot outlines, the lot boundary, lane centre lines; hard: obstacle footprints."""
-    soft = [np.concatenate([s, s[:1]]) for s in parking.spots]
+    """Soft: parking-slot lines (:func:`slot_lines`), the lot boundary, lane centre lines;
+    hard: obstacle footprints."""
+    soft = [line for bounds, rows, cols in parking.grids for line in slot_lines(bounds, rows, cols)]
     x, y = parking.size
     soft.append(np.array([[0.0, 0.0], [x, 0.0], [x, y], [0.0, y], [0.0, 0.0]]))
     # Lanes of zero length (the exit-curve markers) carry no direction: left out.

@@ -24,6 +24,7 @@ leaves an output bag or report behind that looks complete.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import shutil
@@ -42,7 +43,7 @@ from pdpp_ros.evaluate.baselines import constant_velocity_scenes
 from pdpp_ros.evaluate.metrics import METRICS, MetricAccumulator, score_scenes
 from pdpp_ros.ros import bags, convert
 from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig, Prediction, Snapshot
-from pdpp_ros.schema import DataConfig, Sample, build_sample
+from pdpp_ros.schema import DataConfig, MapPolylines, Sample, build_sample
 
 OUT = bags.OUTPUT_PREFIX
 OUTPUT_TOPICS = {
@@ -124,11 +125,16 @@ class Scored:
     sample: Sample
     gt_intention: int
     scores: dict[str, dict[str, float]]  # block -> metric -> value
+    snap: Snapshot | None = None
+    data: DataConfig = field(default_factory=DataConfig)
 
 
-def sample_with_future(snap: Snapshot, gt: GroundTruth, data: DataConfig) -> Sample:
-    """The snapshot's sample (what the model saw) with the bag's recorded future as ground truth."""
-    sample = build_sample(snap.tracks, 0, snap.world_map, data, source="bag", time=snap.stamp)
+def sample_with_future(snap: Snapshot, gt: GroundTruth, data: DataConfig, soft_map: bool = True) -> Sample:
+    """The snapshot's sample (what the model saw) with the bag's recorded future as ground truth.
+
+    ``soft_map=False`` leaves the soft map out (the metrics use only the hard one; cheaper)."""
+    world = snap.world_map if soft_map else MapPolylines(soft=[], hard=snap.world_map.hard)
+    sample = build_sample(snap.tracks, 0, world, data, source="bag", time=snap.stamp)
     times = snap.stamp + data.dt * np.arange(1, data.future_steps + 1)
     world, mask = gt.at(sample.agent_id.tolist(), times)
     local = geometry.to_local(world, sample.origin)
@@ -140,7 +146,7 @@ def sample_with_future(snap: Snapshot, gt: GroundTruth, data: DataConfig) -> Sam
 
 def score_prediction(pred: Prediction, snap: Snapshot, gt: GroundTruth, data: DataConfig) -> Scored | None:
     """Score one prediction (``None`` when the ego's recorded future is incomplete)."""
-    sample = sample_with_future(snap, gt, data)
+    sample = sample_with_future(snap, gt, data, soft_map=False)
     if not sample.future_mask[0].all():
         return None
     if not np.array_equal(sample.agent_id, pred.agent_ids):
@@ -175,7 +181,7 @@ def score_prediction(pred: Prediction, snap: Snapshot, gt: GroundTruth, data: Da
         "top1": score(pred.scenes[0], pred.scene_prob[0]),
         "cv": score(geometry.to_world(cv_local[0], origin), cv_prob[0]),
     }
-    return Scored(pred, sample, k_gt, scores)
+    return Scored(pred, sample, k_gt, scores, snap, data)
 
 
 def summarise(scored: Iterable[Scored]) -> dict[str, dict[str, float]]:
@@ -464,6 +470,9 @@ def draw_whatif_panels(s: Scored, panels: int = 4, t0: float = 0.0):
     from pdpp_ros.schema import AgentClass
 
     sample = s.sample
+    if s.snap is not None:  # the scoring sample has no soft map: rebuild it with the whole map
+        full = build_sample(s.snap.tracks, 0, s.snap.world_map, s.data)
+        sample = dataclasses.replace(full, future=s.sample.future, future_mask=s.sample.future_mask)
     local = geometry.to_local(s.pred.scenes, sample.origin)  # (I, S, N, T, 2)
     intents = geometry.to_local(s.pred.intent_xy, sample.origin)
     n_i = min(panels, local.shape[0])

@@ -1,0 +1,134 @@
+"""Replay throughput: predictions per second of offline ``pdpp-replay`` with 16 agents, and the
+share of the time spent outside the model (history, sample building, map tiling, messages).
+
+The bag is written from a DLP scene in the data set's exact JSON layout (the real parking
+map when ``../shared/data/dlp`` is present, else a small synthetic one), 16 agents (the ego and
+15 others within 30 m), 25 Hz, 20 s. The model is the shipped one when it exists, else the
+paper-sized default configuration, randomly initialised (same cost). Goal: >= 20 predictions/s.
+
+    .venv/bin/python benchmarks/replay_speed.py [--seconds 20] [--threads 1] [--model CKPT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pdpp_ros.datasets import cli as data_cli  # noqa: E402
+from pdpp_ros.datasets.fixtures import FixtureAgent, write_dlp_scene  # noqa: E402
+
+REAL_MAP = REPO.parent / "shared" / "data" / "dlp" / "parking_map.yml"
+SYNTHETIC_MAP = """MAP_SIZE: {x: 140, y: 80}
+PARKING_AREAS: {A: {bounds: [[28.53, 73.73], [138.42, 73.73], [138.42, 68.51], [28.53, 68.51]],
+  areas: [{shape: [1, 42], coords: null}]},
+  B: {bounds: [[7.71, 61.4], [76.54, 61.4], [76.54, 50.4], [7.71, 50.4]],
+  areas: [{shape: [2, 25], coords: null}]}}
+WAYPOINTS: {R1L: {bounds: [[80.45, 64.95], [9.09, 64.95]], nums: 27}}
+"""
+
+
+def scene(root: Path, seconds: float, agents: int = 16, seed: int = 0) -> Path:
+    """A DLP scene: the ego drives the first lane, ``agents - 1`` others move slowly near it."""
+    frames = int(seconds * 25)
+    t = np.arange(frames) / 25.0
+    rng = np.random.default_rng(seed)
+    out = [FixtureAgent("Car", (4.7, 2.0), 0, np.stack([15 + 1.5 * t, 64.95 + 0 * t], -1), 0 * t)]
+    for i in range(agents - 1):
+        # Others start within 12 m of the ego's path, moving at <= 0.5 m/s: all stay within 30 m.
+        x0, y0 = 15 + 1.5 * seconds / 2 + rng.uniform(-12, 12), 64.95 + rng.uniform(-12, 12)
+        v = rng.uniform(-0.5, 0.5, 2)
+        kind = "Pedestrian" if i % 4 == 3 else "Car"
+        size = (0.6, 0.6) if kind == "Pedestrian" else (4.5, 1.9)
+        out.append(
+            FixtureAgent(
+                kind, size, 0, np.stack([x0 + v[0] * t, y0 + v[1] * t], -1), 0 * t + np.arctan2(v[1], v[0])
+            )
+        )
+    obstacles = [
+        {"type": "Car", "size": [4.7, 2.0], "coords": [30.0 + 2.9 * k, 55.9], "heading": 1.57}
+        for k in range(12)
+    ]
+    write_dlp_scene(root, "DJI_0099", out, obstacles, frames)
+    return root
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the node's default is 1)")
+    p.add_argument(
+        "--model", type=Path, help="checkpoint (default: the shipped model, else a default-size one)"
+    )
+    args = p.parse_args(argv)
+
+    import torch
+
+    from pdpp_ros.model.config import ModelConfig
+    from pdpp_ros.model.pdpp import PDPP
+    from pdpp_ros.paths import default_model_path
+    from pdpp_ros.ros import bags, replay
+
+    torch.set_num_threads(args.threads)
+    tmp = Path(tempfile.mkdtemp(prefix="pdpp_replay_bench_"))
+    try:
+        root = scene(tmp / "dlp", args.seconds)
+        pmap = REAL_MAP
+        if not pmap.exists():
+            pmap = root / "parking_map.yml"
+            pmap.write_text(SYNTHETIC_MAP)
+        bag = tmp / "bag"
+        argv_bag = ["--root", str(root), "--scene", "DJI_0099", "--out", str(bag), "--parking-map", str(pmap)]
+        if data_cli.bag_dlp_main(argv_bag) != 0:
+            return 1
+        model_path = args.model or default_model_path()
+        if not model_path.exists():
+            torch.manual_seed(0)
+            model_path = PDPP.from_config(ModelConfig()).save(tmp / "default_size.pt")
+            label = "default-size ModelConfig(), random weights (no shipped model yet)"
+        else:
+            label = str(model_path)
+        inp = bags.read_input_bag(bag)
+        config = replay.PipelineConfig(ego_length=inp.ego_size[0], ego_width=inp.ego_size[1])
+        pipeline = replay.Pipeline.load(model_path, config)
+        replay.run_offline(inp, pipeline, progress=False)  # warm-up (allocator, lazy inits)
+        pipeline = replay.Pipeline.load(model_path, config)
+        run = replay.run_offline(inp, pipeline, progress=True)
+        agents = [p.num_agents for _, p in run.pairs]
+        gt = replay.GroundTruth.from_input_bag(inp)
+        t0 = time.perf_counter()
+        scored = [replay.score_prediction(p, s, gt, pipeline.data_config) for s, p in run.pairs]
+        score_s = time.perf_counter() - t0
+        n = len(run.pairs)
+        rate = n / run.wall_s
+        outside = 1.0 - run.model_s / run.wall_s
+        print(f"model: {label}")
+        print(
+            f"torch threads: {args.threads}; bag: {args.seconds:.0f} s at 25 Hz, {len(inp.events)} messages"
+        )
+        print(f"agents per prediction: min {min(agents)}, max {max(agents)}")
+        print(
+            f"replay: {n} predictions in {run.wall_s:.2f} s = {rate:.1f} predictions/s "
+            f"({1e3 * run.wall_s / n:.1f} ms each, {1e3 * run.model_s / n:.1f} ms in the model); "
+            f"{100 * outside:.1f}% of the time outside the model"
+        )
+        print(
+            f"scoring (gt, top1, cv): {1e3 * score_s / n:.1f} ms per prediction, "
+            f"{sum(s is not None for s in scored)} scored"
+        )
+        print(f"goal >= 20 predictions/s with 16 agents: {'met' if rate >= 20 else 'NOT met'}")
+        return 0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
