@@ -105,9 +105,8 @@ def data_sim_main(argv: list[str]) -> int:
         print(f"pdpp-data sim: cannot write {out}: {exc}", file=sys.stderr)
         return 1
     elapsed = time.perf_counter() - start
-    print(
-        f"wrote {args.samples} samples to {manifest.parent} in {elapsed:.1f} s ({args.samples / elapsed:.1f} samples/s)"
-    )
+    rate = args.samples / elapsed
+    print(f"wrote {args.samples} samples to {manifest.parent} in {elapsed:.1f} s ({rate:.1f} samples/s)")
     if args.plot:
         from pdpp_ros.evaluate.figures import draw_sample
 

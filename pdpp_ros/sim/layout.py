@@ -479,8 +479,8 @@ def route(
         key=lambda k: abs(a0.along(lot.nodes[k]) - start.x),
     )
     passed: list[int] = []
-    while len(ahead) > 1 and abs(a0.along(lot.nodes[ahead[0]]) - start.x) < turn_room:
-        passed.append(ahead.pop(0))  # too close to turn: go straight through it
+    while ahead and abs(a0.along(lot.nodes[ahead[0]]) - start.x) < turn_room:
+        passed.append(ahead.pop(0))  # too close to turn: go straight through it (or not at all)
     if ahead:
         first = ahead[0]
         d_first = abs(a0.along(lot.nodes[first]) - start.x)

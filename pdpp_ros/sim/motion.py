@@ -42,6 +42,7 @@ class Path:
     kappa: np.ndarray
     lane_aisle: np.ndarray
     lane_dir: np.ndarray
+    turn: np.ndarray | None = None  # (P,) signed curvature of the heading (left > 0)
 
     @property
     def length(self) -> float:
@@ -97,12 +98,14 @@ class PathBuilder:
             heading[-1] = heading[-2]
         yaw = np.unwrap(np.arctan2(heading[:, 1], heading[:, 0]))
         kappa = np.zeros(len(xy))
+        turn = np.zeros(len(xy))
         if len(xy) > 2:
-            dpsi = np.abs(np.diff(yaw))
+            dpsi = np.diff(yaw)
             ds = np.maximum(seg_len, 1e-6)
             k = np.where(seg_len > 1e-6, dpsi / ds, 0.0)
-            kappa[1:] = np.maximum(kappa[1:], k)
-            kappa[:-1] = np.maximum(kappa[:-1], k)
+            kappa[1:] = np.maximum(kappa[1:], np.abs(k))
+            kappa[:-1] = np.maximum(kappa[:-1], np.abs(k))
+            turn[:-1] = k
         return Path(
             xy=xy,
             s=s,
@@ -111,6 +114,7 @@ class PathBuilder:
             kappa=kappa,
             lane_aisle=np.concatenate(self.aisles),
             lane_dir=np.concatenate(self.dirs),
+            turn=turn,
         )
 
 

@@ -88,6 +88,9 @@ class Episode:
     ego_goal: tuple[str, int]  # ("spot", index) or ("exit", -1)
     duration: float
     reverse_share: float
+    parked: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, 5))
+    )  # static cars: x, y, yaw, length, width
 
 
 def _size(rng: np.random.Generator, cls: AgentClass) -> tuple[float, float, float]:
@@ -122,7 +125,7 @@ class _Planner:
         b = PathBuilder()
         lane_start(self.lot, self.geo, b, start)
         if via is not None:
-            found = route(self.lot, start, via[0], via[1])
+            found = route(self.lot, start, via[0], via[1], corner_room=self.geo.corner_radius + 0.5)
             if found is None:
                 return None
             add_route(b, self.lot, found[0], self.geo.lane_offset, self.geo.corner_radius)
@@ -339,11 +342,12 @@ def build_episode(
 
     # --- vehicles already driving, arriving and leaving ---------------------------------------
     n_movers = int(rng.integers(sim.initial_movers[0], sim.initial_movers[1] + 1))
-    ego_xy = ego_path.xy[0]
     for _ in range(n_movers):
         start = planner.random_lane(rng)
-        if np.hypot(*(lot.aisles[start.aisle].point(start.x) - ego_xy)) < 10.0:
-            continue  # keep clear of the ego's start
+        here = lot.aisles[start.aisle].point(start.x)
+        others = [sp.path.xy[0] for sp in specs if sp.appear_at <= 0.0 and not sp.is_pedestrian]
+        if min((np.hypot(*(here - p)) for p in others), default=np.inf) < 12.0:
+            continue  # keep clear of the vehicles already there
         cls = vehicle_class()
         if rng.random() < 0.6 and cls == AgentClass.CAR:
             spot = free_spot(lot.aisles[start.aisle].point(start.x))
@@ -437,7 +441,10 @@ def build_episode(
         add(AgentClass.PEDESTRIAN, path, appear=appear, start_speed=1.0)
 
     world_map = lot_map(lot, lot.spot_center[occupied], parked_yaw[occupied], parked_size[occupied])
-    return Episode(lot, world_map, specs, ~occupied & ~reserved, ego_goal, duration, sim.reverse_park_share)
+    parked = np.column_stack([lot.spot_center[occupied], parked_yaw[occupied], parked_size[occupied]])
+    return Episode(
+        lot, world_map, specs, ~occupied & ~reserved, ego_goal, duration, sim.reverse_park_share, parked
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -509,21 +516,32 @@ class MapTiler:
         return out, mask
 
 
-def episode_samples(
+@dataclass
+class EpisodeRun:
+    """A simulated episode: its world after the run, the recording on the model's time grid, and
+    the world states at the times a sample can be cut (with the ego's lane there)."""
+
+    episode: Episode
+    world: World
+    recording: Recording
+    substeps: int
+    snapshots: dict[int, WorldState]
+    lanes: dict[int, LanePosition]
+
+
+def run_episode(
     seed: int,
     episode: int,
-    counterfactuals: int,
-    dlp_map: str | None,
-    config: DataConfig,
+    dlp_map: str | None = None,
     sim: SimConfig | None = None,
-    stats: dict | None = None,
-) -> list[Sample]:
-    """Simulate one episode and cut its samples (each with up to ``counterfactuals`` alternative
-    ego goals and every agent's future under them)."""
+    config: DataConfig | None = None,
+) -> EpisodeRun | None:
+    """Build and simulate episode ``episode`` of ``seed``, recording every ``config.dt``."""
     sim = sim or SimConfig()
+    config = config or DataConfig()
     ep = build_episode(seed, episode, dlp_map, sim)
     if ep is None:
-        return []
+        return None
     substeps = max(int(round(config.dt / sim.sim_dt)), 1)
     world = World(ep.specs, config.dt / substeps, sim.kinematics)
     _LOT_OF_WORLD[id(world)] = ep.lot
@@ -541,7 +559,28 @@ def episode_samples(
         observations.append(world.observe())
         for _ in range(substeps):
             world.step()
-    rec = Recording.stack(observations)
+    _LOT_OF_WORLD.pop(id(world), None)
+    return EpisodeRun(ep, world, Recording.stack(observations), substeps, snapshots, lanes)
+
+
+def episode_samples(
+    seed: int,
+    episode: int,
+    counterfactuals: int,
+    dlp_map: str | None,
+    config: DataConfig,
+    sim: SimConfig | None = None,
+    stats: dict | None = None,
+) -> list[Sample]:
+    """Simulate one episode and cut its samples (each with up to ``counterfactuals`` alternative
+    ego goals and every agent's future under them)."""
+    sim = sim or SimConfig()
+    run = run_episode(seed, episode, dlp_map, sim, config)
+    if run is None:
+        return []
+    ep, world, rec, snapshots, lanes = run.episode, run.world, run.recording, run.snapshots, run.lanes
+    substeps = run.substeps
+    tp, tf = config.past_steps, config.future_steps
     soft_tiler = MapTiler(ep.world_map.soft, config, config.max_soft_pieces)
     hard_tiler = MapTiler(ep.world_map.hard, config, config.max_hard_pieces)
     source = "sim-dlp" if dlp_map else "sim"
@@ -554,7 +593,9 @@ def episode_samples(
         goals, cf_tracks = [], []
         if counterfactuals > 0:
             rng = np.random.default_rng(np.random.SeedSequence([seed, episode, c]))
-            alternatives = _alternative_goals(ep, world, lanes[c], rec.xy[0, c], counterfactuals, sim, rng)
+            alternatives = _alternative_goals(
+                ep, world.paths[0], float(snap.s[0]), lanes[c], rec.xy[0, c], counterfactuals, sim, rng
+            )
             if not alternatives:
                 continue  # counterfactuals were asked for: keep only samples that have some
             if alternatives:
@@ -587,7 +628,6 @@ def episode_samples(
         if stats is not None and len(goals):
             stats.setdefault("reacting", 0)
             stats["reacting"] += int(_reacts(sample))
-    _LOT_OF_WORLD.pop(id(world), None)
     return samples
 
 
@@ -615,7 +655,8 @@ def _divergence(factual: Path, s0: float, other: Path, reach: float) -> float:
 
 def _alternative_goals(
     ep: Episode,
-    world: World,
+    factual: Path,
+    s0: float,
     lane: LanePosition,
     ego_xy: np.ndarray,
     k: int,
@@ -628,7 +669,6 @@ def _alternative_goals(
     differs within the sample's horizon)."""
     lot = ep.lot
     planner = _Planner(lot, sim.geometry)
-    factual, s0 = world.paths[0], float(world.state.s[0])
     found: list[tuple[float, np.ndarray, Path]] = []
     if ep.ego_goal[0] != "exit":
         path = planner.to_exit(lane)

@@ -34,13 +34,14 @@ class Kinematics:
     vehicle_probe_spacing: float = 0.7  # m: the path is checked 0 .. 12 m ahead of the bumper
     ped_probe_spacing: float = 0.3
     vehicle_margin: float = 0.25  # lateral clearance added to the widths in the path check
-    ped_margin: float = 0.1
+    ped_margin: float = 0.1  # pedestrians beside a lane do not block it
+    ped_caution: float = 0.6  # extra clearance pedestrians keep from vehicles' paths
     min_gap: float = 1.0  # m kept to the agent ahead at standstill
     time_gap: float = 0.6  # s of extra gap per m/s
     ped_radius: float = 0.35
     lookahead_s: tuple[float, float] = (1.0, 2.0)  # where others are predicted on their paths
     step_aside_m: float = 0.7
-    step_aside_rate: float = 0.6  # m/s
+    step_aside_rate: float = 0.8  # m/s
     step_aside_range_m: float = 3.0
 
 
@@ -124,7 +125,9 @@ class World:
             appear=np.array([a.appear_at for a in specs], float),
             gone=np.zeros(n, bool),
         )
-        self.entrance_blocking = np.array([a.appear_at > 0 and not a.is_pedestrian for a in specs], bool)
+        # Agents that enter later wait while their start is blocked (vehicles: by anybody there;
+        # pedestrians stepping out between cars: by a vehicle driving by).
+        self.entrance_blocking = np.array([a.appear_at > 0 for a in specs], bool)
         self.branch = np.zeros(n, np.int64)  # copies of the scene in one world never interact
         self.num_agents = n
 
@@ -178,6 +181,7 @@ class World:
         self.HY = np.concatenate([p.heading[:, 1] for p in self.paths])
         self.K = np.concatenate([p.kappa for p in self.paths])
         self.GEAR = np.concatenate([p.gear for p in self.paths]).astype(float)
+        self.TURN = np.concatenate([p.turn if p.turn is not None else np.zeros(len(p.s)) for p in self.paths])
         cusps = [np.append(p.cusps(), p.length) for p in self.paths]
         width = max(len(c) for c in cusps)
         self.stops = np.full((len(self.paths), width), np.inf)
@@ -224,15 +228,28 @@ class World:
     def step(self) -> None:
         st, kin, dt = self.state, self.kin, self.dt
         present = self.present()
-        # Entrances: a vehicle due to enter waits while its start is blocked.
-        due = self.entrance_blocking & ~present & ~st.gone & (st.t + dt + 1e-9 >= st.appear)
         obs_rows = np.flatnonzero(present)
-        if due.any() and len(obs_rows):
-            x0, y0, *_ = self._eval(np.flatnonzero(due), st.s[due])
+        # Entrances: a vehicle due to enter waits while its start is blocked (also by another
+        # vehicle entering in the same step: the earlier row goes first).
+        due = np.flatnonzero(self.entrance_blocking & ~present & ~st.gone & (st.t + dt + 1e-9 >= st.appear))
+        if len(due):
+            x0, y0, *_ = self._eval(due, st.s[due])
             ox, oy, *_ = self._eval(obs_rows, st.s[obs_rows])
-            same = self.branch[due][:, None] == self.branch[obs_rows][None]
-            blocked = ((np.hypot(x0[:, None] - ox[None], y0[:, None] - oy[None]) < 8.0) & same).any(1)
-            st.appear[np.flatnonzero(due)[blocked]] = st.t + 2 * dt
+            driving = ~self.is_ped[obs_rows] & (st.v[obs_rows] > 0.3)
+            occupied = list(zip(self.branch[obs_rows], ox, oy, driving, strict=True))
+            for k, row in enumerate(due):
+                ped = self.is_ped[row]
+                clear = all(
+                    b != self.branch[row]
+                    or (ped and not moving)
+                    or np.hypot(x - x0[k], y - y0[k]) >= (10.0 if ped else 8.0)
+                    for b, x, y, moving in occupied
+                )
+                if clear:
+                    if not ped:
+                        occupied.append((self.branch[row], x0[k], y0[k], False))
+                else:
+                    st.appear[row] = st.t + 2 * dt
         active = present & (st.t + 1e-9 >= self.hold) & (st.s < self.plen - 1e-6)
         act = np.flatnonzero(active)
         if len(act) and len(obs_rows):
@@ -245,7 +262,9 @@ class World:
             v = st.v[act]
             ped = self.is_ped[act]
             acc_max = np.where(ped, kin.ped_accel_max, kin.accel_max)
-            a = np.clip((v_target - v) / kin.speed_lag_s, -kin.brake_max, acc_max)
+            # Speed up smoothly; brake at once (the targets already follow a braking curve).
+            lag = np.where(v_target > v, max(kin.speed_lag_s, dt), dt)
+            a = np.clip((v_target - v) / lag, -kin.brake_max, acc_max)
             v_new = np.maximum(v + a * dt, 0.0)
             ds = 0.5 * (v + v_new) * dt
             # Never run into something in the path now, nor past the next stop.
@@ -257,6 +276,13 @@ class World:
             v_new = np.where(
                 over, np.minimum(v_new, 2 * np.maximum(limit, 0.0) / dt - v).clip(min=0.0), v_new
             )
+            # A pedestrian offset sideways walks a longer or shorter way round a corner: advance
+            # the path position so that the pedestrian itself moves ``ds``.
+            if ped.any():
+                g = self.base[act] + np.clip(s, 0.0, self.plen[act])
+                factor = 1.0 - np.interp(g, self.G, self.TURN) * st.lat[act]
+                ds = np.where(ped, ds / np.clip(factor, 0.3, 3.0), ds)
+                ds = np.minimum(ds, limit)
             s_new = s + ds
             at_stop = s_new >= nxt - 1e-3
             s_new = np.where(at_stop, np.maximum(s_new, nxt), s_new)
@@ -274,6 +300,14 @@ class World:
         finished = present & self.vanish & (st.s >= self.plen - 1e-6)
         st.gone |= finished
         st.t = st.t + dt
+
+    def _stop_speed(self, room: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The highest speed after this step from which the agent still stops within ``room``
+        braking at ``brake_comfort`` (the step moves it by the mean of the old and new speed)."""
+        b, dt = self.kin.brake_comfort, self.dt
+        room = np.where(np.isfinite(room), room, 1e6)
+        q = 2 * b * np.maximum(room, 0.0) - b * dt * v
+        return np.maximum((-b * dt + np.sqrt(np.maximum(b * b * dt * dt + 4 * q, 0.0))) / 2, 0.0)
 
     def _next_stop(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
         stops = self.stops[rows]
@@ -298,10 +332,16 @@ class World:
         moving = (st.v[obs] > 0.3) & (st.s[obs] < self.plen[obs]) & (st.t >= self.hold[obs])
         taus = np.asarray(kin.lookahead_s, float)
         ps = np.minimum(st.s[obs][:, None] + st.v[obs][:, None] * taus[None], o_next[:, None])  # (O, 2)
-        prx, pry, *_ = self._eval(np.repeat(obs, len(taus)), ps.ravel())
-        nan = np.where(moving, 0.0, np.nan)[:, None]
-        disc_x = np.concatenate([ox[:, None] + ohx[:, None] * offs, prx.reshape(ps.shape) + nan], 1)  # (O, 5)
-        disc_y = np.concatenate([oy[:, None] + ohy[:, None] * offs, pry.reshape(ps.shape) + nan], 1)
+        prx, pry, phx, phy, _ = self._eval(np.repeat(obs, len(taus)), ps.ravel())
+        nan = np.where(moving, 0.0, np.nan)[:, None, None]
+        # Predicted bodies: three discs along the predicted heading, like the current ones.
+        pred_x = (prx.reshape(ps.shape)[:, :, None] + phx.reshape(ps.shape)[:, :, None] * offs[:, None]) + nan
+        pred_y = (pry.reshape(ps.shape)[:, :, None] + phy.reshape(ps.shape)[:, :, None] * offs[:, None]) + nan
+        n_pred = pred_x.shape[1] * 3
+        disc_x = np.concatenate(
+            [ox[:, None] + ohx[:, None] * offs, pred_x.reshape(n_obs, n_pred)], 1
+        )  # (O, 3 + 6)
+        disc_y = np.concatenate([oy[:, None] + ohy[:, None] * offs, pred_y.reshape(n_obs, n_pred)], 1)
         # The active agents are a subset of the present ones.
         ai = np.searchsorted(obs, act)
         ped = o_ped[ai]
@@ -338,10 +378,11 @@ class World:
             py = py.reshape(len(rows_i), -1)[sel[pi]]
             margin = np.where(ped, kin.ped_margin, kin.vehicle_margin)
             body = np.where(ped, kin.ped_radius, self.width[act] / 2) + margin
-            thr2 = ((body[pi] + rad[pj]) ** 2)[:, None, None]
+            caution = np.where(ped[pi] & ~o_ped[pj], kin.ped_caution, 0.0)
+            thr2 = ((body[pi] + rad[pj] + caution) ** 2)[:, None, None]
             d2 = (px[:, :, None] - disc_x[pj][:, None]) ** 2 + (py[:, :, None] - disc_y[pj][:, None]) ** 2
             hit = (d2 < thr2) & valid[pi][:, :, None]
-            first = np.where(hit, dk[pi][:, :, None], np.inf).min(1)  # (P, 5)
+            first = np.where(hit, dk[pi][:, :, None], np.inf).min(1)  # (P, 9)
             d_cur[pi, pj] = first[:, :3].min(1)
             d_pred[pi, pj] = first[:, 3:].min(1)
         # Conflict resolution: a predicted crossing is yielded to unless this agent is nearer.
@@ -350,7 +391,14 @@ class World:
         big[ai] = d_any
         other_d = big[:, ai].T  # (I, O): how far the other is from us along its path
         mutual = np.isfinite(other_d) & np.isfinite(d_any)
-        goes_first = (d_any < other_d) | ((d_any == other_d) & (act[:, None] < obs[None, :]))
+        # Who can still stop before the conflict comfortably? One who cannot goes first.
+        v_obs = st.v[obs]
+        reach_self = (st.v[act] ** 2 / (2 * kin.brake_comfort) + kin.min_gap)[:, None]
+        reach_other = (v_obs**2 / (2 * kin.brake_comfort) + kin.min_gap)[None, :]
+        self_stops = d_any >= reach_self
+        other_stops = other_d >= reach_other
+        nearer = (d_any < other_d) | ((d_any == other_d) & (act[:, None] < obs[None, :]))
+        goes_first = ~self_stops | (other_stops & nearer)
         d_pred = np.where(mutual & goes_first, np.inf, d_pred)
         # Speed of what is ahead along our motion (for following a moving agent).
         m_ax, m_ay = a_hx * a_gear, a_hy * a_gear
@@ -360,9 +408,10 @@ class World:
         )
         gap = kin.min_gap * np.where(ped, 0.5, 1.0) + kin.time_gap * st.v[act] * ~ped
         brake = kin.brake_comfort
+        v_now = st.v[act][:, None]
         room_cur = d_cur - gap[:, None]
-        v_cur = np.where(room_cur <= 0, 0.0, v_along + np.sqrt(2 * brake * np.maximum(room_cur, 0.0)))
-        v_pred = np.sqrt(2 * brake * np.maximum(d_pred - gap[:, None], 0.0))
+        v_cur = np.where(room_cur <= 0, 0.0, v_along + self._stop_speed(room_cur, v_now))
+        v_pred = self._stop_speed(d_pred - gap[:, None], v_now)
         v_obst = np.minimum(v_cur.min(1), v_pred.min(1))
         # Path limits: speed, reversing, curvature ahead, the next stop.
         v_lim = np.where(a_gear < 0, np.minimum(self.vmax[act], kin.reverse_speed), self.vmax[act])
@@ -370,7 +419,7 @@ class World:
         kappa = np.interp(g_probe, self.G, self.K)
         v_curve = np.sqrt(kin.lat_accel_max / np.maximum(kappa, 1e-3) + 2 * brake * dk)
         v_curve = np.where(valid & ~ped[:, None], v_curve, np.inf).min(1)
-        v_stop = np.sqrt(2 * brake * np.maximum(nxt - s_act, 0.0))
+        v_stop = self._stop_speed(nxt - s_act, st.v[act])
         v_target = np.minimum(np.minimum(v_lim, v_curve), np.minimum(v_stop, v_obst))
         hard_room = (d_cur - 0.3).min(1)
         # Pedestrians step aside (to their right) for vehicles near them now or soon.
@@ -381,7 +430,9 @@ class World:
                 pk = np.flatnonzero(ped)
                 d = np.hypot(a_x[pk, None, None] - disc_x[veh][None], a_y[pk, None, None] - disc_y[veh][None])
                 close = np.nan_to_num(d, nan=np.inf).min(axis=(1, 2)) < kin.step_aside_range_m
-                aside[pk] = np.where(close, -kin.step_aside_m, 0.0)
+                # Only on straight walks: round a corner back on the path.
+                turning = (np.abs(np.interp(g_probe[pk], self.G, self.TURN)) > 0.05).any(1)
+                aside[pk] = np.where(close & ~turning, -kin.step_aside_m, 0.0)
         return v_target, hard_room, aside
 
     # -- running ------------------------------------------------------------------------------
