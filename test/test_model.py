@@ -231,12 +231,17 @@ def test_sixteen_agents_six_intentions_predict_fast():
     sample = dataclasses.replace(base, **merged)
     batch = collate([sample])
     assert batch.agent_mask.sum() == 16
-    m.predict(batch)  # warm-up
-    times = []
-    for _ in range(7):
-        t0 = time.perf_counter()
-        out = m.predict(batch)
-        times.append(time.perf_counter() - t0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread: robust against the other processes sharing the cores
+    try:
+        m.predict(batch)  # warm-up
+        times = []
+        for _ in range(15):
+            t0 = time.perf_counter()
+            out = m.predict(batch)
+            times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
     assert out.scenes.shape[1] == 6
-    # the fastest of 7 runs: other processes share these 2 cores, the best run shows the model's own cost
+    # the fastest of 15 runs: other processes share these 2 cores, the best run shows the model's own cost
     assert min(times) < 0.1, f"predict took {min(times) * 1e3:.1f} ms (median {np.median(times) * 1e3:.1f})"

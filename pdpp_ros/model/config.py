@@ -23,7 +23,7 @@ class EncoderConfig:
     hidden: int = 64  # d: width of agent, map and context features
     conv_kernel: int = 3  # temporal Conv1D kernel (odd, 'same' padding)
     agent_layers: int = 2  # Transformer encoder layers over agents
-    map_layers: int = 2  # point-MLP layers of each map stream (PointNet-style, max over points)
+    map_layers: int = 1  # point-MLP layers of each map stream (PointNet-style, max over points)
     heads: int = 4  # attention heads (agent Transformer and map cross-attention)
     dropout: float = 0.0
     position_scale_m: float = 10.0  # positions are divided by this before entering the network

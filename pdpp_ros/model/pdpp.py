@@ -43,7 +43,9 @@ class PDPP(nn.Module):
         self.config = config
         self.encoder = SceneEncoder(config.encoder)
         self.scene_encoder = None if config.share_encoder else SceneEncoder(config.encoder)
-        self.tokenizer = IntentTokenizer(config.tokenizer, config.encoder)
+        self.tokenizer = IntentTokenizer(
+            config.tokenizer, config.encoder, config.data.future_steps * config.data.dt
+        )
         self.predictor = ConditionalJointPredictor(
             config.predictor, config.encoder, config.data.future_steps, config.data.dt
         )

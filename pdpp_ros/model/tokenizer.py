@@ -1,5 +1,8 @@
 """Stage 1 ego intention tokenizer: K_intent learned mode embeddings e_k; per mode
-h_k = f_mode([c; e_k]), linear heads give an endpoint token (x, y) and a logit s_k."""
+h_k = f_mode([c; e_k]), linear heads give an endpoint token (x, y) and a logit s_k.
+
+The endpoint head regresses an offset from the ego's constant-velocity endpoint (an untrained
+tokenizer proposes "keep going"), which shortens training without constraining the tokens."""
 
 from __future__ import annotations
 
@@ -36,9 +39,10 @@ class IntentTokens:
 class IntentTokenizer(nn.Module):
     """:class:`SceneContext` -> :class:`IntentTokens`."""
 
-    def __init__(self, cfg: TokenizerConfig, enc: EncoderConfig) -> None:
+    def __init__(self, cfg: TokenizerConfig, enc: EncoderConfig, horizon_s: float) -> None:
         super().__init__()
         self.cfg = cfg
+        self.horizon_s = horizon_s  # T_f * dt
         self.scale = enc.position_scale_m
         self.mode_embed = nn.Parameter(torch.randn(cfg.num_intents, cfg.mode_embed_dim))
         self.f_mode = mlp([enc.hidden + cfg.mode_embed_dim, cfg.hidden, cfg.hidden], final_activation=True)
@@ -50,4 +54,6 @@ class IntentTokenizer(nn.Module):
         k = self.cfg.num_intents
         x = torch.cat([ctx.context[:, None].expand(-1, k, -1), self.mode_embed[None].expand(b, -1, -1)], -1)
         h = self.f_mode(x)
-        return IntentTokens(endpoints=self.endpoint_head(h) * self.scale, logits=self.logit_head(h)[..., 0])
+        anchor = ctx.agent_pos[:, 0] + ctx.agent_vel[:, 0] * self.horizon_s  # (B, 2)
+        endpoints = anchor[:, None] + self.endpoint_head(h) * self.scale
+        return IntentTokens(endpoints=endpoints, logits=self.logit_head(h)[..., 0])

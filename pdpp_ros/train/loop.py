@@ -15,6 +15,7 @@ optimiser (what ``resume`` continues from), ``stage1_curves.png`` the loss curve
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import math
 import os
@@ -90,6 +91,35 @@ class _LossForward(nn.Module):
 
     def forward(self, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         return self._trainer[0].compute_loss(batch)
+
+
+def trim_padding(batch: SceneBatch) -> SceneBatch:
+    """Drop the padding columns no sample in the batch uses (agents, map pieces).
+
+    Shards are padded to ``max_agents`` and the full map budget while a typical sample has a
+    few agents; real entries come first (``collate``, ``tile_polylines``), so slicing keeps every
+    real one. The model's outputs for real agents do not depend on padding (tested), so this only
+    saves time.
+    """
+    n = max(1, int(batch.agent_mask.sum(1).max()))
+    ps = max(1, int(batch.map_soft_mask.any(-1).sum(1).max()))
+    ph = max(1, int(batch.map_hard_mask.any(-1).sum(1).max()))
+    per_agent = (
+        "past",
+        "past_mask",
+        "agent_mask",
+        "future",
+        "future_mask",
+        "agent_class",
+        "agent_size",
+        "agent_id",
+    )
+    fields = {f: getattr(batch, f)[:, :n] for f in per_agent}
+    fields["cf_future"] = batch.cf_future[:, :, :n]
+    fields["cf_future_mask"] = batch.cf_future_mask[:, :, :n]
+    fields["map_soft"], fields["map_soft_mask"] = batch.map_soft[:, :ps], batch.map_soft_mask[:, :ps]
+    fields["map_hard"], fields["map_hard_mask"] = batch.map_hard[:, :ph], batch.map_hard_mask[:, :ph]
+    return dataclasses.replace(batch, **fields)
 
 
 def last_path(out: Path) -> Path:
@@ -244,7 +274,7 @@ class Trainer:
             idx = order[step * bs : (step + 1) * bs]
             if len(idx) == 0:  # a tiny data set on many ranks
                 idx = order[:bs]
-            batch = self.train_data.batch(idx).to(self.device)
+            batch = trim_padding(self.train_data.batch(idx)).to(self.device)
             loss, logs = self.forward(batch)
             if not torch.isfinite(loss):
                 raise FloatingPointError(
@@ -277,7 +307,7 @@ class Trainer:
         totals: dict[str, float] = {}
         for start in tqdm(range(0, n, bs), desc="validation", disable=not self.show_progress, leave=False):
             idx = np.arange(start, min(n, start + bs))
-            batch = self.val_data.batch(idx).to(self.device)
+            batch = trim_padding(self.val_data.batch(idx)).to(self.device)
             for k, v in self.validation_metrics(batch).items():
                 totals[k] = totals.get(k, 0.0) + float(v) * len(idx)
         return {k: v / n for k, v in totals.items()}
@@ -289,6 +319,8 @@ class Trainer:
             t0 = time.perf_counter()
             train_logs = self.train_epoch(epoch)
             train_s = time.perf_counter() - t0
+            if self.dist.enabled:
+                self._check_replicas_agree()
             record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": train_logs.get("loss", math.nan)}
             record.update({f"train_{k}": v for k, v in train_logs.items() if k != "loss"})
             record["seconds"] = train_s
@@ -316,6 +348,20 @@ class Trainer:
             self.model.save(self.out, kind=self.stage, meta=self.metadata())
         return self.metadata()
 
+    def _check_replicas_agree(self) -> None:
+        """DDP keeps every rank's weights identical; a difference means broken synchronisation."""
+        with torch.no_grad():
+            flat = torch.cat([p.detach().double().flatten() for p in self.loss_module.parameters()])
+            checksum = torch.stack([flat.sum(), (flat * flat).sum()]).cpu()
+            lo, hi = checksum.clone(), checksum.clone()
+            dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+            dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+        if not torch.allclose(lo, hi, rtol=1e-9, atol=1e-9):
+            raise RuntimeError(
+                f"{self.stage}: DDP replicas diverged (checksums {lo.tolist()} vs {hi.tolist()})"
+            )
+        self.extra_meta["ddp_replicas_agree"] = True
+
     # -- metadata and resume -----------------------------------------------------------------
     def metadata(self) -> dict[str, Any]:
         return {
@@ -326,6 +372,7 @@ class Trainer:
             "val_data": str(self.val_data.root) if self.val_data is not None else None,
             "val_samples": len(self.val_data) if self.val_data is not None else 0,
             "world_size": self.dist.world_size,
+            "steps_per_epoch": self.steps_per_epoch,
             "device": str(self.device),
             "epochs_done": len(self.history),
             "best_score": self.best,
