@@ -219,17 +219,23 @@ def test_output_clouds_and_markers() -> None:
     scenes = convert.scenes_to_cloud(1.0, "map", rows)
     assert [f.name for f in scenes.fields] == [n for n, _ in convert.SCENE_FIELDS]
     assert {f.name: f.datatype for f in scenes.fields}["id"] == PointField.UINT32
-    top = np.zeros((2, 3, 10, 2))
+    top = np.cumsum(np.ones((2, 3, 10, 2)), axis=2)  # (I, N, T, 2)
     markers = convert.prediction_markers(
         1.0, "map", np.zeros((2, 2)), np.array([0.8, 0.2]), top, min_alpha=0.1
     )
     assert markers.markers[0].action == Marker.DELETEALL
-    spheres = [m for m in markers.markers if m.ns == "intentions"]
-    lines = [m for m in markers.markers if m.type == Marker.LINE_STRIP]
-    assert len(spheres) == 2 and len(lines) == 2 * 3
-    assert spheres[0].color.a == pytest.approx(1.0) and spheres[1].color.a == pytest.approx(0.1 + 0.9 * 0.25)
-    assert (spheres[0].color.r, spheres[0].color.g) != (spheres[1].color.r, spheres[1].color.g)
-    assert all(len(m.points) == 10 for m in lines)
+    (spheres,) = [m for m in markers.markers if m.ns == "intentions"]
+    lines = [m for m in markers.markers if m.ns == "scenes"]
+    assert spheres.type == Marker.SPHERE_LIST and len(spheres.points) == 2 and len(spheres.colors) == 2
+    assert spheres.colors[0].a == pytest.approx(1.0) and spheres.colors[1].a == pytest.approx(
+        0.1 + 0.9 * 0.25
+    )
+    assert (spheres.colors[0].r, spheres.colors[0].g) != (spheres.colors[1].r, spheres.colors[1].g)
+    assert [m.id for m in lines] == [0, 1] and all(m.type == Marker.LINE_LIST for m in lines)
+    assert [m.color.a for m in lines] == [spheres.colors[0].a, spheres.colors[1].a]
+    assert all(len(m.points) == 3 * 9 * 2 for m in lines)  # every agent's 9 segments
+    first = lines[0].points
+    assert (first[0].x, first[1].x, first[2].x) == (1.0, 2.0, 2.0)  # consecutive steps joined
 
 
 def test_diagnostics_roundtrip() -> None:

@@ -165,13 +165,14 @@ def test_markers(run) -> None:
     assert g.received["markers"]
     m = g.received["markers"][-1]
     assert m.markers[0].action == 3  # DELETEALL before each update
-    spheres = [x for x in m.markers if x.ns == "intentions"]
-    lines = [x for x in m.markers if x.type == 4]
+    (spheres,) = [x for x in m.markers if x.ns == "intentions"]
+    lines = [x for x in m.markers if x.ns == "scenes"]
     n_agents = len(np.unique(convert.cloud_fields(g.received["whatif"][-1])["id"]))
-    assert len(spheres) == 6 and len(lines) == 6 * n_agents  # each intention's top scene, every agent
+    assert len(spheres.points) == 6 and len(lines) == 6  # each intention and its top scene
+    assert all(len(x.points) == n_agents * 9 * 2 for x in lines)  # every agent's path
     assert all(x.header.frame_id == "map" for x in m.markers[1:])
-    assert spheres[0].color.a == pytest.approx(1.0) and min(s.color.a for s in spheres) < 1.0
-    assert len({(round(s.color.r, 3), round(s.color.g, 3), round(s.color.b, 3)) for s in spheres}) == 6
+    assert spheres.colors[0].a == pytest.approx(1.0) and min(c.a for c in spheres.colors) < 1.0
+    assert len({(round(c.r, 3), round(c.g, 3), round(c.b, 3)) for c in spheres.colors}) == 6
 
 
 def test_diagnostics(run) -> None:

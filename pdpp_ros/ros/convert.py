@@ -396,8 +396,11 @@ def prediction_markers(
     point_size: float = 0.6,
     min_alpha: float = 0.15,
 ) -> MarkerArray:
-    """RViz view: a ``DELETEALL`` first, then per intention its endpoint (sphere) and its top
-    scene (one ``LINE_STRIP`` per agent), coloured by intention, alpha by intention probability.
+    """RViz view: a ``DELETEALL`` first; then the intention endpoints as one ``SPHERE_LIST``
+    (ns ``intentions``, one colour per point) and, per intention ``k``, its top scene as one
+    ``LINE_LIST`` of every agent's path (ns ``scenes``, id ``k``). Colour by intention, alpha by
+    intention probability relative to the most likely (which gets 1). Few markers on purpose:
+    building a Marker costs ~0.1 ms in rclpy.
 
     intent_xy (I, 2); intent_prob (I,) (NaN -> uniform); top_scenes (I, N, T, 2) world.
     """
@@ -410,25 +413,25 @@ def prediction_markers(
     if not np.isfinite(prob).all():
         prob = np.full(len(intent_xy), 1.0 / max(len(intent_xy), 1))
     pmax = max(float(prob.max()) if len(prob) else 1.0, 1e-9)
+    alphas = min_alpha + (1.0 - min_alpha) * prob / pmax
+    colours = [intention_colour(k, float(alphas[k])) for k in range(len(intent_xy))]
+    hdr = header(stamp, frame_id)
+    ends = Marker(header=hdr, ns="intentions", id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
+    ends.pose.orientation.w = 1.0
+    ends.scale.x = ends.scale.y = ends.scale.z = float(point_size)
+    ends.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in np.asarray(intent_xy, np.float64)]
+    ends.colors = colours
+    ends.color = colours[0] if colours else ColorRGBA(a=1.0)
+    out.markers.append(ends)
     for k in range(len(intent_xy)):
-        alpha = float(min_alpha + (1.0 - min_alpha) * prob[k] / pmax)
-        m = Marker()
-        m.header = header(stamp, frame_id)
-        m.ns, m.id, m.type, m.action = "intentions", k, Marker.SPHERE, Marker.ADD
-        m.pose.position.x, m.pose.position.y = float(intent_xy[k, 0]), float(intent_xy[k, 1])
-        m.pose.orientation.w = 1.0
-        m.scale.x = m.scale.y = m.scale.z = float(point_size)
-        m.color = intention_colour(k, alpha)
-        out.markers.append(m)
-        for a in range(top_scenes.shape[1]):
-            line = Marker()
-            line.header = header(stamp, frame_id)
-            line.ns, line.id, line.type, line.action = f"intention_{k}", a, Marker.LINE_STRIP, Marker.ADD
-            line.pose.orientation.w = 1.0
-            line.scale.x = float(line_width)
-            line.color = intention_colour(k, alpha)
-            line.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in top_scenes[k, a]]
-            out.markers.append(line)
+        paths = np.asarray(top_scenes[k], np.float64)  # (N, T, 2)
+        seg = np.stack([paths[:, :-1], paths[:, 1:]], axis=2).reshape(-1, 2)  # segment end pairs
+        line = Marker(header=hdr, ns="scenes", id=k, type=Marker.LINE_LIST, action=Marker.ADD)
+        line.pose.orientation.w = 1.0
+        line.scale.x = float(line_width)
+        line.color = colours[k]
+        line.points = [Point(x=x, y=y, z=0.0) for x, y in seg.tolist()]
+        out.markers.append(line)
     return out
 
 

@@ -25,7 +25,7 @@ import torch
 
 from pdpp_ros import geometry
 from pdpp_ros.ros.history import EgoState, HistoryConfig, TrackHistory, TrackRows, sanitize_tracks
-from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, build_sample, collate
+from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, Sample, build_sample, collate
 
 
 @dataclass
@@ -45,14 +45,60 @@ class PipelineConfig:
     refine: bool = False  # apply the model's denoiser, when it has one
 
 
+class MapTiles:
+    """One stream of a static map cut once into world-frame pieces (the origin-free half of
+    :func:`geometry.tile_polylines`), so each prediction only moves, measures and picks them.
+
+    ``tile(origin, radius, max_pieces)`` returns exactly what ``geometry.tile_polylines`` does
+    for the same polylines (same resampling, cuts, distances, stable nearest-first order), in
+    a few vectorised operations instead of a Python loop over every polyline.
+    points (P, L, 2) float64 world; valid (P, L) bool.
+    """
+
+    def __init__(self, polylines: list[np.ndarray], points_per_piece: int, spacing: float) -> None:
+        self.points_per_piece = points_per_piece
+        self.spacing = spacing
+        step = points_per_piece - 1
+        pieces: list[np.ndarray] = []
+        for line in polylines:
+            line = np.asarray(line, dtype=np.float64)
+            if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
+                continue
+            res = geometry.resample_polyline(line, spacing)
+            pieces.extend(
+                res[start : start + points_per_piece] for start in range(0, max(len(res) - 1, 1), step)
+            )
+        self.points = np.zeros((len(pieces), points_per_piece, 2))
+        self.valid = np.zeros((len(pieces), points_per_piece), bool)
+        for i, piece in enumerate(pieces):
+            self.points[i, : len(piece)] = piece
+            self.valid[i, : len(piece)] = True
+
+    def tile(self, origin: np.ndarray, radius: float, max_pieces: int) -> tuple[np.ndarray, np.ndarray]:
+        """(max_pieces, L, 2) float32 local pieces and their (max_pieces, L) mask."""
+        out = np.zeros((max_pieces, self.points_per_piece, 2), dtype=np.float32)
+        mask = np.zeros((max_pieces, self.points_per_piece), dtype=bool)
+        if len(self.points) == 0:
+            return out, mask
+        local = geometry.to_local(self.points, origin)
+        dist = np.where(self.valid, np.hypot(local[..., 0], local[..., 1]), np.inf).min(-1)
+        keep = np.flatnonzero(dist <= radius)
+        order = keep[np.argsort(dist[keep], kind="stable")][:max_pieces]
+        out[: len(order)] = np.where(self.valid[order][..., None], local[order], 0.0)
+        mask[: len(order)] = self.valid[order]
+        return out, mask
+
+
 @dataclass
 class Snapshot:
-    """The inputs of one prediction: past-only tracks (ego row 0), the map, the stamp."""
+    """The inputs of one prediction: past-only tracks (ego row 0), the map, the stamp, and
+    optionally the map's precut pieces (``(soft, hard)`` :class:`MapTiles`, from ``world_map``)."""
 
     stamp: float
     tracks: AgentTracks
     world_map: MapPolylines
     has_map: bool
+    tiles: tuple[MapTiles, MapTiles] | None = None
 
 
 @dataclass
@@ -115,6 +161,7 @@ class Pipeline:
         self._lock = threading.Lock()
         self._map = MapPolylines()
         self._has_map = False
+        self._tiles: tuple[MapTiles, MapTiles] | None = None
         self._last_trigger: float | None = None
         self._seen_tracks = False
         data = model.config.data if model is not None else DataConfig()
@@ -157,6 +204,8 @@ class Pipeline:
             self.model_name = model_name
             if model is not None:
                 self.history.config = self._history_config(self.data_config)
+        if self._has_map:
+            self.set_map(self._map)  # recut: the new model may use other piece settings
 
     # -- inputs ----------------------------------------------------------------------------
     def update_tracks(self, stamp: float, rows: TrackRows) -> Counter:
@@ -173,8 +222,15 @@ class Pipeline:
             return self.history.add_ego(stamp, ego)
 
     def set_map(self, world_map: MapPolylines) -> None:
+        """Replace the whole map (it is cut into pieces here, once, not at every prediction)."""
+        data = self.data_config
+        tiles = (
+            MapTiles(world_map.soft, data.piece_points, data.piece_spacing_m),
+            MapTiles(world_map.hard, data.piece_points, data.piece_spacing_m),
+        )
         with self._lock:
             self._map = world_map
+            self._tiles = tiles
             self._has_map = True
 
     @property
@@ -237,7 +293,9 @@ class Pipeline:
         )
         if tracks is None:
             return None
-        return Snapshot(stamp=stamp, tracks=tracks, world_map=self._map, has_map=self._has_map)
+        return Snapshot(
+            stamp=stamp, tracks=tracks, world_map=self._map, has_map=self._has_map, tiles=self._tiles
+        )
 
     # -- inference -------------------------------------------------------------------------
     def predict(self, stamp: float | None = None) -> Prediction | None:
@@ -250,6 +308,28 @@ class Pipeline:
         the latest ego stamp); ``intent_prob`` is NaN. ``None`` without ego history."""
         snap = self.snapshot(stamp)
         return None if snap is None else self.predict_snapshot(snap, endpoints_world)
+
+    def sample(self, snap: Snapshot) -> Sample:
+        """The model's :class:`Sample` for a snapshot: ``build_sample`` for the agents; the map
+        pieces from the precut :class:`MapTiles` when they fit this data config (identical to
+        what ``build_sample`` would cut, at a fraction of the cost), else from ``build_sample``."""
+        data = self.data_config
+        tiles = snap.tiles
+        fits = tiles is not None and all(
+            t.points_per_piece == data.piece_points and t.spacing == data.piece_spacing_m for t in tiles
+        )
+        world_map = MapPolylines() if fits else snap.world_map
+        sample = build_sample(snap.tracks, 0, world_map, data, source="live", time=snap.stamp)
+        if fits:
+            soft, hard = tiles  # type: ignore[misc]
+            sample.map_soft, sample.map_soft_mask = soft.tile(
+                sample.origin, data.map_radius_m, data.max_soft_pieces
+            )
+            sample.map_hard, sample.map_hard_mask = hard.tile(
+                sample.origin, data.map_radius_m, data.max_hard_pieces
+            )
+            sample.validate()
+        return sample
 
     def predict_snapshot(self, snap: Snapshot, endpoints_world: np.ndarray | None = None) -> Prediction:
         """Run the model on a snapshot (raises ``RuntimeError`` when no model is loaded)."""
