@@ -39,7 +39,7 @@ def make_frames(seconds: float, rate_hz: float, agents: int, seed: int = 0):
 
     rng = np.random.default_rng(seed)
     others = agents - 1
-    start = rng.uniform(-20, 20, size=(others, 2))
+    start = rng.uniform(-12, 12, size=(others, 2))  # all stay within radius_m of the ego
     heading = rng.uniform(-math.pi, math.pi, size=others)
     speed = rng.uniform(0.0, 1.5, size=others)
     world_map = MapPolylines(
@@ -49,8 +49,8 @@ def make_frames(seconds: float, rate_hz: float, agents: int, seed: int = 0):
 
     def frame(t: float) -> WorldFrame:
         vel = speed[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
-        xy = start + vel * (t % 10.0)  # wrap so agents stay near the ego for long runs
-        ego_xy = np.array([1.0 * (t % 10.0) - 5.0, 0.0])
+        xy = start + vel * (t % 8.0)  # wrap so agents stay near the ego for long runs
+        ego_xy = np.array([1.0 * (t % 8.0) - 4.0, 0.0])
         return WorldFrame(
             stamp=t,
             ids=np.arange(agents),
@@ -196,7 +196,7 @@ def model_only(model: Path, fed: list, world_map, agents: int, repeats: int) -> 
     import torch
 
     from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
-    from pdpp_ros.schema import build_sample, collate
+    from pdpp_ros.schema import collate
 
     torch.set_num_threads(1)  # as the node (torch_threads = 1)
     pipe = Pipeline.load(model, PipelineConfig(max_agents=agents))
@@ -208,12 +208,11 @@ def model_only(model: Path, fed: list, world_map, agents: int, repeats: int) -> 
         pipe.update_tracks(stamp, rows)
         snap = pipe.on_ego(stamp, ego)
         if snap is not None:
-            sample = build_sample(snap.tracks, 0, snap.world_map, pipe.data_config)
-            collate([sample])
+            collate([pipe.sample(snap)])
             prep_ms.append((time.perf_counter() - t0) * 1e3)
             snaps.append(snap)
     snaps = snaps[-repeats:]
-    batches = [collate([build_sample(s.tracks, 0, s.world_map, pipe.data_config)]) for s in snaps]
+    batches = [collate([pipe.sample(s)]) for s in snaps]
     for b in batches[:3]:
         pipe.model.predict(b)  # warm-up
     times = []
@@ -288,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         ("model only", "model_only_ms"),
         ("model, inside the node", "node_reported_model_ms"),
         ("pipeline (in-process)", "pipeline_ms"),
-        ("history + sample", "history_and_sample_ms"),
+        ("history + sample + batch", "history_and_sample_ms"),
     ):
         p = report[key]
         if p.get("n"):

@@ -265,3 +265,7 @@ def test_precut_map_prediction_equals_build_sample(model_path: Path) -> None:
     assert fast.map_soft_mask.any() and fast.map_hard_mask.any()
     for name in ("map_soft", "map_soft_mask", "map_hard", "map_hard_mask", "past", "agent_id"):
         np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    a = pipe.predict_snapshot(snap)
+    b = pipe.predict_snapshot(dataclasses.replace(snap, tiles=None))  # build_sample's own tiling
+    np.testing.assert_array_equal(a.scenes, b.scenes)
+    np.testing.assert_array_equal(a.intent_xy, b.intent_xy)

@@ -337,9 +337,7 @@ class Pipeline:
         if model is None:
             raise RuntimeError("no model loaded")
         cfg = self.config
-        sample = build_sample(
-            snap.tracks, 0, snap.world_map, self.data_config, source="live", time=snap.stamp
-        )
+        sample = self.sample(snap)
         batch = collate([sample])
         intents = None
         if endpoints_world is not None:
