@@ -458,6 +458,14 @@ def format_report(summary: dict[str, dict[str, float]], meta: dict[str, Any], st
     return f"{head}\n{table}\n"
 
 
+def figure_sample(s: Scored) -> Sample:
+    """The scored sample with the whole map (scoring leaves the soft map out)."""
+    if s.snap is None:
+        return s.sample
+    full = build_sample(s.snap.tracks, 0, s.snap.world_map, s.data, source="bag", time=s.snap.stamp)
+    return dataclasses.replace(full, future=s.sample.future, future_mask=s.sample.future_mask)
+
+
 def draw_whatif_panels(s: Scored, panels: int = 4, t0: float = 0.0):
     """The paper's Fig. 3 for one prediction: the most likely intention, then the next
     ``panels - 1`` intentions, each with every agent's top scene under it (ego frame, metres).
@@ -469,10 +477,7 @@ def draw_whatif_panels(s: Scored, panels: int = 4, t0: float = 0.0):
 
     from pdpp_ros.schema import AgentClass
 
-    sample = s.sample
-    if s.snap is not None:  # the scoring sample has no soft map: rebuild it with the whole map
-        full = build_sample(s.snap.tracks, 0, s.snap.world_map, s.data)
-        sample = dataclasses.replace(full, future=s.sample.future, future_mask=s.sample.future_mask)
+    sample = figure_sample(s)
     local = geometry.to_local(s.pred.scenes, sample.origin)  # (I, S, N, T, 2)
     intents = geometry.to_local(s.pred.intent_xy, sample.origin)
     n_i = min(panels, local.shape[0])
@@ -523,14 +528,28 @@ def draw_figures(scored: Sequence[Scored], out_dir: Path, count: int, t0: float 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    try:  # the project's figure style (pdpp-eval uses it too), when available
+        from pdpp_ros.evaluate.figures import draw_whatif
+    except ImportError:
+        draw_whatif = None
     picks = np.unique(np.linspace(0, len(scored) - 1, min(count, len(scored))).round().astype(int))
     paths = []
     for k in picks:
         s = scored[int(k)]
-        fig = draw_whatif_panels(s, t0=t0)
         path = out_dir / f"whatif_{int(k):03d}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        if draw_whatif is not None:
+            sample = figure_sample(s)
+            whatif = {
+                "intent_xy": geometry.to_local(s.pred.intent_xy, sample.origin)[None],
+                "intent_prob": s.pred.intent_prob[None],
+                "scenes": geometry.to_local(s.pred.scenes, sample.origin)[None],
+                "scene_prob": s.pred.scene_prob[None],
+            }
+            draw_whatif(sample, whatif, 0, path, intentions=tuple(range(min(4, len(s.pred.intent_xy)))))
+        else:
+            fig = draw_whatif_panels(s, t0=t0)
+            fig.savefig(path, dpi=100)
+            plt.close(fig)
         paths.append(path)
     return paths
 
