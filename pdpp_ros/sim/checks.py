@@ -1,4 +1,4 @@
-"""Physical-plausibility checks of simulated trajectories, shared by the simulator tests."""
+"""Physical-plausibility checks of trajectories (world frame), used by the tests and the benchmark."""
 
 from __future__ import annotations
 
@@ -18,8 +18,9 @@ MAX_ACCEL = 4.6  # m/s^2 over one 0.4 s step (emergency braking is 4.0)
 MAX_CURVATURE = 0.36  # 1/m: the tightest arcs of the paths (radius about 3 m)
 
 
-def trajectory_violations(xy, yaw, velocity, mask, classes, dt) -> list[str]:
-    """Messages for every agent whose track breaks speed, acceleration, continuity or curvature.
+def trajectory_violations(xy, yaw, velocity, mask, classes, dt, accel: float = MAX_ACCEL) -> list[str]:
+    """Messages for every agent whose track breaks speed, acceleration (``accel`` m/s^2),
+    continuity or curvature.
 
     xy (A, T, 2), yaw (A, T), velocity (A, T, 2), mask (A, T), classes (A,)."""
     problems = []
@@ -41,10 +42,9 @@ def trajectory_violations(xy, yaw, velocity, mask, classes, dt) -> list[str]:
         if (dist > mean_speed * dt + 0.35).any():
             k = int(np.argmax(dist - mean_speed * dt))
             problems.append(f"agent {i}: jump of {dist[k]:.2f} m at speed {mean_speed[k]:.2f} m/s")
-        acc = np.hypot(*(velocity[i, both] - velocity[i, both - 1]).T) / dt
-        # Velocity vectors turn on curves; the tangential part is what the limits bound.
+        # Velocity vectors turn on curves; the change of speed is what the limits bound.
         dspeed = np.abs(np.hypot(*velocity[i, both].T) - np.hypot(*velocity[i, both - 1].T)) / dt
-        if dspeed.max() > MAX_ACCEL:
+        if dspeed.max() > accel:
             problems.append(f"agent {i} ({cls.name}): acceleration {dspeed.max():.2f} m/s^2")
         if cls in VEHICLE_CLASSES:
             dyaw = np.abs(geometry.wrap_angle(yaw[i, both] - yaw[i, both - 1]))
@@ -52,7 +52,6 @@ def trajectory_violations(xy, yaw, velocity, mask, classes, dt) -> list[str]:
             if moved.any() and (dyaw[moved] > MAX_CURVATURE * dist[moved] + 0.05).any():
                 k = np.flatnonzero(moved)[np.argmax((dyaw - MAX_CURVATURE * dist)[moved])]
                 problems.append(f"agent {i}: turns {dyaw[k]:.2f} rad over {dist[k]:.2f} m")
-            del acc
     return problems
 
 

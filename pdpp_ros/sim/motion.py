@@ -82,6 +82,11 @@ class PathBuilder:
     def build(self, initial_heading: np.ndarray | None = None) -> Path:
         xy = np.concatenate(self.points)
         gear = np.concatenate(self.gears)
+        aisles = np.concatenate(self.aisles)
+        dirs = np.concatenate(self.dirs)
+        # Zero-length steps (where two pieces meet exactly) carry no direction: drop them.
+        keep = np.concatenate([[True], np.hypot(*np.diff(xy, axis=0).T) > 1e-6])
+        xy, gear, aisles, dirs = xy[keep], gear[keep], aisles[keep], dirs[keep]
         seg = np.diff(xy, axis=0)
         seg_len = np.hypot(*seg.T)
         s = np.concatenate([[0.0], np.cumsum(seg_len)])
@@ -97,23 +102,23 @@ class PathBuilder:
         if len(xy) > 1:
             heading[-1] = heading[-2]
         yaw = np.unwrap(np.arctan2(heading[:, 1], heading[:, 0]))
-        kappa = np.zeros(len(xy))
+        # Curvature over a window of +-2 points (about 1 m), robust to how arcs were sampled.
+        w = 2
         turn = np.zeros(len(xy))
-        if len(xy) > 2:
-            dpsi = np.diff(yaw)
-            ds = np.maximum(seg_len, 1e-6)
-            k = np.where(seg_len > 1e-6, dpsi / ds, 0.0)
-            kappa[1:] = np.maximum(kappa[1:], np.abs(k))
-            kappa[:-1] = np.maximum(kappa[:-1], np.abs(k))
-            turn[:-1] = k
+        if len(xy) > 2 * w:
+            dpsi = yaw[2 * w :] - yaw[: -2 * w]
+            ds = np.maximum(s[2 * w :] - s[: -2 * w], 1e-6)
+            turn[w:-w] = dpsi / ds
+            turn[:w], turn[-w:] = turn[w], turn[-w - 1]
+        kappa = np.abs(turn)
         return Path(
             xy=xy,
             s=s,
             heading=heading,
             gear=gear_out,
             kappa=kappa,
-            lane_aisle=np.concatenate(self.aisles),
-            lane_dir=np.concatenate(self.dirs),
+            lane_aisle=aisles,
+            lane_dir=dirs,
             turn=turn,
         )
 
