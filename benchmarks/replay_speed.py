@@ -105,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         agents = [p.num_agents for _, p in run.pairs]
         gt = replay.GroundTruth.from_input_bag(inp)
         t0 = time.perf_counter()
-        scored = [replay.score_prediction(p, s, gt, pipeline.data_config) for s, p in run.pairs]
+        scored = [
+            replay.score_prediction(p, s, gt, pipeline.data_config, pipeline.sample) for s, p in run.pairs
+        ]
         score_s = time.perf_counter() - t0
         n = len(run.pairs)
         rate = n / run.wall_s

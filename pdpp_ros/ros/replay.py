@@ -30,7 +30,7 @@ import math
 import shutil
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,12 +129,23 @@ class Scored:
     data: DataConfig = field(default_factory=DataConfig)
 
 
-def sample_with_future(snap: Snapshot, gt: GroundTruth, data: DataConfig, soft_map: bool = True) -> Sample:
+def sample_with_future(
+    snap: Snapshot,
+    gt: GroundTruth,
+    data: DataConfig,
+    sampler: Callable[[Snapshot], Sample] | None = None,
+    soft_map: bool = True,
+) -> Sample:
     """The snapshot's sample (what the model saw) with the bag's recorded future as ground truth.
 
-    ``soft_map=False`` leaves the soft map out (the metrics use only the hard one; cheaper)."""
-    world = snap.world_map if soft_map else MapPolylines(soft=[], hard=snap.world_map.hard)
-    sample = build_sample(snap.tracks, 0, world, data, source="bag", time=snap.stamp)
+    ``sampler``: the pipeline's own ``Pipeline.sample`` (the model's exact sample, map pieces
+    precut); without it ``build_sample`` cuts the sample, and ``soft_map=False`` leaves the soft
+    map out (the metrics use only the hard one; cheaper)."""
+    if sampler is not None:
+        sample = sampler(snap)
+    else:
+        world = snap.world_map if soft_map else MapPolylines(soft=[], hard=snap.world_map.hard)
+        sample = build_sample(snap.tracks, 0, world, data, source="bag", time=snap.stamp)
     times = snap.stamp + data.dt * np.arange(1, data.future_steps + 1)
     world, mask = gt.at(sample.agent_id.tolist(), times)
     local = geometry.to_local(world, sample.origin)
@@ -144,9 +155,16 @@ def sample_with_future(snap: Snapshot, gt: GroundTruth, data: DataConfig, soft_m
     return sample
 
 
-def score_prediction(pred: Prediction, snap: Snapshot, gt: GroundTruth, data: DataConfig) -> Scored | None:
-    """Score one prediction (``None`` when the ego's recorded future is incomplete)."""
-    sample = sample_with_future(snap, gt, data, soft_map=False)
+def score_prediction(
+    pred: Prediction,
+    snap: Snapshot,
+    gt: GroundTruth,
+    data: DataConfig,
+    sampler: Callable[[Snapshot], Sample] | None = None,
+) -> Scored | None:
+    """Score one prediction (``None`` when the ego's recorded future is incomplete); ``sampler``
+    as in :func:`sample_with_future`."""
+    sample = sample_with_future(snap, gt, data, sampler, soft_map=False)
     if not sample.future_mask[0].all():
         return None
     if not np.array_equal(sample.agent_id, pred.agent_ids):
@@ -181,7 +199,8 @@ def score_prediction(pred: Prediction, snap: Snapshot, gt: GroundTruth, data: Da
         "top1": score(pred.scenes[0], pred.scene_prob[0]),
         "cv": score(geometry.to_world(cv_local[0], origin), cv_prob[0]),
     }
-    return Scored(pred, sample, k_gt, scores, snap, data)
+    # Without the soft map in the sample, figures rebuild it from the snapshot.
+    return Scored(pred, sample, k_gt, scores, None if sampler is not None else snap, data)
 
 
 def summarise(scored: Iterable[Scored]) -> dict[str, dict[str, float]]:
@@ -256,8 +275,11 @@ def run_offline(inp: bags.InputBag, pipeline: Pipeline, progress: bool = True) -
     return run
 
 
-def snapshots_at(inp: bags.InputBag, config: PipelineConfig, stamps: Iterable[float]) -> dict[int, Snapshot]:
-    """The inputs a node had at each of ``stamps`` (ns keys), rebuilt by a model-free pipeline."""
+def snapshots_at(
+    inp: bags.InputBag, config: PipelineConfig, stamps: Iterable[float]
+) -> tuple[dict[int, Snapshot], Pipeline]:
+    """The inputs a node had at each of ``stamps`` (ns keys), rebuilt by a model-free pipeline
+    (returned too: its ``sample`` cuts the samples)."""
     wanted = {round(s * 1e9) for s in stamps}
     pipeline = Pipeline(None, config)
     out: dict[int, Snapshot] = {}
@@ -273,7 +295,7 @@ def snapshots_at(inp: bags.InputBag, config: PipelineConfig, stamps: Iterable[fl
                 snap = pipeline.snapshot(stamp)
                 if snap is not None:
                     out[key] = snap
-    return out
+    return out, pipeline
 
 
 def prediction_from_messages(intentions, whatif, dt: float) -> Prediction:
@@ -618,7 +640,7 @@ def replay(
         data = _data_config(model, config)
         live = run_live(bag, node_name, rate, wait_s, drain_s, progress)
         preds = live_predictions(live, data.dt)
-        snaps = snapshots_at(inp, config, [p.stamp for p in preds])
+        snaps, sampler_pipeline = snapshots_at(inp, config, [p.stamp for p in preds])
         pairs = []
         for p in preds:
             snap = snaps.get(round(p.stamp * 1e9))
@@ -635,6 +657,7 @@ def replay(
         except Exception as exc:  # CheckpointError and friends, with the file named
             raise ReplayError(f"cannot load the model {model}: {exc}") from exc
         data = pipeline.data_config
+        sampler_pipeline = pipeline
         run = run_offline(inp, pipeline, progress)
         pairs, run_s, model_s = run.pairs, run.wall_s, run.model_s
         messages = []
@@ -650,7 +673,8 @@ def replay(
         raise ReplayError(f"{bag}: no prediction was made (is the ego history long enough?)")
 
     t_score = time.perf_counter()
-    scored = [s for s in (score_prediction(p, snap, gt, data) for snap, p in pairs) if s is not None]
+    sampler = getattr(sampler_pipeline, "sample", None)
+    scored = [s for s in (score_prediction(p, snap, gt, data, sampler) for snap, p in pairs) if s is not None]
     score_s = time.perf_counter() - t_score
     summary = summarise(scored)
     n = len(pairs)
