@@ -111,6 +111,7 @@ class PredictorNode(Node):
         self.params = NodeParams.from_values(values)
         self.pipeline = Pipeline(None, self.params.pipeline_config())
         self.events: Counter = Counter()  # whole-message rejections and node events
+        self._events_lock = threading.Lock()  # callbacks of three groups count concurrently
         self._warned: dict[str, float] = {}
         self._pending: tuple[float, Any, float] | None = None  # stamp (s), stamp message, receipt time
         self._pending_lock = threading.Lock()
@@ -153,9 +154,13 @@ class PredictorNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     # -- helpers ---------------------------------------------------------------------------
+    def _bump(self, key: str, n: int = 1) -> None:
+        with self._events_lock:
+            self.events[key] += n
+
     def _count(self, reason: str, message: str, n: int = 1) -> None:
         """Count an event; rejections also get a warning, at most every 5 s per reason."""
-        self.events[reason] += n
+        self._bump(reason, n)
         if reason not in INFO_EVENTS:
             self._warn(reason, message)
 
@@ -176,9 +181,10 @@ class PredictorNode(Node):
         model, error = _load_model(path, params.device)
         self._model_path = path
         if model is None:
+            if error != self._model_error:  # log a new reason once; diagnostics repeat it
+                self.get_logger().error(f"no model: {error} (retrying every {params.model_retry_s} s)")
             self._model_error = error
             self.pipeline.set_model(None)
-            self.get_logger().error(f"no model: {error} (retrying every {params.model_retry_s} s)")
             return False
         self._model_error = ""
         self.pipeline.set_model(model, path)
@@ -193,7 +199,7 @@ class PredictorNode(Node):
 
     # -- inputs ----------------------------------------------------------------------------
     def _on_tracks(self, msg: PointCloud2) -> None:
-        self.events["received_tracks"] += 1
+        self._bump("received_tracks")
         if not self._frame_ok(msg.header.frame_id, "tracks"):
             return
         try:
@@ -210,7 +216,7 @@ class PredictorNode(Node):
 
     def _on_ego(self, msg: Odometry) -> None:
         received = time.perf_counter()
-        self.events["received_ego"] += 1
+        self._bump("received_ego")
         if not self._frame_ok(msg.header.frame_id, "ego"):
             return
         if not self.pipeline.seen_tracks:
@@ -225,7 +231,7 @@ class PredictorNode(Node):
         self._guard.trigger()
 
     def _on_map(self, msg: MarkerArray) -> None:
-        self.events["received_map"] += 1
+        self._bump("received_map")
         update = convert.markers_to_map(msg, self.params.world_frame)
         for reason, n in update.ignored.items():
             self._count(reason, f"{n} map markers ignored", n)
@@ -255,7 +261,7 @@ class PredictorNode(Node):
         self._latency_ms = (time.perf_counter() - received) * 1e3
         self._model_ms = pred.model_ms
         self._agents = pred.num_agents
-        self.events["predictions"] += 1
+        self._bump("predictions")
 
     def _publish_prediction(self, pred: Prediction, stamp) -> None:
         frame = self.params.world_frame
@@ -285,7 +291,7 @@ class PredictorNode(Node):
         return rows
 
     def _on_query(self, msg: PoseArray) -> None:
-        self.events["received_queries"] += 1
+        self._bump("received_queries")
         frame = self.params.world_frame
         empty = {name: [] for name, _ in convert.SCENE_FIELDS}
         try:
@@ -306,11 +312,13 @@ class PredictorNode(Node):
             self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, empty))
             return
         self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, self._rows(pred)))
-        self.events["queries"] += 1
+        self._bump("queries")
 
     # -- diagnostics -----------------------------------------------------------------------
     def counters(self) -> Counter:
-        return self.events + self.pipeline.counters
+        with self._events_lock:
+            events = Counter(self.events)
+        return events + self.pipeline.counters
 
     def _publish_diagnostics(self) -> None:
         counters = self.counters()

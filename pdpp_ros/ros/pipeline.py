@@ -236,7 +236,8 @@ class Pipeline:
     @property
     def counters(self) -> Counter:
         """Every input event counted so far: dropped rows, time jumps, non-finite ego states."""
-        return self._counters + self.history.counters
+        with self._lock:  # the input thread may be counting right now
+            return self._counters + self.history.counters
 
     @property
     def has_map(self) -> bool:
