@@ -249,3 +249,24 @@ def test_bag_cli_writes_a_contract_bag(dlp_root: Path, tmp_path: Path, capsys: p
     # An existing output is refused, nothing overwritten.
     assert cli.bag_dlp_main(argv) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+@needs_real
+def test_scene_with_the_real_obstacles_of_dji_0012(tmp_path: Path) -> None:
+    """A scene DJI_0012 whose obstacles file is the real one: 203 hard footprints, near the ego
+    in its samples and in its bag; the obstacles of another scene are refused."""
+    root = tmp_path / "dlp"
+    token = "66045def24565e370dff814aa01e8ffed07318b9"
+    write_dlp_scene(root, "DJI_0012", _scene_agents()[:2], [], NUM_FRAMES, scene_token=token)
+    real = (REAL / "DJI_0012_obstacles.json").read_text()
+    (root / "DJI_0012_obstacles.json").write_text(real)  # into the test's temporary folder only
+    rec = dlp.read_scene(root, "DJI_0012", PARKING_MAP)
+    assert len(rec.world_map.hard) == 203
+    s = next(rec.samples(DataConfig()))
+    assert s.map_hard_mask.any(axis=1).sum() > 10  # parked vehicles all around the ego's lane
+    near = s.map_hard[s.map_hard_mask]
+    assert np.hypot(*near.T).min() < 10.0
+    write_dlp_scene(tmp_path / "mixed", "DJI_0013", _scene_agents()[:1], [], NUM_FRAMES)
+    (tmp_path / "mixed" / "DJI_0013_obstacles.json").write_text(real)
+    with pytest.raises(DatasetError, match="records of scene 66045def"):
+        dlp.read_scene(tmp_path / "mixed", "DJI_0013", PARKING_MAP)

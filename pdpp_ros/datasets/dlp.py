@@ -224,7 +224,12 @@ def read_scene(
     agents = _load_json(files["agents"])
     instances = _load_json(files["instances"])
     obstacles = _load_json(files["obstacles"])
-    for kind, value in (("frames", frames), ("agents", agents), ("instances", instances)):
+    for kind, value in (
+        ("frames", frames),
+        ("agents", agents),
+        ("instances", instances),
+        ("obstacles", obstacles),
+    ):
         if not isinstance(value, dict):
             raise DatasetError(f"{files[kind]}: expected a dict keyed by token")
 
@@ -293,6 +298,14 @@ def read_scene(
         t.velocity[k] = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
         tracks.append(t)
 
+    # Files of another scene mixed in (a copy error) would silently put agents in the wrong lot.
+    scene_token = scene_rec.get("scene_token", "")
+    for kind, records in (("agents", agents), ("obstacles", obstacles)):
+        others = {r.get("scene_token") for r in records.values() if isinstance(r, dict)} - {scene_token, None}
+        if scene_token and others:
+            raise DatasetError(
+                f"{files[kind]}: records of scene {sorted(others)[0]}, not of {scene} ({scene_token})"
+            )
     world_map = map_polylines(parking, obstacle_footprints(obstacles, str(files["obstacles"])))
     stamps_arr = np.asarray(stamps, np.float64)
     steps = np.diff(stamps_arr)

@@ -47,15 +47,17 @@ def write_dlp_scene(
     obstacles: list[dict] | None = None,
     num_frames: int = 500,
     frame_rate: float = 25.0,
+    scene_token: str | None = None,
 ) -> dict[str, str]:
     """Write ``<scene>_{scene,frames,agents,instances,obstacles}.json`` under ``root``.
 
     ``obstacles``: dicts with ``type``, ``size`` [length, width], ``coords`` [x, y], ``heading``.
-    Returns {agent index as str: agent token}.
+    ``scene_token``: the scene's token (default: derived from the name). Returns {agent index as
+    str: agent token}.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    scene_token = _token(scene)
+    scene_token = scene_token or _token(scene)
     frame_tokens = [_token(scene, "frame", i) for i in range(num_frames)]
     frames: dict[str, dict] = {
         tok: {
