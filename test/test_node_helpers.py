@@ -100,14 +100,21 @@ class NodeProcess:
     """``pdpp-predictor`` as its own process in a given ROS domain; always stopped on exit."""
 
     def __init__(
-        self, domain: int, params: dict[str, object], log_path: Path, extra_args: list[str] | None = None
+        self,
+        domain: int,
+        params: dict[str, object],
+        log_path: Path,
+        extra_args: list[str] | None = None,
+        env: dict[str, str] | None = None,
     ):
         args = [str(PREDICTOR), "--ros-args"]
         for name, value in params.items():
             text = str(value).lower() if isinstance(value, bool) else str(value)
             args += ["-p", f"{name}:={text}"]
         args += extra_args or []
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        env = dict(
+            os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", **(env or {})
+        )
         self.log_path = log_path
         self._log = open(log_path, "w", encoding="utf-8")  # noqa: SIM115 (closed in stop())
         self.proc = subprocess.Popen(args, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO)

@@ -159,3 +159,19 @@ def test_missing_model_error_retry_and_parameter_changes(tmp_path) -> None:
             assert node.alive()
         finally:
             g.close()
+
+
+def test_default_model_path_without_a_model_parameter(tmp_path) -> None:
+    """No ``model`` parameter: the node loads ``paths.default_model_path()`` (here via PDPP_MODEL)."""
+    model = save_tiny_model(tmp_path / "default.pt")
+    dom = domain_id(7)
+    with NodeProcess(
+        dom, {"diagnostics_period_s": 0.2}, tmp_path / "node.log", env={"PDPP_MODEL": str(model)}
+    ) as node:
+        g = Graph(dom)
+        try:
+            assert g.wait_for_node(40.0), node.log()
+            _, values = g.last_status()
+            assert values["model"] == str(model) and values["model_status"] == "loaded", values
+        finally:
+            g.close()
