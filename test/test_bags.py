@@ -207,5 +207,7 @@ def test_generic_write_read(tmp_path: Path) -> None:
     assert len(msgs) == 1 and msgs[0].msgtype == "sensor_msgs/msg/PointCloud2" and msgs[0].stamp == 2.5
     cols = convert.cloud_fields(msgs[0].msg)
     np.testing.assert_allclose(cols["prob"], [0.7, 0.3], atol=1e-7)
+    with pytest.raises(bags.BagError, match="exists already"):
+        bags.write_bag(path, [("/pdpp/output/intentions", 2.5, cloud)])
     with pytest.raises(bags.BagError, match="no frames"):
         bags.write_input_bag(tmp_path / "empty", [], MapPolylines())

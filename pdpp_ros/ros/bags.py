@@ -107,6 +107,8 @@ def write_bag(
     """
     path = Path(path)
     qos = dict(qos or {})
+    if path.exists():
+        raise BagError(f"{path} exists already; a bag is never overwritten")
     ts = _typestore()
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
