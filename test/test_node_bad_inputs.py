@@ -93,6 +93,13 @@ def rows_cloud(stamp: float, ids, xy, vel=None, frame: str = "map"):
 
 def test_bad_inputs_are_counted_and_the_node_keeps_publishing(live) -> None:
     g, feed, node = live
+    # -- a planner query before the ego has any history: refused, counted, empty answer.
+    early = convert.endpoints_to_poses(0.0, "map", np.array([[1.0, 2.0]]))
+    early.header.stamp.sec = 5
+    g.pub_query.publish(early)
+    assert g.spin_until(lambda: g.received["query_result"], 10.0)
+    assert g.received["query_result"][0].width == 0 and g.received["query_result"][0].header.stamp.sec == 5
+    assert wait_count(g, "query_no_history", 1) == 1
     # -- odometry before any tracks, and a map that never arrives: predictions still run, WARN.
     feed.publish(6, tracks=False)
     assert g.spin_until(lambda: g.received["whatif"], 15.0), node.log()
@@ -136,6 +143,9 @@ def test_bad_inputs_are_counted_and_the_node_keeps_publishing(live) -> None:
     g.pub_tracks.publish(rows_cloud(f.stamp + 0.02, [], np.zeros((0, 2))))
     g.pub_tracks.publish(rows_cloud(f.stamp + 0.03, [1], [[1, 1]], frame="odom"))
     g.pub_ego.publish(feed.ego(f, frame_id="odom"))
+    nan_odom = feed.ego(f)
+    nan_odom.pose.pose.position.x = float("nan")
+    g.pub_ego.publish(nan_odom)
     g.spin_for(0.1)
     for key, n in (
         ("cloud_missing_field", 1),
@@ -145,10 +155,11 @@ def test_bad_inputs_are_counted_and_the_node_keeps_publishing(live) -> None:
         ("tracks_empty", 1),
         ("tracks_wrong_frame", 1),
         ("ego_wrong_frame", 1),
+        ("ego_nonfinite", 1),
     ):
         assert wait_count(g, key, n) == n, (key, g.last_status())
     level, values = g.last_status()
-    assert int(values["inputs_rejected"]) >= 9
+    assert int(values["inputs_rejected"]) >= 11
     feed.keeps_predicting()
 
     # -- 1,000 agents in one cloud: the nearest max_tracked are kept, the rest counted.
@@ -177,7 +188,7 @@ def test_bad_inputs_are_counted_and_the_node_keeps_publishing(live) -> None:
     nan_q.header.stamp.sec = 78
     g.pub_query.publish(empty_q)
     g.pub_query.publish(nan_q)
-    assert g.spin_until(lambda: len(g.received["query_result"]) >= 2, 10.0)
+    assert g.spin_until(lambda: len(g.received["query_result"]) >= 3, 10.0)
     for res, sec in zip(g.received["query_result"][-2:], (77, 78), strict=True):
         assert res.width == 0 and res.header.stamp.sec == sec
     assert wait_count(g, "query_empty", 1) == 1 and wait_count(g, "query_nonfinite", 1) == 1
