@@ -1,5 +1,6 @@
 """Replay throughput: predictions per second of offline ``pdpp-replay`` with 16 agents, and the
-share of the time spent outside the model (history, sample building, map tiling, messages).
+share of the time spent outside the model (history, sample building, map tiling, building the
+output messages the node would publish).
 
 The bag is written from a DLP scene in the data set's exact JSON layout (the real parking
 map when ``../shared/data/dlp`` is present, else a small synthetic one), 16 agents (the ego and
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         pipeline = replay.Pipeline.load(model_path, config)
         replay.run_offline(inp, pipeline, progress=False)  # warm-up (allocator, lazy inits)
         pipeline = replay.Pipeline.load(model_path, config)
-        run = replay.run_offline(inp, pipeline, progress=True)
+        run = replay.run_offline(inp, pipeline, progress=True, world_frame="map")  # outputs built too
         agents = [p.num_agents for _, p in run.pairs]
         gt = replay.GroundTruth.from_input_bag(inp)
         t0 = time.perf_counter()

@@ -250,10 +250,20 @@ class OfflineRun:
     wall_s: float = 0.0  # the whole loop: inputs, history, sample building, model, outputs
     model_s: float = 0.0  # inside PDPP.predict
     events: int = 0
+    messages: list[tuple[str, float, Any]] = field(default_factory=list)  # output-bag messages
 
 
-def run_offline(inp: bags.InputBag, pipeline: Pipeline, progress: bool = True) -> OfflineRun:
-    """Feed the bag's events to the pipeline in order; predict at every trigger."""
+def run_offline(
+    inp: bags.InputBag,
+    pipeline: Pipeline,
+    progress: bool = True,
+    world_frame: str | None = None,
+    model_name: str = "",
+) -> OfflineRun:
+    """Feed the bag's events to the pipeline in order; predict at every trigger.
+
+    With ``world_frame`` each prediction's output messages (what the node publishes) are built
+    in the loop too, into ``run.messages``, so ``wall_s`` covers all of the node's work."""
     run = OfflineRun()
     t0 = time.perf_counter()
     bar = tqdm(inp.events, desc="replay", unit="msg", disable=not progress, dynamic_ncols=True)
@@ -269,6 +279,14 @@ def run_offline(inp: bags.InputBag, pipeline: Pipeline, progress: bool = True) -
                 pred = pipeline.predict_snapshot(snap)
                 run.model_s += pred.model_ms * 1e-3
                 run.pairs.append((snap, pred))
+                if world_frame is not None:
+                    values = {
+                        "latency_ms": f"{pred.model_ms:.2f}",
+                        "agents": pred.num_agents,
+                        "inputs_rejected": sum(pipeline.counters.values()),
+                        "model": model_name,
+                    }
+                    run.messages += output_messages(pred, world_frame, values)
                 bar.set_postfix(predictions=len(run.pairs))
     bar.close()
     run.wall_s = time.perf_counter() - t0
@@ -658,17 +676,8 @@ def replay(
             raise ReplayError(f"cannot load the model {model}: {exc}") from exc
         data = pipeline.data_config
         sampler_pipeline = pipeline
-        run = run_offline(inp, pipeline, progress)
-        pairs, run_s, model_s = run.pairs, run.wall_s, run.model_s
-        messages = []
-        for _, pred in pairs:
-            values = {
-                "latency_ms": f"{pred.model_ms:.2f}",
-                "agents": pred.num_agents,
-                "inputs_rejected": sum(pipeline.counters.values()),
-                "model": str(model),
-            }
-            messages += output_messages(pred, world_frame, values)
+        run = run_offline(inp, pipeline, progress, world_frame=world_frame, model_name=str(model))
+        pairs, run_s, model_s, messages = run.pairs, run.wall_s, run.model_s, run.messages
     if not pairs:
         raise ReplayError(f"{bag}: no prediction was made (is the ego history long enough?)")
 
