@@ -84,6 +84,8 @@ def test_real_parking_map_has_364_spots_lanes_and_a_boundary() -> None:
     grid_lines = sum(rows + 2 for _, rows, _ in pm.grids)
     assert len(pm.grids) == 9 and grid_lines == 3 + 4 * 6 + 3 * 2  # A, H, I have one row; B-G two
     assert len(world.soft) == grid_lines + 1 + len(pm.lanes) - 2
+    boundary = world.soft[grid_lines]
+    assert np.allclose(boundary[[0, -1]], [[25.0, 80.0], [5.0, 80.0]])  # open at the entrance
     # Every spot edge lies on the slot lines (its corners and midpoints are on them), and the
     # painted length is that of the grid's unique edges (no edge twice).
     a = np.concatenate([line[:-1] for line in world.soft[:grid_lines]])

@@ -29,6 +29,7 @@ from pdpp_ros.schema import AgentClass, MapPolylines
 FRAME_RATE = 25.0
 FILE_KINDS = ("scene", "frames", "agents", "instances", "obstacles")
 PARKING_MAP_NAME = "parking_map.yml"
+ENTRANCE_X = (5.0, 25.0)  # the entrance area spans x 5-25 m, y 70-80 m (DATASETS.md)
 
 # DLP type strings -> CONTRACT.md classes. "Medium Vehicle" (vans, pick-ups) counts as truck/bus;
 # "Undefined" and any string not listed are unknown.
@@ -180,7 +181,9 @@ def map_polylines(parking: ParkingMap, obstacles: list[np.ndarray]) -> MapPolyli
     hard: obstacle footprints."""
     soft = [line for bounds, rows, cols in parking.grids for line in slot_lines(bounds, rows, cols)]
     x, y = parking.size
-    soft.append(np.array([[0.0, 0.0], [x, 0.0], [x, y], [0.0, y], [0.0, 0.0]]))
+    # The lot boundary, open where the entrance (x 5-25 m) meets the top edge.
+    e0, e1 = ENTRANCE_X
+    soft.append(np.array([[e1, y], [x, y], [x, 0.0], [0.0, 0.0], [0.0, y], [e0, y]]))
     # Lanes of zero length (the exit-curve markers) carry no direction: left out.
     soft += [lane for lane in parking.lanes.values() if np.hypot(*(lane[-1] - lane[0])) > 1e-6]
     return MapPolylines(soft=soft, hard=list(obstacles))
