@@ -1,7 +1,7 @@
 # Parameters of the pdpp_predictor node (see CONTRACT.md). Load with
 #   pdpp-predictor --ros-args --params-file config/pdpp_predictor.yaml
 # Floating-point parameters must be written with a decimal point (30.0, not 30).
-pdpp_predictor:
+/**/pdpp_predictor:  # any namespace
   ros__parameters:
     world_frame: map          # the one frame of all inputs and outputs
     ego_id: 0                 # id of the ego in the scene rows

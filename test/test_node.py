@@ -30,6 +30,7 @@ SCENE_TYPES = {
     "yaw": 7,
 }
 QUERY_STAMP = (4321, 123_000_000)
+SCENES = 4  # publish_scenes, set through the parameter file
 QUERY_OFFSETS = np.array([[12.0, 1.0], [6.0, -5.0], [3.0, 6.0]])  # from the ego's last position
 
 
@@ -61,7 +62,11 @@ def run(tmp_path_factory):
     world_map, frames = sim_stream(seconds=5.0, rate_hz=RATE_HZ, seed=11)
     dom = domain_id(1)
     params = {"model": str(model), "ego_id": EGO_ID, "diagnostics_period_s": 0.2, "max_agents": 16}
-    extra = ["--params-file", str(REPO / "config" / "pdpp_predictor.yaml")]
+    # The shipped YAML with one value changed, to see that the file is what configures the node.
+    yaml_text = (REPO / "config" / "pdpp_predictor.yaml").read_text(encoding="utf-8")
+    assert "publish_scenes: 6 " in yaml_text
+    (tmp / "params.yaml").write_text(yaml_text.replace("publish_scenes: 6 ", f"publish_scenes: {SCENES} "))
+    extra = ["--params-file", str(tmp / "params.yaml")]
     # The YAML gives the defaults; -p values given before it would be overridden, so pass them after.
     with NodeProcess(dom, {}, tmp / "node.log", extra_args=extra + _p(params)) as node:
         graph = Graph(dom)
@@ -127,7 +132,7 @@ def test_outputs_follow_the_contract(run) -> None:
         n_int, n_scene = int(rows["intention"].max()) + 1, int(rows["scene"].max()) + 1
         ids = np.unique(rows["id"])
         assert EGO_ID in ids and 3 <= len(ids) <= 16  # the ego, the tracker's ego row ignored
-        assert (n_int, n_scene) == (6, 6)
+        assert (n_int, n_scene) == (6, SCENES)
         assert msg.width == n_int * n_scene * len(ids) * 10
         combos = set(zip(rows["intention"], rows["scene"], rows["id"], rows["step"], strict=True))
         assert len(combos) == msg.width  # every intention x scene x agent x step, once
@@ -189,7 +194,7 @@ def test_diagnostics(run) -> None:
 
 def offline(run) -> tuple[Pipeline, dict]:
     torch.set_num_threads(1)
-    pipe = Pipeline.load(run["model"], PipelineConfig(ego_id=EGO_ID))
+    pipe = Pipeline.load(run["model"], PipelineConfig(ego_id=EGO_ID, publish_scenes=SCENES))
     pipe.set_map(run["map"])
     preds = {}
     for f in run["frames"]:
@@ -219,7 +224,7 @@ def test_node_equals_offline_inference(run) -> None:
     assert (res.header.stamp.sec, res.header.stamp.nanosec) == QUERY_STAMP and res.header.frame_id == "map"
     rows = decode(res)
     assert np.isnan(rows["intention_prob"]).all()
-    assert res.width == 3 * 6 * len(np.unique(rows["id"])) * 10 and set(rows["intention"]) == {0, 1, 2}
+    assert res.width == 3 * SCENES * len(np.unique(rows["id"])) * 10 and set(rows["intention"]) == {0, 1, 2}
     want = pipe.query(None, run["query_ends"]).rows()
     for name in ("x", "y", "yaw", "scene_prob"):
         np.testing.assert_allclose(rows[name], want[name].astype(np.float32), atol=1e-5, err_msg=name)
