@@ -272,3 +272,55 @@ def test_scene_with_the_real_obstacles_of_dji_0012(tmp_path: Path) -> None:
     (tmp_path / "mixed" / "DJI_0013_obstacles.json").write_text(real)
     with pytest.raises(DatasetError, match="records of scene 66045def"):
         dlp.read_scene(tmp_path / "mixed", "DJI_0013", PARKING_MAP)
+
+
+@needs_real
+def test_bag_inputs_give_the_node_the_training_sample(dlp_root: Path, tmp_path: Path) -> None:
+    """One code path: the sample the node's pipeline cuts from the bag of a scene equals the
+    training sample of the same ego and time (past states, agents, classes, sizes, map)."""
+    from pdpp_ros.ros import bags
+    from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
+
+    rec = dlp.read_scene(dlp_root, "DJI_0001", PARKING_MAP)
+    ego = rec.tracks[0]
+    bag = tmp_path / "bag"
+    argv = [
+        "--root",
+        str(dlp_root),
+        "--scene",
+        "DJI_0001",
+        "--out",
+        str(bag),
+        "--parking-map",
+        str(PARKING_MAP),
+    ]
+    assert cli.bag_dlp_main(argv + ["--ego", ego.name]) == 0
+    inp = bags.read_input_bag(bag)
+    frame = 150
+    train = next(
+        s for s in rec.samples(DataConfig()) if s.agent_id[0] == ego.id and s.time == rec.stamps[frame]
+    )
+    t_bag = inp.ego[frame][0]  # the bag's stamp of that frame
+    pipeline = Pipeline(None, PipelineConfig(ego_length=inp.ego_size[0], ego_width=inp.ego_size[1]))
+    for kind, stamp, payload in inp.events:
+        if stamp > t_bag + 1e-6:
+            break
+        if kind == "tracks":
+            pipeline.update_tracks(stamp, payload)
+        elif kind == "map":
+            pipeline.set_map(payload)
+        else:
+            pipeline.update_ego(stamp, payload)
+    live = pipeline.sample(pipeline.snapshot(t_bag))
+    assert live.agent_id[0] == 0 and np.array_equal(live.agent_id[1:], train.agent_id[1:])
+    assert np.array_equal(live.agent_class, train.agent_class)
+    assert np.allclose(live.agent_size, train.agent_size)
+    assert np.array_equal(live.past_mask, train.past_mask)
+    assert np.allclose(live.past, train.past, atol=1e-3)
+    assert np.allclose(live.origin, train.origin, atol=1e-6)
+    assert np.array_equal(live.map_soft_mask, train.map_soft_mask) and np.allclose(
+        live.map_soft, train.map_soft
+    )
+    assert np.array_equal(live.map_hard_mask, train.map_hard_mask) and np.allclose(
+        live.map_hard, train.map_hard
+    )
