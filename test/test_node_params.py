@@ -4,6 +4,7 @@ half-applied), a missing model is an ERROR diagnostic while the node keeps runni
 from __future__ import annotations
 
 import dataclasses
+import signal
 import subprocess
 
 import pytest
@@ -175,3 +176,16 @@ def test_default_model_path_without_a_model_parameter(tmp_path) -> None:
             assert values["model"] == str(model) and values["model_status"] == "loaded", values
         finally:
             g.close()
+        node.proc.send_signal(signal.SIGTERM)  # a clean shutdown, as with Ctrl-C
+        assert node.proc.wait(timeout=20) == 0, node.log()
+
+
+def test_malformed_ros_arguments_exit_2(tmp_path) -> None:
+    proc = subprocess.run(
+        [str(PREDICTOR), "--ros-args", "-p", "no_assignment"],
+        env={"ROS_DOMAIN_ID": str(domain_id(8)), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "invalid ROS arguments" in proc.stderr

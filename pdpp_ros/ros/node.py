@@ -9,6 +9,7 @@ prediction runs replaces the pending one (counted as ``triggers_replaced``).
 
 from __future__ import annotations
 
+import signal
 import sys
 import threading
 import time
@@ -395,6 +396,10 @@ Parameters:
 """
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``pdpp-predictor`` / ``ros2 run pdpp_ros predictor``; returns the exit code."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -408,7 +413,13 @@ def main(argv: list[str] | None = None) -> int:
     # Shorter GIL slices: input callbacks get in between the model's Python steps sooner.
     sys.setswitchinterval(0.001)
     context = rclpy.Context()
-    rclpy.init(args=["pdpp-predictor", *args], context=context)
+    try:
+        rclpy.init(args=["pdpp-predictor", *args], context=context)
+    except Exception as exc:  # malformed --ros-args (rcl reports them as RCLError)
+        print(f"pdpp-predictor: invalid ROS arguments: {exc}", file=sys.stderr)
+        return 2
+    # SIGTERM (systemd, docker stop) shuts down as cleanly as Ctrl-C does.
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     node = None
     executor = None
     try:
