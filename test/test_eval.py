@@ -46,28 +46,39 @@ def tiny_model(seed: int = 0) -> PDPP:
     )
 
 
-def straight_tracks(seed: int, n: int, steps: int = 20, ego_velocity=None) -> AgentTracks:
+def straight_tracks(
+    seed: int, n: int, steps: int = 20, ego_velocity=None, agent1_velocity=None
+) -> AgentTracks:
+    """Straight constant-velocity tracks; ``*_velocity`` override the ego's / agent 1's from the
+    current step on (a counterfactual rollout with the same past)."""
     rng = np.random.default_rng(seed)
-    t = np.arange(steps) * 0.4
     start, vel = rng.uniform(-15, 15, (n, 2)), rng.uniform(-2, 2, (n, 2))
-    if ego_velocity is not None:
-        vel[0] = ego_velocity
+    velocity = np.repeat(vel[:, None], steps, 1)
+    for row, new in ((0, ego_velocity), (1, agent1_velocity)):
+        if new is not None:
+            velocity[row, 10:] = new
+    xy = start[:, None] + np.concatenate([np.zeros((n, 1, 2)), np.cumsum(velocity[:, :-1] * 0.4, 1)], 1)
     classes = np.array([1, 1, 3, 2, 1, 3])[:n]
     return AgentTracks(
         ids=np.arange(n),
         classes=classes,
         sizes=np.where(classes[:, None] == 3, 0.0, [4.5, 1.9]),
-        xy=start[:, None] + vel[:, None] * t[None, :, None],
-        yaw=np.repeat(np.arctan2(vel[:, 1], vel[:, 0])[:, None], steps, 1),
-        velocity=np.repeat(vel[:, None], steps, 1),
+        xy=xy,
+        yaw=np.arctan2(velocity[..., 1], velocity[..., 0]),
+        velocity=velocity,
         mask=np.ones((n, steps), bool),
         current=9,
     )
 
 
+def reacts(i: int) -> bool:
+    return i % 3 == 0
+
+
 def make_samples(count: int = N_SAMPLES):
     """Constant-velocity scenes with one or two counterfactual ego goals each (the ego turns back
-    or sideways; the other agents do not react, so their counterfactual future is the factual one)."""
+    or sideways). In every third sample agent 1 reacts (stops) in the counterfactual rollouts;
+    otherwise the other agents' counterfactual future is the factual one."""
     cfg = DataConfig()
     world_map = MapPolylines(
         hard=[np.array([[-30.0, 6.0], [30.0, 6.0]])], soft=[np.array([[-30.0, 0], [30, 0]])]
@@ -77,7 +88,11 @@ def make_samples(count: int = N_SAMPLES):
         n = 2 + i % 5
         base = straight_tracks(i, n)
         v = base.velocity[0, 0]
-        alts = [straight_tracks(i, n, ego_velocity=-v), straight_tracks(i, n, ego_velocity=[-v[1], v[0]])]
+        stop = [0.0, 0.0] if reacts(i) else None
+        alts = [
+            straight_tracks(i, n, ego_velocity=-v, agent1_velocity=stop),
+            straight_tracks(i, n, ego_velocity=[-v[1], v[0]], agent1_velocity=stop),
+        ]
         alts = alts[: 1 + i % 2]
         goals = np.stack([a.xy[0, -1] for a in alts])
         out.append(
@@ -128,9 +143,21 @@ def test_evaluate_rows_and_constant_velocity_is_exact_on_straight_motion(result)
     assert set(cf) == set(CF_ROWS)
     pairs = sum(1 + i % 2 for i in range(N_SAMPLES))
     assert all(row["samples"] == pairs for row in cf.values())
-    # the other agents do not react here: CV stays exact for them, and is wrong for the ego
-    assert cf["cv"]["minADE_nonego"] < 1e-4
+    # CV stays exact for the agents that do not react and is wrong for the ego
     assert cf["cv"]["minADE"] > 0.5 and cf["cv"]["minMR"] > 0.5
+    react = result.counterfactual_reacting
+    # agent id 1 reacts where it is within the sample's radius
+    react_pairs = sum(
+        s.cf_goals.shape[0] for i, s in enumerate(make_samples()) if reacts(i) and 1 in s.agent_id
+    )
+    assert all(row["samples"] == react_pairs for row in react.values())
+    assert react["cv"]["minADE_nonego"] > 0.1
+    assert cf["cv"]["minADE_nonego"] < react["cv"]["minADE_nonego"]  # diluted by the exact pairs
+    # without reactions CV is exact for the other agents, and there is no reacting table
+    calm = [s for i, s in enumerate(make_samples(8)) if not reacts(i)]
+    quiet = evaluate(tiny_model(), calm, EvalConfig(batch_size=8, cf_query=False), progress=False)
+    assert quiet.counterfactual["cv"]["minADE_nonego"] < 1e-4 and quiet.counterfactual_reacting is None
+    assert "pdpp_cf_query" not in quiet.counterfactual
 
 
 def test_pdpp_row_matches_per_sample_scoring(files):

@@ -114,6 +114,13 @@ def eval_main(argv: list[str]) -> int:
             "scored against the alternative goal's simulated future:"
         )
         print(tables.counterfactual_table(result.counterfactual, style=style))
+        if result.counterfactual_reacting is not None:
+            react_n = int(result.counterfactual_reacting["pdpp_cf_token"]["samples"])
+            print(
+                f"\nThe same over the {react_n} pairs where another agent reacts "
+                f"(its counterfactual future departs by > {config.reaction_threshold_m} m):"
+            )
+            print(tables.counterfactual_table(result.counterfactual_reacting, style=style))
     elif not args.no_counterfactual:
         print("\n(no counterfactual futures in this data: generate it with --counterfactuals K)")
     if args.json is not None:

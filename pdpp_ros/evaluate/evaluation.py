@@ -18,6 +18,10 @@ Counterfactual evaluation (simulated data with ``cf_goals`` / ``cf_future``): ev
 - ``parkdiffusion_dagger``: random joints from the marginals under the counterfactual token;
 - ``cv``: constant velocity (blind to the ego's intention).
 
+``counterfactual_reacting`` repeats those rows over the pairs where some other agent's
+counterfactual future departs from its factual one by more than ``reaction_threshold_m``:
+the pairs where conditioning on the ego's alternative can matter at all.
+
 Rows carry the metrics of :mod:`pdpp_ros.evaluate.metrics` (``minADE_nonego`` /
 ``minFDE_nonego`` are the error of the non-ego agents alone) and ``samples`` (scored units).
 """
@@ -58,6 +62,9 @@ class EvalConfig:
     refine: bool = False  # apply the model's denoiser at inference
     counterfactual: bool = True  # also score counterfactual futures when the data has them
     cf_query: bool = True  # counterfactual row conditioned on the goal itself
+    # A (sample, goal) pair is "reacting" when some other agent's counterfactual future departs
+    # from its factual one by more than this at a step where both are known.
+    reaction_threshold_m: float = 0.5
     metrics: MetricConfig = field(default_factory=MetricConfig)
 
 
@@ -68,6 +75,7 @@ class EvalResult:
     intention: str
     rows: dict[str, dict[str, float]]
     counterfactual: dict[str, dict[str, float]] | None = None
+    counterfactual_reacting: dict[str, dict[str, float]] | None = None  # reacting pairs only
     # The overlap rate of the recorded futures themselves (samples whose agents all have a
     # complete future): the floor the OR columns can be read against.
     ground_truth_or: dict[str, float] | None = None
@@ -77,6 +85,8 @@ class EvalResult:
         out: dict[str, Any] = {"intention": self.intention, "rows": _clean(self.rows)}
         if self.counterfactual is not None:
             out["counterfactual"] = _clean(self.counterfactual)
+        if self.counterfactual_reacting is not None:
+            out["counterfactual_reacting"] = _clean(self.counterfactual_reacting)
         if self.ground_truth_or is not None:
             out["ground_truth"] = _clean({"gt": self.ground_truth_or})["gt"]
         return out
@@ -129,6 +139,23 @@ def intention_index(intent_xy: np.ndarray, ego_endpoint: np.ndarray, intention: 
     raise ValueError(f"intention must be one of {INTENTIONS}, got {intention!r}")
 
 
+def reacting_pairs(
+    future: np.ndarray,
+    future_mask: np.ndarray,
+    cf_future: np.ndarray,
+    cf_future_mask: np.ndarray,
+    agent_mask: np.ndarray,
+    threshold_m: float = 0.5,
+) -> np.ndarray:
+    """(P,) whether some non-ego agent's counterfactual future departs from its factual one by
+    more than ``threshold_m`` at a step where both are known. future / cf_future (P, N, T, 2+),
+    masks (P, N, T), agent_mask (P, N)."""
+    both = future_mask & cf_future_mask & agent_mask[..., None]
+    both[:, 0] = False  # the ego's own change is the intervention, not a reaction
+    gap = np.linalg.norm(cf_future[..., :2] - future[..., :2], axis=-1)
+    return (both & (gap > threshold_m)).any((1, 2))
+
+
 def iterate_batches(
     dataset: Any, batch_size: int, max_samples: int | None = None
 ) -> Iterator[tuple[np.ndarray, SceneBatch]]:
@@ -174,7 +201,9 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
     steps = int(model.config.data.future_steps)
     mcfg = config.metrics
     acc = {name: MetricAccumulator() for name in FACTUAL_ROWS}
-    cf_acc = {name: MetricAccumulator() for name in CF_ROWS if name != "pdpp_cf_query" or config.cf_query}
+    cf_names = [name for name in CF_ROWS if name != "pdpp_cf_query" or config.cf_query]
+    cf_acc = {name: MetricAccumulator() for name in cf_names}
+    react_acc = {name: MetricAccumulator() for name in cf_names}
     gt_acc = MetricAccumulator()
     seen_cf = False
     total = len(dataset) if config.max_samples is None else min(len(dataset), config.max_samples)
@@ -230,13 +259,25 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
         }
         factual = intention_index(wi["intent_xy"], batch.ego_endpoint().cpu().numpy(), "gt")
         cf_tok = nearest_intention(wi["intent_xy"], goals)[b, k]
-        cf_acc["pdpp_cf_token"].add(
-            score(wi["scenes"][b, cf_tok], wi["scene_prob"][b, cf_tok], pair, **cf_over)
+        reacting = reacting_pairs(
+            arrays["future"][b],
+            arrays["future_mask"][b],
+            cf_over["future"],
+            cf_over["future_mask"],
+            pair["agent_mask"],
+            config.reaction_threshold_m,
         )
-        cf_acc["pdpp_factual_token"].add(
-            score(wi["scenes"][b, factual[b]], wi["scene_prob"][b, factual[b]], pair, **cf_over)
+
+        def add(name: str, scores: dict[str, np.ndarray], sel: np.ndarray = reacting) -> None:
+            cf_acc[name].add(scores)
+            react_acc[name].add({key: value[sel] for key, value in scores.items()})
+
+        add("pdpp_cf_token", score(wi["scenes"][b, cf_tok], wi["scene_prob"][b, cf_tok], pair, **cf_over))
+        add(
+            "pdpp_factual_token",
+            score(wi["scenes"][b, factual[b]], wi["scene_prob"][b, factual[b]], pair, **cf_over),
         )
-        cf_acc["cv"].add(score(cv_scenes[b], cv_probs[b], pair, **cf_over))
+        add("cv", score(cv_scenes[b], cv_probs[b], pair, **cf_over))
         # One stream per goal so the draws for different goals of a sample are independent.
         pd_scenes_cf, pd_probs_cf = parkdiffusion_dagger(
             wi["marginals"][b, cf_tok],
@@ -247,15 +288,23 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             sample_ids=idx[b],
             stream=k + 1,
         )
-        cf_acc["parkdiffusion_dagger"].add(score(pd_scenes_cf, pd_probs_cf, pair, **cf_over))
+        add("parkdiffusion_dagger", score(pd_scenes_cf, pd_probs_cf, pair, **cf_over))
         if config.cf_query:
             query = torch.from_numpy(np.where(valid[..., None], goals, 0.0).astype(np.float32))
             wq = model.predict(batch, intents=query, refine=config.refine).numpy()
-            cf_acc["pdpp_cf_query"].add(score(wq["scenes"][b, k], wq["scene_prob"][b, k], pair, **cf_over))
+            add("pdpp_cf_query", score(wq["scenes"][b, k], wq["scene_prob"][b, k], pair, **cf_over))
     rows_out = {name: a.summary() for name, a in acc.items()}
     cf_out = {name: a.summary() for name, a in cf_acc.items()} if seen_cf else None
+    any_reacting = any(a.samples for a in react_acc.values())
+    react_out = {name: a.summary() for name, a in react_acc.items()} if any_reacting else None
     gt_or = gt_acc.summary() if gt_acc.samples else None
-    return EvalResult(intention=config.intention, rows=rows_out, counterfactual=cf_out, ground_truth_or=gt_or)
+    return EvalResult(
+        intention=config.intention,
+        rows=rows_out,
+        counterfactual=cf_out,
+        counterfactual_reacting=react_out,
+        ground_truth_or=gt_or,
+    )
 
 
 def evaluate_model(
