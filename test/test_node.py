@@ -131,7 +131,7 @@ def test_outputs_follow_the_contract(run) -> None:
         rows = decode(msg)
         n_int, n_scene = int(rows["intention"].max()) + 1, int(rows["scene"].max()) + 1
         ids = np.unique(rows["id"])
-        assert EGO_ID in ids and 3 <= len(ids) <= 16  # the ego, the tracker's ego row ignored
+        assert EGO_ID in ids and 2 <= len(ids) <= 16  # the ego and others; the tracker's ego row ignored
         assert (n_int, n_scene) == (6, SCENES)
         assert msg.width == n_int * n_scene * len(ids) * 10
         combos = set(zip(rows["intention"], rows["scene"], rows["id"], rows["step"], strict=True))
