@@ -120,7 +120,9 @@ class ConditionalJointPredictor(nn.Module):
         self.gate = ExposureGate(cfg, ctx_dim)
         # +5: token relative to the agent (its own frame), d_line, d_end and e_i
         self.project = mlp([ctx_dim + 5, cfg.hidden, cfg.hidden], final_activation=True)
-        layer = nn.TransformerEncoderLayer(cfg.hidden, 4, dim_feedforward=2 * cfg.hidden, batch_first=True)
+        layer = nn.TransformerEncoderLayer(
+            cfg.hidden, 4, dim_feedforward=2 * cfg.hidden, dropout=enc.dropout, batch_first=True
+        )
         self.interaction = (
             nn.TransformerEncoder(layer, cfg.interaction_layers, enable_nested_tensor=False)
             if cfg.interaction_layers > 0
