@@ -15,6 +15,7 @@
     max_rate_hz: 2.5          # predictions per second of input stamps, at most
     stale_timeout_s: 2.0
     max_tracked: 256          # raw agents buffered per tracks message
+    max_query_poses: 32       # larger planner queries are refused (counted)
     publish_scenes: 6         # scenes per intention
     refine: false             # safety-guided denoiser at inference, when the model has one
     model_retry_s: 5.0

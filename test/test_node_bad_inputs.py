@@ -186,12 +186,16 @@ def test_bad_inputs_are_counted_and_the_node_keeps_publishing(live) -> None:
     empty_q.header.stamp.sec = 77
     nan_q = convert.endpoints_to_poses(0.0, "map", np.array([[np.nan, 1.0], [2.0, 2.0]]))
     nan_q.header.stamp.sec = 78
+    huge_q = convert.endpoints_to_poses(0.0, "map", np.ones((100, 2)))  # max_query_poses = 32
+    huge_q.header.stamp.sec = 79
     g.pub_query.publish(empty_q)
     g.pub_query.publish(nan_q)
-    assert g.spin_until(lambda: len(g.received["query_result"]) >= 3, 10.0)
-    for res, sec in zip(g.received["query_result"][-2:], (77, 78), strict=True):
+    g.pub_query.publish(huge_q)
+    assert g.spin_until(lambda: len(g.received["query_result"]) >= 4, 10.0)
+    for res, sec in zip(g.received["query_result"][-3:], (77, 78, 79), strict=True):
         assert res.width == 0 and res.header.stamp.sec == sec
     assert wait_count(g, "query_empty", 1) == 1 and wait_count(g, "query_nonfinite", 1) == 1
-    assert int(g.last_status()[1]["inputs_rejected"]) == rejected_before + 2
+    assert wait_count(g, "query_too_large", 1) == 1
+    assert int(g.last_status()[1]["inputs_rejected"]) == rejected_before + 3
     feed.keeps_predicting()
     assert node.alive(), node.log()

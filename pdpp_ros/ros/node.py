@@ -297,6 +297,11 @@ class PredictorNode(Node):
         empty = {name: [] for name, _ in convert.SCENE_FIELDS}
         try:
             endpoints = convert.poses_to_endpoints(msg, frame)
+            if len(endpoints) > self.params.max_query_poses:
+                raise convert.ConvertError(
+                    "query_too_large",
+                    f"{len(endpoints)} poses, at most max_query_poses={self.params.max_query_poses}",
+                )
             if self.pipeline.model is None:
                 raise convert.ConvertError("query_no_model", "no model loaded")
             snap = self.pipeline.snapshot()

@@ -42,6 +42,9 @@ SPECS: tuple[ParamSpec, ...] = (
         "max_tracked", 256, "Raw agents buffered per tracks message, nearest the ego first.", 1, 100000
     ),
     ParamSpec("torch_threads", 1, "Torch intra-op threads for inference (0 = torch's default).", 0, 256),
+    ParamSpec(
+        "max_query_poses", 32, "Planner queries with more poses than this are refused (counted).", 1, 1024
+    ),
     ParamSpec("publish_scenes", 6, "Scenes published per intention (at most the model's K_scene).", 1, 64),
     ParamSpec("refine", False, "Apply the safety-guided denoiser at inference when the model has one."),
     ParamSpec(
@@ -102,6 +105,7 @@ class NodeParams:
     stale_timeout_s: float = 2.0
     max_tracked: int = 256
     torch_threads: int = 1
+    max_query_poses: int = 32
     publish_scenes: int = 6
     refine: bool = False
     model_retry_s: float = 5.0
