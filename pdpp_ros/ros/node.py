@@ -269,7 +269,7 @@ class PredictorNode(Node):
         self.pub_intentions.publish(
             convert.intentions_to_cloud(stamp, frame, pred.intent_xy, pred.intent_prob)
         )
-        self.pub_whatif.publish(convert.scenes_to_cloud(stamp, frame, self._rows(pred)))
+        self.pub_whatif.publish(convert.scenes_to_cloud(stamp, frame, pred.rows()))
         if self.params.markers_enabled:
             p = self.params
             self.pub_markers.publish(
@@ -284,12 +284,6 @@ class PredictorNode(Node):
                     min_alpha=p.markers_min_alpha,
                 )
             )
-
-    def _rows(self, pred: Prediction) -> dict:
-        rows = pred.rows()
-        rows["id"] = rows["id"].copy()
-        rows["id"][rows["id"] == self.pipeline.config.ego_id] = self.params.ego_id
-        return rows
 
     def _on_query(self, msg: PoseArray) -> None:
         self._bump("received_queries")
@@ -317,7 +311,7 @@ class PredictorNode(Node):
             self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
             self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, empty))
             return
-        self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, self._rows(pred)))
+        self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, pred.rows()))
         self._bump("queries")
 
     # -- diagnostics -----------------------------------------------------------------------
