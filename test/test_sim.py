@@ -245,7 +245,7 @@ def test_agents_yield_to_the_ego():
         run = run_episode(21, episode)
         if run is None:
             continue
-        for _c, snap in run.snapshots.items():
+        for snap in list(run.snapshots.values())[::4]:
             alt = run.world.branches(snap, [run.world.paths[0]])
             alt.state.s[0] = snap.s[0]
             alt.state.gone[0] = True  # the same scene without the ego
@@ -256,6 +256,8 @@ def test_agents_yield_to_the_ego():
                 base.step()
             faster = (alt.state.s[1:] - base.state.s[1:]) > 1.0
             found += int(faster.any())
+        if found > 3:
+            break
     assert found > 3
 
 

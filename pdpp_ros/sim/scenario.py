@@ -55,7 +55,8 @@ class SimConfig:
     truck_share: float = 0.06
     reverse_park_share: float = 0.3
     ego_modes: tuple[float, float, float] = (0.55, 0.3, 0.15)  # park, leave, cruise
-    sample_stride: int = 2  # model steps between samples cut from one episode
+    sample_stride: int = 1  # model steps between samples cut from one episode
+    cf_batch: int = 8  # samples whose counterfactual branches are simulated together
     min_ego_speed: float = 0.5  # m/s at the current step (the ego is a moving vehicle)
     cf_radius_m: float = 40.0  # alternative goal spots within this distance of the ego
     exit_goal_share: float = 0.5  # chance that the exit is one of the alternative goals
@@ -584,13 +585,15 @@ def episode_samples(
     soft_tiler = MapTiler(ep.world_map.soft, config, config.max_soft_pieces)
     hard_tiler = MapTiler(ep.world_map.hard, config, config.max_hard_pieces)
     source = "sim-dlp" if dlp_map else "sim"
-    samples = []
+    n = world.num_agents
+    # 1. Which times make samples, and the alternative goals of each.
+    jobs: list[tuple[int, AgentTracks, list[tuple[np.ndarray, Path]]]] = []
     for c, snap in snapshots.items():
         sl = slice(c - tp + 1, c + tf + 1)
         tracks = _tracks(world, rec.xy[:, sl], rec.yaw[:, sl], rec.velocity[:, sl], rec.mask[:, sl], tp - 1)
         if not tracks.mask[0].all():
             continue
-        goals, cf_tracks = [], []
+        alternatives: list[tuple[np.ndarray, Path]] = []
         if counterfactuals > 0:
             rng = np.random.default_rng(np.random.SeedSequence([seed, episode, c]))
             alternatives = _alternative_goals(
@@ -598,36 +601,42 @@ def episode_samples(
             )
             if not alternatives:
                 continue  # counterfactuals were asked for: keep only samples that have some
-            if alternatives:
-                # All alternative goals are simulated at once, as independent copies of the scene.
-                branched = world.branches(snap, [path for _, path in alternatives])
-                cf = Recording.stack(branched.run(tf * substeps, substeps)[1:])
-                n = world.num_agents
-                for b, (goal_xy, _) in enumerate(alternatives):
-                    rows = slice(b * n, (b + 1) * n)
-                    xy = np.concatenate([tracks.xy[:, :tp], cf.xy[rows]], 1)
-                    yaw = np.concatenate([tracks.yaw[:, :tp], cf.yaw[rows]], 1)
-                    vel = np.concatenate([tracks.velocity[:, :tp], cf.velocity[rows]], 1)
-                    mask = np.concatenate([tracks.mask[:, :tp], cf.mask[rows]], 1)
-                    cf_tracks.append(_tracks(world, xy, yaw, vel, mask, tp - 1))
-                    goals.append(goal_xy)
-        sample = build_sample(
-            tracks,
-            0,
-            MapPolylines(),  # tiled below, the same way but faster
-            config,
-            source=source,
-            scene_id=f"{source}-{seed}-{episode}",
-            time=float(rec.t[c]),
-            cf_goals_world=np.array(goals) if goals else None,
-            cf_tracks=cf_tracks or None,
-        )
-        sample.map_soft, sample.map_soft_mask = soft_tiler.tile(sample.origin)
-        sample.map_hard, sample.map_hard_mask = hard_tiler.tile(sample.origin)
-        samples.append(sample)
-        if stats is not None and len(goals):
-            stats.setdefault("reacting", 0)
-            stats["reacting"] += int(_reacts(sample))
+        jobs.append((c, tracks, alternatives))
+    # 2. Re-simulate every alternative of several samples at once, as independent copies of the
+    # scene (each from its own state and time), then cut the samples.
+    samples = []
+    for chunk_start in range(0, len(jobs), sim.cf_batch):
+        chunk = jobs[chunk_start : chunk_start + sim.cf_batch]
+        items = [(snapshots[c], [path for _, path in alts]) for c, _, alts in chunk if alts]
+        cf = Recording.stack(world.batch(items).run(tf * substeps, substeps)[1:]) if items else None
+        block = 0
+        for c, tracks, alternatives in chunk:
+            goals, cf_tracks = [], []
+            for goal_xy, _ in alternatives:
+                rows = slice(block * n, (block + 1) * n)
+                block += 1
+                xy = np.concatenate([tracks.xy[:, :tp], cf.xy[rows]], 1)
+                yaw = np.concatenate([tracks.yaw[:, :tp], cf.yaw[rows]], 1)
+                vel = np.concatenate([tracks.velocity[:, :tp], cf.velocity[rows]], 1)
+                mask = np.concatenate([tracks.mask[:, :tp], cf.mask[rows]], 1)
+                cf_tracks.append(_tracks(world, xy, yaw, vel, mask, tp - 1))
+                goals.append(goal_xy)
+            sample = build_sample(
+                tracks,
+                0,
+                MapPolylines(),  # tiled below, the same way but faster
+                config,
+                source=source,
+                scene_id=f"{source}-{seed}-{episode}",
+                time=float(rec.t[c]),
+                cf_goals_world=np.array(goals) if goals else None,
+                cf_tracks=cf_tracks or None,
+            )
+            sample.map_soft, sample.map_soft_mask = soft_tiler.tile(sample.origin)
+            sample.map_hard, sample.map_hard_mask = hard_tiler.tile(sample.origin)
+            samples.append(sample)
+            if stats is not None and len(goals):
+                stats["reacting"] = stats.get("reacting", 0) + int(_reacts(sample))
     return samples
 
 
@@ -696,7 +705,7 @@ def _alternative_goals(
                     (_divergence(factual, s0, path, horizon_m), lot.spot_center[int(spot)].copy(), path)
                 )
                 built += 1
-                if built >= k + 2:
+                if built >= k + 1:
                     break
     # Goals that diverge within the horizon first (random among them), then the others.
     keys = [(0 if np.isfinite(div) else 1, rng.random()) for div, _, _ in found]
@@ -712,8 +721,15 @@ def stream(
     seconds: float, seed: int, dlp_map: str | None, rate_hz: float, sim: SimConfig | None = None
 ) -> tuple[MapPolylines, list[WorldFrame]]:
     """One long episode observed at ``rate_hz``; the ego gets a new goal whenever it arrives."""
-    sim = sim or SimConfig()
-    ep = build_episode(seed, 0, dlp_map, sim, duration=seconds)
+    import dataclasses
+
+    # The ego parks, then drives from spot to spot: it never leaves the lot, so it is in every frame.
+    sim = dataclasses.replace(sim or SimConfig(), ego_modes=(1.0, 0.0, 0.0))
+    ep = None
+    for attempt in range(20):
+        ep = build_episode(seed, attempt, dlp_map, sim, duration=seconds)
+        if ep is not None:
+            break
     if ep is None:
         raise RuntimeError(f"seed {seed}: the ego got no feasible plan")
     world = World(ep.specs, 1.0 / rate_hz, sim.kinematics)
@@ -742,8 +758,9 @@ def stream(
             )
         # The ego never leaves: when its plan ends it waits, then leaves for another spot.
         if world.state.s[0] >= world.plen[0] - 1e-6:
-            parked_since = world.state.t if parked_since is None else parked_since
-            if world.state.t - parked_since > 3.0:
+            now = float(world.state.t[0])
+            parked_since = now if parked_since is None else parked_since
+            if now - parked_since > 3.0:
                 path = _next_ego_plan(ep, world, planner, free, rng)
                 if path is not None:
                     world.set_path(0, path, 0.0)
@@ -760,24 +777,15 @@ def _next_ego_plan(ep: Episode, world: World, planner: _Planner, free: np.ndarra
     d = np.hypot(*(lot.spot_center - xy).T)
     here = int(np.argmin(d))
     pool = np.flatnonzero(free)
+    if d[here] > 1.0:
+        return None  # not in a spot (cannot happen: every ego plan of a stream ends in one)
     for _ in range(8):
         if len(pool) == 0:
             return None
         target = int(rng.choice(pool))
-        if d[here] < 1.0:
-            path = planner.leave(here, np.array([np.cos(yaw), np.sin(yaw)]), target, rng.random() < 0.3)
-        else:  # at the exit: come back in
-            path = None
-            world.state.gone[0] = False
-            path = planner.to_spot(planner.enter, target, rng.random() < 0.3)
+        path = planner.leave(here, np.array([np.cos(yaw), np.sin(yaw)]), target, rng.random() < 0.3)
         if path is not None:
             free[target] = False
-            if d[here] < 1.0:
-                free[here] = True
+            free[here] = True
             return path
     return None
-
-
-def geometry_check_boxes(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """Corners (..., 4, 2) of agent boxes (a small helper the tests share)."""
-    return geometry.box_corners(xy, yaw, size[..., 0], size[..., 1])

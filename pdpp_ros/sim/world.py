@@ -67,7 +67,7 @@ class AgentSpec:
 class WorldState:
     """The part of the world that changes; copied for counterfactual branches."""
 
-    t: float
+    t: np.ndarray  # (A,) time of each row (rows of different samples may run at different times)
     s: np.ndarray  # (A,) arc length along each path
     v: np.ndarray  # (A,) speed along the path, >= 0
     lat: np.ndarray  # (A,) pedestrians' sideways offset from their path
@@ -77,7 +77,7 @@ class WorldState:
 
     def copy(self) -> WorldState:
         return WorldState(
-            self.t,
+            self.t.copy(),
             self.s.copy(),
             self.v.copy(),
             self.lat.copy(),
@@ -117,7 +117,7 @@ class World:
         self.paths: list[Path] = [a.path for a in specs]
         self._index_paths()
         self.state = WorldState(
-            t=0.0,
+            t=np.zeros(n),
             s=np.array([a.start_s for a in specs], float),
             v=np.array([a.start_speed for a in specs], float),
             lat=np.zeros(n),
@@ -135,7 +135,16 @@ class World:
         """``len(ego_paths)`` copies of this world at ``state``, stepped together but independent,
         copy ``b`` with the ego (row 0) on ``ego_paths[b]`` from its start. Row ``r`` of copy ``b``
         is row ``b * num_agents + r``."""
-        k, n = len(ego_paths), self.num_agents
+        return self.batch([(state, ego_paths)])
+
+    def batch(self, items: list[tuple[WorldState, list[Path]]]) -> World:
+        """Independent copies of this world for many (state, ego paths) pairs at once: one copy
+        per ego path, started from its state (each copy keeps its own clock). Copies are laid
+        out in order, ``num_agents`` rows each; the ego of each copy starts its path at 0."""
+        n = self.num_agents
+        states = [st for st, paths in items for _ in paths]
+        egos = [p for _, paths in items for p in paths]
+        k = len(egos)
         w = World.__new__(World)
         w.specs, w.dt, w.kin, w.num_agents = self.specs, self.dt, self.kin, n * k
         for name in (
@@ -151,19 +160,14 @@ class World:
         ):
             setattr(w, name, np.tile(getattr(self, name), k))
         w.branch = np.repeat(np.arange(k), n)
-        w.paths = [p for ego in ego_paths for p in [ego, *self.paths[1:]]]
+        w.paths = [p for ego in egos for p in [ego, *self.paths[1:]]]
         w._index_paths()
-        s = np.tile(state.s, k)
-        s[::n] = 0.0
-        w.state = WorldState(
-            state.t,
-            s,
-            np.tile(state.v, k),
-            np.tile(state.lat, k),
-            np.tile(state.lat_rate, k),
-            np.tile(state.appear, k),
-            np.tile(state.gone, k),
-        )
+        cat = {
+            f: np.concatenate([getattr(st, f) for st in states])
+            for f in ("t", "s", "v", "lat", "lat_rate", "appear", "gone")
+        }
+        cat["s"][::n] = 0.0
+        w.state = WorldState(**cat)
         return w
 
     # -- paths --------------------------------------------------------------------------------
@@ -221,7 +225,7 @@ class World:
         vx = np.where(moving, st.v * hx * gear, 0.0) - hy * st.lat_rate
         vy = np.where(moving, st.v * hy * gear, 0.0) + hx * st.lat_rate
         yaw = np.arctan2(hy, hx)
-        return Observation(st.t, np.stack([x, y], -1), yaw, np.stack([vx, vy], -1), self.present())
+        return Observation(float(st.t[0]), np.stack([x, y], -1), yaw, np.stack([vx, vy], -1), self.present())
 
     # -- one step -----------------------------------------------------------------------------
 
@@ -249,7 +253,7 @@ class World:
                     if not ped:
                         occupied.append((self.branch[row], x0[k], y0[k], False))
                 else:
-                    st.appear[row] = st.t + 2 * dt
+                    st.appear[row] = st.t[row] + 2 * dt
         active = present & (st.t + 1e-9 >= self.hold) & (st.s < self.plen - 1e-6)
         act = np.flatnonzero(active)
         if len(act) and len(obs_rows):
@@ -329,7 +333,7 @@ class World:
         offs = np.stack([-half, np.zeros_like(half), half], 1)  # (O, 3)
         rad = np.where(o_ped, kin.ped_radius, self.width[obs] / 2)
         o_next = self._next_stop(obs, st.s[obs])
-        moving = (st.v[obs] > 0.3) & (st.s[obs] < self.plen[obs]) & (st.t >= self.hold[obs])
+        moving = (st.v[obs] > 0.3) & (st.s[obs] < self.plen[obs]) & (st.t[obs] >= self.hold[obs])
         taus = np.asarray(kin.lookahead_s, float)
         ps = np.minimum(st.s[obs][:, None] + st.v[obs][:, None] * taus[None], o_next[:, None])  # (O, 2)
         prx, pry, phx, phy, _ = self._eval(np.repeat(obs, len(taus)), ps.ravel())
@@ -344,6 +348,7 @@ class World:
         disc_y = np.concatenate([oy[:, None] + ohy[:, None] * offs, pred_y.reshape(n_obs, n_pred)], 1)
         # The active agents are a subset of the present ones.
         ai = np.searchsorted(obs, act)
+        n_act = len(act)
         ped = o_ped[ai]
         s_act = st.s[act]
         a_x, a_y, a_hx, a_hy, a_gear = (
@@ -358,20 +363,25 @@ class World:
         front = np.where(ped, 0.0, self.length[act] / 2)
         nxt = o_next[ai]
         reach = front + dk[:, -1]
-        # Candidate pairs: only agents that can be within reach of the probes.
-        sep = np.hypot(a_x[:, None] - ox[None], a_y[:, None] - oy[None])
-        near = sep < reach[:, None] + self.length[obs][None] / 2 + st.v[obs][None] * taus[-1] + 1.0
-        near &= ai[:, None] != np.arange(n_obs)[None]
-        near &= self.branch[act][:, None] == self.branch[obs][None]
-        near &= ~(ped[:, None] & o_ped[None])  # pedestrians do not block pedestrians
-        pi, pj = np.nonzero(near)
-        d_cur = np.full((len(act), n_obs), np.inf)
-        d_pred = np.full((len(act), n_obs), np.inf)
         probe_s = s_act[:, None] + front[:, None] + dk
         valid = probe_s <= nxt[:, None] + front[:, None] + 1e-6
-        if len(pi):
+        # Candidate pairs (active i, present j), only within the same copy of the scene (rows of
+        # a copy are contiguous), not oneself, not pedestrian-pedestrian, and within reach.
+        b_obs, b_act = self.branch[obs], self.branch[act]
+        lo = np.searchsorted(b_obs, b_act, "left")
+        count = np.searchsorted(b_obs, b_act, "right") - lo
+        pi = np.repeat(np.arange(n_act), count)
+        pj = lo[pi] + np.arange(len(pi)) - np.repeat(np.cumsum(count) - count, count)
+        keep = (ai[pi] != pj) & ~(ped[pi] & o_ped[pj])
+        sep = np.hypot(a_x[pi] - ox[pj], a_y[pi] - oy[pj])
+        keep &= sep < reach[pi] + self.length[obs][pj] / 2 + st.v[obs][pj] * taus[-1] + 1.0
+        pi, pj = pi[keep], pj[keep]
+        n_pairs = len(pi)
+        cur_p = np.full(n_pairs, np.inf)  # free distance along i's path to j's body now
+        pred_p = np.full(n_pairs, np.inf)  # ... to where j will be
+        if n_pairs:
             rows_i = np.unique(pi)
-            sel = np.zeros(len(act), np.int64)
+            sel = np.zeros(n_act, np.int64)
             sel[rows_i] = np.arange(len(rows_i))
             px, py, *_ = self._eval(np.repeat(act[rows_i], kin.probe_count), probe_s[rows_i].ravel())
             px = px.reshape(len(rows_i), -1)[sel[pi]]  # (P, K)
@@ -383,56 +393,57 @@ class World:
             d2 = (px[:, :, None] - disc_x[pj][:, None]) ** 2 + (py[:, :, None] - disc_y[pj][:, None]) ** 2
             hit = (d2 < thr2) & valid[pi][:, :, None]
             first = np.where(hit, dk[pi][:, :, None], np.inf).min(1)  # (P, 9)
-            d_cur[pi, pj] = first[:, :3].min(1)
-            d_pred[pi, pj] = first[:, 3:].min(1)
-        # Conflict resolution: a predicted crossing is yielded to unless this agent is nearer.
-        d_any = np.minimum(d_cur, d_pred)
-        big = np.full((n_obs, n_obs), np.inf)
-        big[ai] = d_any
-        other_d = big[:, ai].T  # (I, O): how far the other is from us along its path
+            cur_p = first[:, :3].min(1)
+            pred_p = first[:, 3:].min(1)
+        # Conflict resolution on pairs: find each pair's reverse (j's view of i), if j is active.
+        d_any = np.minimum(cur_p, pred_p)
+        n_all = self.num_agents
+        keys = act[pi] * n_all + obs[pj]  # sorted: pairs come ordered by (i, j)
+        rev = obs[pj] * n_all + act[pi]
+        at = np.minimum(np.searchsorted(keys, rev), max(n_pairs - 1, 0))
+        found = (keys[at] == rev) if n_pairs else np.zeros(0, bool)
+        other_d = np.where(found, d_any[at] if n_pairs else d_any, np.inf)
         mutual = np.isfinite(other_d) & np.isfinite(d_any)
         # Who can still stop before the conflict comfortably? One who cannot goes first.
-        v_obs = st.v[obs]
-        reach_self = (st.v[act] ** 2 / (2 * kin.brake_comfort) + kin.min_gap)[:, None]
-        reach_other = (v_obs**2 / (2 * kin.brake_comfort) + kin.min_gap)[None, :]
-        self_stops = d_any >= reach_self
-        other_stops = other_d >= reach_other
-        nearer = (d_any < other_d) | ((d_any == other_d) & (act[:, None] < obs[None, :]))
+        v_act, v_obs = st.v[act], st.v[obs]
+        self_stops = d_any >= v_act[pi] ** 2 / (2 * kin.brake_comfort) + kin.min_gap
+        other_stops = other_d >= v_obs[pj] ** 2 / (2 * kin.brake_comfort) + kin.min_gap
+        nearer = (d_any < other_d) | ((d_any == other_d) & (act[pi] < obs[pj]))
         goes_first = ~self_stops | (other_stops & nearer)
-        d_pred = np.where(mutual & goes_first, np.inf, d_pred)
+        pred_p = np.where(mutual & goes_first, np.inf, pred_p)
         # Speed of what is ahead along our motion (for following a moving agent).
-        m_ax, m_ay = a_hx * a_gear, a_hy * a_gear
-        vel_o = st.v[obs] * moving
+        vel_o = v_obs * moving
         v_along = np.maximum(
-            m_ax[:, None] * (ohx * ogear * vel_o)[None] + m_ay[:, None] * (ohy * ogear * vel_o)[None], 0.0
+            a_hx[pi] * a_gear[pi] * (ohx * ogear * vel_o)[pj]
+            + a_hy[pi] * a_gear[pi] * (ohy * ogear * vel_o)[pj],
+            0.0,
         )
-        gap = kin.min_gap * np.where(ped, 0.5, 1.0) + kin.time_gap * st.v[act] * ~ped
+        gap = kin.min_gap * np.where(ped, 0.5, 1.0) + kin.time_gap * v_act * ~ped
         brake = kin.brake_comfort
-        v_now = st.v[act][:, None]
-        room_cur = d_cur - gap[:, None]
-        v_cur = np.where(room_cur <= 0, 0.0, v_along + self._stop_speed(room_cur, v_now))
-        v_pred = self._stop_speed(d_pred - gap[:, None], v_now)
-        v_obst = np.minimum(v_cur.min(1), v_pred.min(1))
+        room_cur = cur_p - gap[pi]
+        v_cur = np.where(room_cur <= 0, 0.0, v_along + self._stop_speed(room_cur, v_act[pi]))
+        v_pred = self._stop_speed(pred_p - gap[pi], v_act[pi])
+        v_obst = _group_min(np.minimum(v_cur, v_pred), pi, n_act)
         # Path limits: speed, reversing, curvature ahead, the next stop.
         v_lim = np.where(a_gear < 0, np.minimum(self.vmax[act], kin.reverse_speed), self.vmax[act])
         g_probe = self.base[act][:, None] + np.minimum(probe_s, self.plen[act][:, None])
         kappa = np.interp(g_probe, self.G, self.K)
         v_curve = np.sqrt(kin.lat_accel_max / np.maximum(kappa, 1e-3) + 2 * brake * dk)
         v_curve = np.where(valid & ~ped[:, None], v_curve, np.inf).min(1)
-        v_stop = self._stop_speed(nxt - s_act, st.v[act])
+        v_stop = self._stop_speed(nxt - s_act, v_act)
         v_target = np.minimum(np.minimum(v_lim, v_curve), np.minimum(v_stop, v_obst))
-        hard_room = (d_cur - 0.3).min(1)
+        hard_room = _group_min(cur_p - 0.3, pi, n_act)
         # Pedestrians step aside (to their right) for vehicles near them now or soon.
-        aside = np.zeros(len(act))
-        if ped.any():
-            veh = ~o_ped & moving
-            if veh.any():
-                pk = np.flatnonzero(ped)
-                d = np.hypot(a_x[pk, None, None] - disc_x[veh][None], a_y[pk, None, None] - disc_y[veh][None])
-                close = np.nan_to_num(d, nan=np.inf).min(axis=(1, 2)) < kin.step_aside_range_m
-                # Only on straight walks: round a corner back on the path.
-                turning = (np.abs(np.interp(g_probe[pk], self.G, self.TURN)) > 0.05).any(1)
-                aside[pk] = np.where(close & ~turning, -kin.step_aside_m, 0.0)
+        aside = np.zeros(n_act)
+        veh_pairs = ped[pi] & ~o_ped[pj] & moving[pj]
+        if veh_pairs.any():
+            qi, qj = pi[veh_pairs], pj[veh_pairs]
+            d = np.hypot(a_x[qi, None] - disc_x[qj], a_y[qi, None] - disc_y[qj])
+            close = _group_min(np.nan_to_num(d, nan=np.inf).min(1), qi, n_act) < kin.step_aside_range_m
+            pk = np.flatnonzero(close)
+            # Only on straight walks: round a corner back on the path.
+            turning = (np.abs(np.interp(g_probe[pk], self.G, self.TURN)) > 0.05).any(1)
+            aside[pk] = np.where(turning, 0.0, -kin.step_aside_m)
         return v_target, hard_room, aside
 
     # -- running ------------------------------------------------------------------------------
@@ -445,6 +456,15 @@ class World:
             if k % record_every == 0:
                 out.append(self.observe())
         return out
+
+
+def _group_min(values: np.ndarray, groups: np.ndarray, n: int) -> np.ndarray:
+    """Minimum of ``values`` per group (``groups`` sorted ascending, ids in 0..n-1); inf if empty."""
+    out = np.full(n, np.inf)
+    if len(values):
+        starts = np.flatnonzero(np.concatenate([[True], groups[1:] != groups[:-1]]))
+        out[groups[starts]] = np.minimum.reduceat(values, starts)
+    return out
 
 
 @dataclass
