@@ -34,7 +34,7 @@ class PotentialConfig:
     w_obs: float = 1.0
     w_tube: float = 0.2
     w_end: float = 0.5
-    w_sm: float = 0.01
+    w_sm: float = 0.1
     ov_margin_m: float = 0.1  # extra clearance added to r_i + r_j
     discs_per_agent: int = 3  # a box is covered by discs along its length for C_ov
     obs_margin_m: float = 0.2  # m_obs: clearance wanted between a box and a hard polyline
@@ -87,6 +87,20 @@ class PotentialScene:
             hard_mask=batch.map_hard_mask.bool(),
         )
 
+    def num_real(self) -> int:
+        """The largest real agent count (agents are packed first, padding after them)."""
+        return max(int(self.agent_mask.sum(-1).max()), 1)
+
+    def trimmed(self, n: int) -> PotentialScene:
+        """The scene with only the first ``n`` agent slots (drops padding, which costs nothing)."""
+        agent = ("agent_mask", "agent_size", "is_ped", "current_xy", "current_yaw")
+        return PotentialScene(
+            **{
+                k: (getattr(self, k)[:, :n] if k in agent else getattr(self, k))
+                for k in self.__dataclass_fields__
+            }
+        )
+
     def index(self, idx: torch.Tensor) -> PotentialScene:
         """The scene of samples ``idx`` (a (B',) long tensor), e.g. to repeat per intention."""
         return PotentialScene(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
@@ -129,7 +143,8 @@ def overlap_cost(y: torch.Tensor, scene: PotentialScene, cfg: PotentialConfig, m
     centers = y[..., None, :] + heading[..., None, :] * _expand(along, s)[:, :, :, None, :, None]
     # centers (B, S, N, T, nd, 2) -> pairwise over agents and discs
     ci = centers.permute(0, 1, 3, 2, 4, 5).reshape(b, s, t, n * nd, 2)
-    d = torch.cdist(ci, ci)  # (B, S, T, N*nd, N*nd); cdist's gradient is safe at d > 0
+    # Plain differences rather than cdist: cdist's backward is slow on CPU.
+    d = torch.sqrt(((ci[..., :, None, :] - ci[..., None, :, :]) ** 2).sum(-1) + 1e-9)  # (B, S, T, N*nd, N*nd)
     r = radius[..., None].expand(b, n, nd).reshape(b, n * nd)
     need = r[:, :, None] + r[:, None, :] + margin  # (B, N*nd, N*nd)
     agent = torch.arange(n, device=y.device).repeat_interleave(nd)
@@ -154,7 +169,10 @@ def _box_sdf(q: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
 
 def obstacle_cost(y: torch.Tensor, scene: PotentialScene, cfg: PotentialConfig, margin: float | None = None):
     """C_obs (B, S): squared hinge on the clearance between each agent's rectangle and the
-    nearest ``hard`` polyline (signed: negative inside the box), summed over agents and steps."""
+    nearest ``hard`` polyline (signed: negative inside the box), summed over agents and steps.
+
+    Only poses whose nearest segment is within reach of the box are scored exactly (the rest
+    cannot violate the margin), which keeps the cost proportional to the near contacts."""
     b, s, n, t, _ = y.shape
     margin = cfg.obs_margin_m if margin is None else margin
     pa, pb = scene.hard[:, :, :-1], scene.hard[:, :, 1:]  # segments (B, P, L-1, 2)
@@ -163,28 +181,34 @@ def obstacle_cost(y: torch.Tensor, scene: PotentialScene, cfg: PotentialConfig, 
     if pa.shape[1] == 0 or not bool(segm.any()):
         return y.new_zeros(b, s)
     k = min(cfg.obs_nearest_segments, pa.shape[1])
-    yaw = motion_headings(y, _expand(scene.current_xy, s), _expand(scene.current_yaw, s), cfg.min_step_m)
     pts = y.reshape(b, -1, 2)  # (B, Q, 2), Q = S*N*T
-    with torch.no_grad():  # choose the candidate segments without building a graph
-        mid = (pa + pb) / 2
-        dist = torch.cdist(pts.detach(), mid) + (~segm)[:, None, :] * 1e6
-        near = dist.topk(k, dim=-1, largest=False).indices  # (B, Q, k)
-        near_ok = torch.gather(segm[:, None, :].expand(-1, pts.shape[1], -1), 2, near)
-    ga = torch.gather(pa[:, None].expand(-1, pts.shape[1], -1, -1), 2, near[..., None].expand(-1, -1, -1, 2))
-    gb = torch.gather(pb[:, None].expand(-1, pts.shape[1], -1, -1), 2, near[..., None].expand(-1, -1, -1, 2))
-    u = torch.linspace(0, 1, cfg.obs_subdivisions + 1, device=y.device, dtype=y.dtype)
-    cand = ga[..., None, :] + (gb - ga)[..., None, :] * u[:, None]  # (B, Q, k, sub+1, 2)
-    rel = cand - pts[:, :, None, None, :]
-    c, sn = torch.cos(yaw).reshape(b, -1), torch.sin(yaw).reshape(b, -1)
-    c, sn = c[:, :, None, None], sn[:, :, None, None]
-    q = torch.stack([c * rel[..., 0] + sn * rel[..., 1], -sn * rel[..., 0] + c * rel[..., 1]], dim=-1)
-    half = (_expand(scene.agent_size, s)[:, :, :, None].expand(b, s, n, t, 2) / 2).reshape(b, -1, 1, 1, 2)
-    sdf = _box_sdf(q, half)  # (B, Q, k, sub+1)
-    sdf = sdf.masked_fill(~near_ok[..., None], 1e6).amin(dim=(-1, -2))  # (B, Q)
+    size = _expand(scene.agent_size, s)[:, :, :, None].expand(b, s, n, t, 2).reshape(b, -1, 2)
     who = scene.agent_mask & ~scene.is_ped if cfg.obs_vehicles_only else scene.agent_mask
     who = _expand(who, s)[..., None].expand(b, s, n, t).reshape(b, -1)
-    viol = (margin - sdf).clamp(min=0) * who
-    return (viol**2).reshape(b, s, n * t).sum(-1)
+    with torch.no_grad():  # choose poses and candidate segments without building a graph
+        mid = (pa + pb) / 2
+        seg_half = ((pb - pa).norm(dim=-1) / 2).masked_fill(~segm, 0).amax()
+        dist = torch.cdist(pts.detach(), mid) + (~segm)[:, None, :] * 1e6
+        near_d, near = dist.topk(k, dim=-1, largest=False)  # (B, Q, k)
+        reach = size.norm(dim=-1) / 2 + margin + seg_half + 0.05
+        bi, qi = torch.nonzero((near_d[..., 0] < reach) & who, as_tuple=True)
+    if bi.numel() == 0:
+        return y.new_zeros(b, s)
+    yaw = motion_headings(y, _expand(scene.current_xy, s), _expand(scene.current_yaw, s), cfg.min_step_m)
+    yaw = yaw.reshape(b, -1)[bi, qi]  # (C,)
+    sel = near[bi, qi]  # (C, k)
+    ok = segm[bi[:, None], sel]
+    ga, gb = pa[bi[:, None], sel], pb[bi[:, None], sel]  # (C, k, 2)
+    u = torch.linspace(0, 1, cfg.obs_subdivisions + 1, device=y.device, dtype=y.dtype)
+    cand = ga[..., None, :] + (gb - ga)[..., None, :] * u[:, None]  # (C, k, sub+1, 2)
+    rel = cand - pts[bi, qi][:, None, None, :]
+    c, sn = torch.cos(yaw)[:, None, None], torch.sin(yaw)[:, None, None]
+    q = torch.stack([c * rel[..., 0] + sn * rel[..., 1], -sn * rel[..., 0] + c * rel[..., 1]], dim=-1)
+    sdf = _box_sdf(q, size[bi, qi][:, None, None, :] / 2)  # (C, k, sub+1)
+    sdf = sdf.masked_fill(~ok[..., None], 1e6).amin(dim=(-1, -2))  # (C,)
+    viol = (margin - sdf).clamp(min=0) ** 2
+    scene_of = bi * s + torch.div(qi, n * t, rounding_mode="floor")
+    return y.new_zeros(b * s).index_add(0, scene_of, viol).reshape(b, s)
 
 
 def _point_segment_distance(p: torch.Tensor, a: torch.Tensor, bb: torch.Tensor) -> torch.Tensor:
@@ -215,22 +239,28 @@ def end_cost(y: torch.Tensor, scene: PotentialScene, goal: torch.Tensor, cfg: Po
 
 
 def smooth_cost(y: torch.Tensor, scene: PotentialScene, cfg: PotentialConfig):
-    """C_sm (B, S): squared hinge on speeds above ``v_max`` plus ``w_acc``·squared accelerations,
-    from finite differences starting at the current position, over real agents."""
+    """C_sm (B, S): squared hinge on speeds above ``v_max`` (m/s) plus ``w_acc``·squared second
+    differences of the positions (m, i.e. acceleration·dt²), from the current position on, over
+    real agents. Second differences in metres rather than m/s² keep the guidance step well
+    conditioned (a 1/dt⁴ factor would make it stiff)."""
     s = y.shape[1]
     start = _expand(scene.current_xy, s)[..., None, :]
     path = torch.cat([start, y], dim=-2)
-    vel = (path[..., 1:, :] - path[..., :-1, :]) / cfg.dt  # (B, S, N, T, 2)
-    acc = (vel[..., 1:, :] - vel[..., :-1, :]) / cfg.dt
-    speed = torch.sqrt((vel**2).sum(-1) + 1e-9)
-    per_agent = ((speed - cfg.v_max).clamp(min=0) ** 2).sum(-1) + cfg.w_acc * (acc**2).sum((-1, -2))
+    step = path[..., 1:, :] - path[..., :-1, :]  # (B, S, N, T, 2)
+    second = step[..., 1:, :] - step[..., :-1, :]
+    speed = torch.sqrt((step**2).sum(-1) + 1e-9) / cfg.dt
+    per_agent = ((speed - cfg.v_max).clamp(min=0) ** 2).sum(-1) + cfg.w_acc * (second**2).sum((-1, -2))
     return (per_agent * _expand(scene.agent_mask, s)).sum(-1)
 
 
 def potential_terms(
     y: torch.Tensor, scene: PotentialScene, goal: torch.Tensor, cfg: PotentialConfig
 ) -> dict[str, torch.Tensor]:
-    """The switched-on terms, unweighted, each (B, S), for scenes ``y (B, S, N, T, 2)``."""
+    """The switched-on terms, unweighted, each (B, S), for scenes ``y (B, S, N, T, 2)``.
+    Padded agent slots after the last real agent are dropped first (they cost nothing)."""
+    n = scene.num_real()
+    if n < y.shape[2]:
+        y, scene = y[:, :, :n], scene.trimmed(n)
     fns = {
         "ov": lambda: overlap_cost(y, scene, cfg),
         "obs": lambda: obstacle_cost(y, scene, cfg),
@@ -255,4 +285,7 @@ def collision_penalty(
 ) -> torch.Tensor:
     """CoL_δ (B, S): the differentiable agent-agent plus agent-obstacle overlap penalty with
     clearance ``delta`` used by L_GT and L_KD (the C_ov and C_obs hinges at margin δ)."""
+    n = scene.num_real()
+    if n < y.shape[2]:
+        y, scene = y[:, :, :n], scene.trimmed(n)
     return overlap_cost(y, scene, cfg, margin=delta) + obstacle_cost(y, scene, cfg, margin=delta)

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from pdpp_ros.config import to_dict
 from pdpp_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pdpp_ros.model.config import ModelConfig
-from pdpp_ros.model.denoiser import DenoiserConfig, SafetyDenoiser, build_denoiser
+from pdpp_ros.model.denoiser import DenoiserCondition, DenoiserConfig, SafetyDenoiser, build_denoiser
 from pdpp_ros.model.encoder import SceneEncoder
 from pdpp_ros.schema import SceneBatch, ShardDataset
 
@@ -43,11 +43,27 @@ class DenoiserTrainConfig:
     grad_clip: float = 5.0
     seed: int = 0
     max_samples: int = 0  # 0: all training samples
+    cache_conditioning: bool = True  # the encoder is frozen: encode every sample once
 
 
-def encoder_from_state(state: dict[str, torch.Tensor], config: ModelConfig) -> SceneEncoder:
+def conditioning_cache(
+    den: SafetyDenoiser, data: ShardDataset, n: int, chunk: int = 256
+) -> DenoiserCondition:
+    """:meth:`SafetyDenoiser.condition` of the first ``n`` samples, computed once."""
+    parts = [den.condition(data.batch(np.arange(i, min(n, i + chunk)))) for i in range(0, n, chunk)]
+    return DenoiserCondition(
+        **{
+            f: torch.cat([getattr(p, f) for p in parts])
+            for f in ("agent_ctx", "agent_pos", "past", "agent_mask", "velocity")
+        }
+    )
+
+
+def encoder_from_state(
+    state: dict[str, torch.Tensor], config: ModelConfig, prefixes: tuple[str, ...] = ENCODER_PREFIXES
+) -> SceneEncoder:
     """A :class:`SceneEncoder` with the weights under the first matching prefix of a state dict."""
-    for prefix in ENCODER_PREFIXES:
+    for prefix in prefixes:
         sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
         if sub:
             enc = SceneEncoder(config.encoder)
@@ -59,7 +75,9 @@ def encoder_from_state(state: dict[str, torch.Tensor], config: ModelConfig) -> S
 def load_encoder(path: str | Path) -> tuple[SceneEncoder, ModelConfig]:
     """The (frozen) scene encoder of a Stage 1 / Stage 2 checkpoint and its model config."""
     ckpt = load_checkpoint(path)
-    return encoder_from_state(ckpt["state_dict"], ckpt["config"]), ckpt["config"]
+    # A Stage 1 checkpoint's scene_encoder (if any) is untrained: use the tokenizer's encoder.
+    prefixes = ("encoder.",) if ckpt.get("kind") == "stage1" else ENCODER_PREFIXES
+    return encoder_from_state(ckpt["state_dict"], ckpt["config"], prefixes), ckpt["config"]
 
 
 def save_denoiser(path: str | Path, denoiser: SafetyDenoiser, config: ModelConfig, meta: dict | None = None):
@@ -111,12 +129,20 @@ def _batches(n: int, size: int, rng: np.random.Generator | None):
 
 
 @torch.no_grad()
-def validation_loss(den: SafetyDenoiser, data: ShardDataset, batch_size: int = 128, seed: int = 1) -> float:
-    """Mean denoising loss on a dataset with a fixed noise draw (comparable across epochs)."""
+def validation_loss(
+    den: SafetyDenoiser,
+    data: ShardDataset,
+    batch_size: int = 128,
+    seed: int = 1,
+    cache: DenoiserCondition | None = None,
+) -> float:
+    """Mean denoising loss on a dataset with a fixed noise draw (comparable across epochs);
+    ``cache``: the data's :func:`conditioning_cache`."""
     gen = torch.Generator().manual_seed(seed)
     total, count = 0.0, 0
     for idx in _batches(len(data), batch_size, None):
-        total += float(den.loss(data.batch(idx), generator=gen)) * len(idx)
+        cond = cache.select(torch.from_numpy(idx)) if cache is not None else None
+        total += float(den.loss(data.batch(idx), generator=gen, cond=cond)) * len(idx)
         count += len(idx)
     return total / max(count, 1)
 
@@ -131,10 +157,12 @@ def train_denoiser(
     """Pretrain ε_ψ with a frozen ``encoder``; returns the frozen denoiser and a history dict."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    den = SafetyDenoiser(encoder, cfg.denoiser)
+    den = SafetyDenoiser(encoder, cfg.denoiser, past_steps=train.config.past_steps)
     params = list(den.eps.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(train) if cfg.max_samples <= 0 else min(cfg.max_samples, len(train))
+    cache = conditioning_cache(den, train, n) if cfg.cache_conditioning else None
+    val_cache = conditioning_cache(den, val, len(val)) if cfg.cache_conditioning and val is not None else None
     steps = max(cfg.epochs * math.ceil(n / cfg.batch_size), 1)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=cfg.lr * 0.01)
     history: dict = {"train_loss": [], "val_loss": []}
@@ -144,7 +172,8 @@ def train_denoiser(
         run, cnt = 0.0, 0
         for idx in _batches(n, cfg.batch_size, rng):
             batch: SceneBatch = train.batch(idx)
-            loss = den.loss(batch)
+            cond = cache.select(torch.from_numpy(idx)) if cache is not None else None
+            loss = den.loss(batch, cond=cond)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -156,7 +185,7 @@ def train_denoiser(
             bar.set_postfix(loss=f"{loss.item():.3f}")
         history["train_loss"].append(run / max(cnt, 1))
         if val is not None:
-            history["val_loss"].append(validation_loss(den, val))
+            history["val_loss"].append(validation_loss(den, val, cache=val_cache))
     bar.close()
     den.requires_grad_(False)
     return den.eval(), history
