@@ -34,7 +34,7 @@ setup(
         (f"share/{PACKAGE}/models", glob("models/*.pt") + glob("models/*.md")),
         (f"share/{PACKAGE}/bags", glob("bags/*.mcap") + glob("bags/*.md")),
         # rosbag2 folders (metadata.yaml + .mcap), one data_files entry per bag
-        *[(f"share/{PACKAGE}/{d}", glob(f"{d}/*")) for d in sorted(glob("bags/*/"))],
+        *[(f"share/{PACKAGE}/{d}", glob(f"{d}/*")) for d in sorted(p.rstrip("/") for p in glob("bags/*/"))],
     ],
     python_requires=">=3.10",
     install_requires=INSTALL_REQUIRES,
