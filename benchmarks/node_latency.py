@@ -120,8 +120,9 @@ def run_node_benchmark(
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     arrivals: list[tuple[int, float]] = []  # (stamp ns, arrival wall time)
-    model_ms: list[float] = []
+    model_ms: list[tuple[float, float, str | None]] = []  # (model, in-node latency, prediction count)
     replaced = [0]
+    stages: list[dict[str, float]] = []
     node.create_subscription(
         PointCloud2,
         f"{NS}/output/whatif",
@@ -132,7 +133,13 @@ def run_node_benchmark(
     def on_diag(msg) -> None:
         got = convert.diagnostic_values(msg, "pdpp_predictor")
         if got and got[1].get("model_ms", "nan") != "nan":
-            model_ms.append(float(got[1]["model_ms"]))
+            # The same prediction's model time and receipt-to-publish time, paired.
+            pair = (float(got[1]["model_ms"]), float(got[1]["latency_ms"]), got[1].get("predictions"))
+            if not model_ms or model_ms[-1][2] != pair[2]:
+                model_ms.append(pair)
+                stages.append(
+                    {k: float(got[1][k]) for k in ("wait_ms", "predict_ms", "publish_ms") if k in got[1]}
+                )
             replaced[0] = int(got[1].get("triggers_replaced", 0))
 
     from diagnostic_msgs.msg import DiagnosticArray
@@ -183,7 +190,10 @@ def run_node_benchmark(
     e2e = [(arr - ns * 1e-9) * 1e3 for ns, arr in arrivals if ns * 1e-9 >= warm_until]
     return {
         "e2e_ms": e2e,
-        "node_model_ms": model_ms[4:],
+        "node_model_ms": [m for m, _, _ in model_ms[4:]],
+        "node_outside_ms": [lat - m for m, lat, _ in model_ms[4:]],
+        "node_stages": stages[4:],
+        "node_outside_ratio": [(lat - m) / m for m, lat, _ in model_ms[4:] if m > 0],
         "fed": fed,
         "map": world_map,
         "predictions": len(arrivals),
@@ -270,6 +280,12 @@ def main(argv: list[str] | None = None) -> int:
         "end_to_end_ms": e2e,
         "model_only_ms": mod,
         "node_reported_model_ms": node_mod,
+        "node_outside_model_ms": percentiles(node["node_outside_ms"]),
+        "node_outside_over_model": percentiles(node["node_outside_ratio"]),
+        **{
+            f"node_{k}": percentiles([st[k] for st in node["node_stages"] if k in st])
+            for k in ("wait_ms", "predict_ms", "publish_ms")
+        },
         "pipeline_ms": percentiles(alone["pipeline_ms"]),
         "history_and_sample_ms": percentiles(alone["prep_ms"]),
         "outside_model_ms_p50": outside,
@@ -286,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         ("end-to-end (DDS)", "end_to_end_ms"),
         ("model only", "model_only_ms"),
         ("model, inside the node", "node_reported_model_ms"),
+        ("node, outside the model", "node_outside_model_ms"),
+        ("  trigger -> inference", "node_wait_ms"),
+        ("  snapshot + prediction", "node_predict_ms"),
+        ("  build + publish", "node_publish_ms"),
         ("pipeline (in-process)", "pipeline_ms"),
         ("history + sample + batch", "history_and_sample_ms"),
     ):
@@ -299,6 +319,12 @@ def main(argv: list[str] | None = None) -> int:
         f"goals: p95 <= 100 ms {'met' if report['goals']['p95_e2e_le_100ms'] else 'NOT met'}, "
         f"outside <= 25% {'met' if report['goals']['outside_le_25pct_of_model'] else 'NOT met'}"
     )
+    r = report["node_outside_over_model"]
+    if r.get("n"):
+        print(
+            f"inside the node, paired per prediction (receipt -> publish minus the model): "
+            f"p50 {100 * r['p50']:.0f}%, p90 {100 * r['p90']:.0f}% of the model time"
+        )
     if args.out:
         args.out.write_text(json.dumps(report, indent=2), encoding="utf-8")
     return 0

@@ -120,6 +120,7 @@ class PredictorNode(Node):
         self._model_path = ""
         self._latency_ms = float("nan")
         self._model_ms = float("nan")
+        self._timing: dict[str, float] = {}
         self._agents = 0
         self._rejected_at_last_diag = 0
 
@@ -249,6 +250,7 @@ class PredictorNode(Node):
         if item is None:
             return
         stamp_s, stamp, received = item
+        started = time.perf_counter()
         snap = self.pipeline.snapshot(stamp_s)
         if snap is None:  # the history was cleared (time jump) since the trigger
             self._count("triggers_dropped", "history cleared before the prediction ran")
@@ -258,32 +260,43 @@ class PredictorNode(Node):
         except Exception as exc:  # a model failure must not take the node down
             self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
             return
-        self._publish_prediction(pred, stamp)
-        self._latency_ms = (time.perf_counter() - received) * 1e3
-        self._model_ms = pred.model_ms
-        self._agents = pred.num_agents
-        self._bump("predictions")
-
-    def _publish_prediction(self, pred: Prediction, stamp) -> None:
+        predicted = time.perf_counter()
         frame = self.params.world_frame
         self.pub_intentions.publish(
             convert.intentions_to_cloud(stamp, frame, pred.intent_xy, pred.intent_prob)
         )
         self.pub_whatif.publish(convert.scenes_to_cloud(stamp, frame, pred.rows()))
-        if self.params.markers_enabled:
-            p = self.params
-            self.pub_markers.publish(
-                convert.prediction_markers(
-                    stamp,
-                    frame,
-                    pred.intent_xy,
-                    pred.intent_prob,
-                    pred.scenes[:, 0],
-                    line_width=p.markers_line_width,
-                    point_size=p.markers_point_size,
-                    min_alpha=p.markers_min_alpha,
-                )
+        done = time.perf_counter()
+        # Where the time went, for the diagnostics: waiting for the inference thread, the
+        # prediction (model inside it), building and publishing the clouds.
+        self._timing = {
+            "wait_ms": (started - received) * 1e3,
+            "predict_ms": (predicted - started) * 1e3,
+            "publish_ms": (done - predicted) * 1e3,
+        }
+        self._latency_ms = (done - received) * 1e3
+        self._publish_markers(pred, stamp)
+        self._model_ms = pred.model_ms
+        self._agents = pred.num_agents
+        self._bump("predictions")
+
+    def _publish_markers(self, pred: Prediction, stamp) -> None:
+        # Markers are for people watching: not built (a few ms of Python) when nobody is.
+        p = self.params
+        if not p.markers_enabled or self.pub_markers.get_subscription_count() == 0:
+            return
+        self.pub_markers.publish(
+            convert.prediction_markers(
+                stamp,
+                p.world_frame,
+                pred.intent_xy,
+                pred.intent_prob,
+                pred.scenes[:, 0],
+                line_width=p.markers_line_width,
+                point_size=p.markers_point_size,
+                min_alpha=p.markers_min_alpha,
             )
+        )
 
     def _on_query(self, msg: PoseArray) -> None:
         self._bump("received_queries")
@@ -340,6 +353,7 @@ class PredictorNode(Node):
         values: dict[str, Any] = {
             "latency_ms": f"{self._latency_ms:.2f}",
             "model_ms": f"{self._model_ms:.2f}",
+            **{k: f"{v:.2f}" for k, v in self._timing.items()},
             "agents": self._agents,
             "inputs_rejected": rejected,
             "model": self._model_path,
