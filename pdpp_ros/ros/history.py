@@ -9,7 +9,8 @@ and a backwards jump of the stamps (bag loop, sim reset) clears every buffer.
 
 from __future__ import annotations
 
-from collections import Counter, deque
+import bisect
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -124,15 +125,23 @@ class HistoryConfig:
 
 @dataclass
 class _Buffer:
-    """Raw observations of one agent, time-ordered: rows [t, x, y, yaw, vx, vy]."""
+    """Raw observations of one agent, time-ordered: ``times`` [t] and ``samples`` [(t, x, y,
+    yaw, vx, vy)] side by side (plain lists: appends are cheap and ``bisect`` finds the two
+    observations around a grid time without converting the whole buffer)."""
 
-    samples: deque = field(default_factory=deque)
+    times: list = field(default_factory=list)
+    samples: list = field(default_factory=list)
     cls: int = 0
     size: tuple[float, float] = (0.0, 0.0)
 
     @property
     def last_t(self) -> float:
-        return self.samples[-1][0]
+        return self.times[-1]
+
+    def last_until(self, stamp: float) -> tuple | None:
+        """The latest observation at or before ``stamp``."""
+        m = bisect.bisect_right(self.times, stamp + 1e-9)
+        return self.samples[m - 1] if m else None
 
 
 class TrackHistory:
@@ -203,17 +212,20 @@ class TrackHistory:
         return True
 
     def _append(self, buf: _Buffer, stamp: float, row: list[float]) -> None:
-        if buf.samples and abs(buf.samples[-1][0] - stamp) < 1e-9:
+        if buf.times and abs(buf.times[-1] - stamp) < 1e-9:
             buf.samples[-1] = (stamp, *row)  # the same instant again: the newer message wins
         else:
+            buf.times.append(stamp)
             buf.samples.append((stamp, *row))
 
     def _prune(self, stamp: float) -> None:
         keep_from = stamp - self.horizon_s
         for buf in [self.ego, *self.agents.values()]:
             # Keep one sample before the window so its first step can still be interpolated.
-            while len(buf.samples) > 1 and buf.samples[1][0] <= keep_from:
-                buf.samples.popleft()
+            k = bisect.bisect_right(buf.times, keep_from) - 1
+            if k > 0:
+                del buf.times[:k]
+                del buf.samples[:k]
         stale = [k for k, b in self.agents.items() if stamp - b.last_t > self.config.stale_timeout_s]
         for k in stale:
             del self.agents[k]
@@ -228,48 +240,58 @@ class TrackHistory:
         c = self.config
         return stamp - c.dt * np.arange(c.past_steps - 1, -1, -1, dtype=np.float64)
 
-    def _resample(self, buf: _Buffer, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States (T, 5) [x, y, yaw, vx, vy] at ``times`` and their mask (T,), vectorised over T.
+    def _resample(self, bufs: list[_Buffer], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (N, T, 5) [x, y, yaw, vx, vy] of ``bufs`` at ``times`` and their mask (N, T).
 
         Between two observations: linear interpolation (yaw along the short arc), unless they
         are more than ``max_gap_s`` apart. After the last one: held with constant velocity for
         at most ``hold_s``. Before the first one: invalid. Observations after ``times[-1]``
         are ignored, so a history asked later (inference in another thread) gives the same
-        answer as at the trigger.
+        answer as at the trigger. Per agent only the two observations around each grid time
+        are looked up; the arithmetic runs once for all agents.
         """
-        s = np.asarray(buf.samples, dtype=np.float64)  # (M, 6)
-        s = s[: int(np.searchsorted(s[:, 0], times[-1] + 1e-9, side="right"))]
-        if len(s) == 0:
-            return np.zeros((len(times), 5)), np.zeros(len(times), bool)
-        t, vals = s[:, 0], s[:, 1:].copy()
-        vals[:, 2] = np.unwrap(vals[:, 2])
-        m = len(t)
-        j = np.searchsorted(t, times, side="right")  # t[j-1] <= time < t[j]
-        out = np.zeros((len(times), 5))
-        mask = np.zeros(len(times), bool)
-        if m > 1:
-            jj = np.clip(j, 1, m - 1)
-            t0, t1 = t[jj - 1], t[jj]
-            inner = (j > 0) & (j < m) & (t1 - t0 <= self.config.max_gap_s)
-            w = ((times - t0) / np.maximum(t1 - t0, 1e-12))[:, None]
-            out = np.where(inner[:, None], (1 - w) * vals[jj - 1] + w * vals[jj], out)
-            mask |= inner
-        dt = times - t[-1]
-        after = (j == m) & (dt <= self.config.hold_s + 1e-9)
-        if after.any():
-            held = np.repeat(vals[-1:], len(times), axis=0)
-            held[:, 0] += held[:, 3] * dt
-            held[:, 1] += held[:, 4] * dt
-            out = np.where(after[:, None], held, out)
-            mask |= after
-        out[:, 2] = geometry.wrap_angle(out[:, 2])
-        return out, mask
+        n, t_len = len(bufs), len(times)
+        grid = times.tolist()
+        until = grid[-1] + 1e-9
+        blank = (0.0,) * 6
+        j_all, m_all, lo_all, hi_all = [], [], [], []
+        for buf in bufs:
+            ts, rows = buf.times, buf.samples
+            m = bisect.bisect_right(ts, until)
+            if m == 0:
+                j_all.append([0] * t_len)
+                m_all.append(0)
+                lo_all.append([blank] * t_len)
+                hi_all.append([blank] * t_len)
+                continue
+            j = [bisect.bisect_right(ts, tk, 0, m) for tk in grid]  # ts[j-1] <= tk < ts[j]
+            j_all.append(j)
+            m_all.append(m)
+            lo_all.append([rows[max(k - 1, 0)] for k in j])
+            hi_all.append([rows[min(k, m - 1)] for k in j])
+        j = np.array(j_all, np.int64).reshape(n, t_len)
+        m = np.array(m_all, np.int64)[:, None]
+        lo = np.array(lo_all, np.float64).reshape(n, t_len, 6)
+        hi = np.array(hi_all, np.float64).reshape(n, t_len, 6)
+        t0, t1 = lo[..., 0], hi[..., 0]
+        inner = (j > 0) & (j < m) & (t1 - t0 <= self.config.max_gap_s)
+        w = ((times - t0) / np.maximum(t1 - t0, 1e-12))[..., None]
+        interp = lo[..., 1:] + w * (hi[..., 1:] - lo[..., 1:])
+        interp[..., 2] = lo[..., 3] + w[..., 0] * geometry.wrap_angle(hi[..., 3] - lo[..., 3])
+        dt = times - t0  # after the last observation, ``lo`` is that observation
+        after = (j == m) & (m > 0) & (dt <= self.config.hold_s + 1e-9)
+        held = lo[..., 1:].copy()
+        held[..., 0] += held[..., 3] * dt
+        held[..., 1] += held[..., 4] * dt
+        out = np.where(inner[..., None], interp, np.where(after[..., None], held, 0.0))
+        out[..., 2] = np.where(inner | after, geometry.wrap_angle(out[..., 2]), 0.0)
+        return out, inner | after
 
     def ego_steps(self, stamp: float) -> int:
         """How many grid steps ending at ``stamp`` the ego covers."""
         if not self.ego.samples:
             return 0
-        return int(self._resample(self.ego, self.grid(stamp))[1].sum())
+        return int(self._resample([self.ego], self.grid(stamp))[1].sum())
 
     def tracks_at(
         self, stamp: float, radius_m: float = np.inf, max_agents: int | None = None
@@ -284,17 +306,16 @@ class TrackHistory:
         times = self.grid(stamp)
         if not self.ego.samples:
             return None
-        ego_states, ego_mask = self._resample(self.ego, times)
-        if ego_mask.sum() < self.config.min_ego_steps or not ego_mask[-1]:
+        ego_states, ego_mask = self._resample([self.ego], times)
+        if ego_mask.sum() < self.config.min_ego_steps or not ego_mask[0, -1]:
             return None
-        ego_xy = ego_states[-1, :2]
+        ego_xy = ego_states[0, -1, :2]
         ids, last = [], []
         for agent_id, buf in self.agents.items():
-            for sample in reversed(buf.samples):  # usually the last one
-                if sample[0] <= stamp + 1e-9:
-                    ids.append(agent_id)
-                    last.append(sample[1:3])
-                    break
+            sample = buf.last_until(stamp)
+            if sample is not None:
+                ids.append(agent_id)
+                last.append(sample[1:3])
         ids = np.array(ids, dtype=np.int64)
         if len(ids):
             dist = np.hypot(*(np.array(last) - ego_xy).T)
@@ -304,10 +325,7 @@ class TrackHistory:
                 order = order[: max(max_agents - 1, 0)]
             ids = ids[order]
         bufs = [self.ego] + [self.agents[int(i)] for i in ids]
-        states = [(ego_states, ego_mask)] + [self._resample(b, times) for b in bufs[1:]]
-        st = np.stack([s for s, _ in states])  # (N, T, 5)
-        mask = np.stack([m for _, m in states])
-        st = np.where(mask[..., None], st, 0.0)
+        st, mask = self._resample(bufs, times)  # (N, T, 5), (N, T)
         return AgentTracks(
             ids=np.concatenate([[self.config.ego_id], ids]).astype(np.int64),
             classes=np.array([b.cls for b in bufs], np.int64),
