@@ -111,10 +111,9 @@ def files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def result(files):
-    """One evaluation pass shared by the tests below (gt intention, batches of 8)."""
-    return evaluate(
-        tiny_model(), ShardDataset(files / "data"), EvalConfig(batch_size=8, seed=5), progress=False
-    )
+    """One evaluation pass shared by the tests below (gt, and top1 in the same pass; batches of 8)."""
+    cfg = EvalConfig(batch_size=8, seed=5, extra_intentions=("top1",))
+    return evaluate(tiny_model(), ShardDataset(files / "data"), cfg, progress=False)
 
 
 def test_intention_selection_by_hand():
@@ -177,14 +176,18 @@ def test_pdpp_row_matches_per_sample_scoring(files):
 
 
 def test_results_do_not_depend_on_batch_size(files, result):
-    """Padding, batching and the seeded ParkDiffusion† draws give the same numbers."""
-    other = evaluate(
-        tiny_model(), ShardDataset(files / "data"), EvalConfig(batch_size=24, seed=5), progress=False
-    )
-    for table_a, table_b in ((result.rows, other.rows), (result.counterfactual, other.counterfactual)):
+    """Padding, batching, the seeded ParkDiffusion† draws and sharing one pass between intentions
+    give the same numbers as a separate top1 pass in other batches."""
+    cfg = EvalConfig(intention="top1", batch_size=24, seed=5)
+    other = evaluate(tiny_model(), ShardDataset(files / "data"), cfg, progress=False)
+    assert set(result.also) == {"top1"}
+    pairs = [(result.also["top1"], other.rows), (result.counterfactual, other.counterfactual)]
+    pairs.append((result.counterfactual_reacting, other.counterfactual_reacting))
+    for table_a, table_b in pairs:
         for row in table_a:
             for name, value in table_a[row].items():
                 assert value == pytest.approx(table_b[row][name], abs=1e-6, nan_ok=True), (row, name)
+    assert result.rows["cv"] == result.also["top1"]["cv"]
 
 
 def test_counterfactual_needs_counterfactual_data(tmp_path):
@@ -226,8 +229,17 @@ def test_cli_prints_tables_and_writes_json(files, capsys):
     assert {"pdpp_cf_token", "pdpp_factual_token", "parkdiffusion_dagger", "cv"} <= set(
         payload["counterfactual"]
     )
-    # the console script dispatches here too
-    assert console_eval_main(argv + ["--max-samples", "4", "--no-counterfactual", "--quiet"]) == 0
+    # the console script dispatches here too; "both" scores gt and top1 in one pass
+    both = ["--model", str(files / "tiny.pt"), "--data", str(files / "data"), "--intention", "both"]
+    rc = console_eval_main(
+        both + ["--max-samples", "4", "--no-counterfactual", "--quiet", "--json", str(out_json)]
+    )
+    assert rc == 0
+    payload = json.loads(out_json.read_text())
+    assert payload["intention"] == "gt" and payload["also"]["top1"]["rows"]["pdpp"]["samples"] == 4
+    assert "counterfactual" not in payload
+    text = capsys.readouterr().out
+    assert "Intention gt" in text and "Intention top1" in text
 
 
 def test_cli_errors_are_clear(files, tmp_path, capsys):

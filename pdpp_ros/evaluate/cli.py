@@ -1,8 +1,12 @@
 """``pdpp-eval``: Table I (constant velocity, ParkDiffusion†, ParkDiffusion++) for one intention,
 plus the counterfactual table when the data carries counterfactual futures.
 
-    pdpp-eval --model CKPT --data DIR --intention gt|top1 [--json FILE] [--batch-size 64]
+    pdpp-eval --model CKPT --data DIR --intention gt|top1|both [--json FILE] [--batch-size 64]
               [--max-samples N] [--seed 0] [--refine] [--no-counterfactual] [--markdown]
+
+``--json`` writes ``{"intention", "rows": {"cv", "parkdiffusion_dagger", "pdpp"}, "counterfactual",
+"counterfactual_reacting", "ground_truth"}``. ``--intention both`` scores gt and top1 in one pass
+(one prediction serves both): the JSON is the gt one plus ``"also": {"top1": {"intention", "rows"}}``.
 """
 
 from __future__ import annotations
@@ -30,7 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", type=Path, default=None, help="checkpoint (default: the shipped model)")
     p.add_argument("--data", type=Path, required=True, help="dataset directory (manifest.json + shards)")
-    p.add_argument("--intention", choices=INTENTIONS, default="gt", help="which ego intention conditions")
+    p.add_argument(
+        "--intention",
+        choices=INTENTIONS + ("both",),
+        default="gt",
+        help="which ego intention conditions the scenes (both: gt and top1 in one pass)",
+    )
     p.add_argument("--json", type=Path, default=None, help="write the rows to this JSON file")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--max-samples", type=int, default=None, help="score the first N samples only")
@@ -78,8 +87,10 @@ def eval_main(argv: list[str]) -> int:
         print(f"pdpp-eval: cannot load the model: {exc}", file=sys.stderr)
         return 1
 
+    both = args.intention == "both"
     config = EvalConfig(
-        intention=args.intention,
+        intention="gt" if both else args.intention,
+        extra_intentions=("top1",) if both else (),
         batch_size=args.batch_size,
         max_samples=args.max_samples,
         seed=args.seed,
@@ -96,11 +107,10 @@ def eval_main(argv: list[str]) -> int:
 
     style = "markdown" if args.markdown else "text"
     n = int(result.rows["pdpp"]["samples"])
-    print(
-        f"Intention {args.intention}: {INTENTION_TEXT[args.intention]}; model {model_path}; data {args.data}"
-    )
-    print(f"{n} samples scored in {seconds:.1f} s\n")
-    print(tables.table_one(result.rows, style=style))
+    print(f"model {model_path}; data {args.data}; {n} samples scored in {seconds:.1f} s")
+    for intention, rows in [(config.intention, result.rows)] + list(result.also.items()):
+        print(f"\nIntention {intention}: {INTENTION_TEXT[intention]}")
+        print(tables.table_one(rows, style=style))
     if result.ground_truth_or is not None:
         ref = result.ground_truth_or
         print(

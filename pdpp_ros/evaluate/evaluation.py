@@ -56,6 +56,8 @@ class EvalConfig:
     """What one evaluation pass computes."""
 
     intention: str = "gt"  # "gt" or "top1"
+    # Further intentions scored in the same pass (one predict serves all): rows in EvalResult.also.
+    extra_intentions: tuple[str, ...] = ()
     batch_size: int = 64
     max_samples: int | None = None  # the first N samples only
     seed: int = 0  # ParkDiffusion† draws
@@ -79,6 +81,7 @@ class EvalResult:
     # The overlap rate of the recorded futures themselves (samples whose agents all have a
     # complete future): the floor the OR columns can be read against.
     ground_truth_or: dict[str, float] | None = None
+    also: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)  # {intention: rows}
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-safe dict (NaN, e.g. a metric with no scored sample, becomes null)."""
@@ -89,6 +92,10 @@ class EvalResult:
             out["counterfactual_reacting"] = _clean(self.counterfactual_reacting)
         if self.ground_truth_or is not None:
             out["ground_truth"] = _clean({"gt": self.ground_truth_or})["gt"]
+        if self.also:
+            out["also"] = {
+                name: {"intention": name, "rows": _clean(rows)} for name, rows in self.also.items()
+            }
         return out
 
 
@@ -195,12 +202,14 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
     from tqdm import tqdm
 
     config = config or EvalConfig()
-    if config.intention not in INTENTIONS:
-        raise ValueError(f"intention must be one of {INTENTIONS}, got {config.intention!r}")
+    intentions = [config.intention] + [i for i in config.extra_intentions if i != config.intention]
+    for name in intentions:
+        if name not in INTENTIONS:
+            raise ValueError(f"intention must be one of {INTENTIONS}, got {name!r}")
     dt = _data_dt(model, dataset)
     steps = int(model.config.data.future_steps)
     mcfg = config.metrics
-    acc = {name: MetricAccumulator() for name in FACTUAL_ROWS}
+    accs = {intent: {name: MetricAccumulator() for name in FACTUAL_ROWS} for intent in intentions}
     cf_names = [name for name in CF_ROWS if name != "pdpp_cf_query" or config.cf_query]
     cf_acc = {name: MetricAccumulator() for name in cf_names}
     react_acc = {name: MetricAccumulator() for name in cf_names}
@@ -215,28 +224,31 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
         arrays = batch_arrays(batch)
         wi = model.predict(batch, refine=config.refine, return_marginals=True).numpy()
         rows = np.arange(len(idx))
-        chosen = intention_index(wi["intent_xy"], batch.ego_endpoint().cpu().numpy(), config.intention)
         n_scene = wi["scenes"].shape[2]
+        ego_end = batch.ego_endpoint().cpu().numpy()
 
         def score(scenes: np.ndarray, probs: np.ndarray, arr: dict[str, np.ndarray], **over: np.ndarray):
             mask = probs > 0  # absent beam candidates carry probability 0
             return score_batch(scenes, probs, **{**arr, **over}, config=mcfg, scene_mask=mask)
 
-        scenes, probs = wi["scenes"][rows, chosen], wi["scene_prob"][rows, chosen]
-        acc["pdpp"].add(score(scenes, probs, arrays))
         cv_scenes, cv_probs = constant_velocity_scenes(
             batch.past.cpu().numpy(), arrays["agent_mask"], steps, dt
         )
-        acc["cv"].add(score(cv_scenes, cv_probs, arrays))
-        pd_scenes, pd_probs = parkdiffusion_dagger(
-            wi["marginals"][rows, chosen],
-            wi["marginal_prob"][rows, chosen],
-            arrays["agent_mask"],
-            n_scene,
-            seed=config.seed,
-            sample_ids=idx,
-        )
-        acc["parkdiffusion_dagger"].add(score(pd_scenes, pd_probs, arrays))
+        cv_scores = score(cv_scenes, cv_probs, arrays)
+        for intent in intentions:
+            acc = accs[intent]
+            chosen = intention_index(wi["intent_xy"], ego_end, intent)
+            acc["pdpp"].add(score(wi["scenes"][rows, chosen], wi["scene_prob"][rows, chosen], arrays))
+            acc["cv"].add(cv_scores)  # blind to the intention
+            pd_scenes, pd_probs = parkdiffusion_dagger(
+                wi["marginals"][rows, chosen],
+                wi["marginal_prob"][rows, chosen],
+                arrays["agent_mask"],
+                n_scene,
+                seed=config.seed,
+                sample_ids=idx,
+            )
+            acc["parkdiffusion_dagger"].add(score(pd_scenes, pd_probs, arrays))
         complete = np.flatnonzero((arrays["future_mask"] | ~arrays["agent_mask"][..., None]).all((1, 2)))
         if complete.size:
             part = take(arrays, complete)
@@ -257,7 +269,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             "future": batch.cf_future.cpu().numpy()[b, k],
             "future_mask": batch.cf_future_mask.cpu().numpy()[b, k],
         }
-        factual = intention_index(wi["intent_xy"], batch.ego_endpoint().cpu().numpy(), "gt")
+        factual = intention_index(wi["intent_xy"], ego_end, "gt")
         cf_tok = nearest_intention(wi["intent_xy"], goals)[b, k]
         reacting = reacting_pairs(
             arrays["future"][b],
@@ -293,7 +305,8 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             query = torch.from_numpy(np.where(valid[..., None], goals, 0.0).astype(np.float32))
             wq = model.predict(batch, intents=query, refine=config.refine).numpy()
             add("pdpp_cf_query", score(wq["scenes"][b, k], wq["scene_prob"][b, k], pair, **cf_over))
-    rows_out = {name: a.summary() for name, a in acc.items()}
+    summaries = {intent: {name: a.summary() for name, a in accs[intent].items()} for intent in intentions}
+    rows_out = summaries[config.intention]
     cf_out = {name: a.summary() for name, a in cf_acc.items()} if seen_cf else None
     any_reacting = any(a.samples for a in react_acc.values())
     react_out = {name: a.summary() for name, a in react_acc.items()} if any_reacting else None
@@ -304,6 +317,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
         counterfactual=cf_out,
         counterfactual_reacting=react_out,
         ground_truth_or=gt_or,
+        also={intent: summaries[intent] for intent in intentions[1:]},
     )
 
 
