@@ -101,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
         config = replay.PipelineConfig(ego_length=inp.ego_size[0], ego_width=inp.ego_size[1])
         pipeline = replay.Pipeline.load(model_path, config)
         replay.run_offline(inp, pipeline, progress=False)  # warm-up (allocator, lazy inits)
+        # Without output messages: the node's own cost when nobody subscribes to the markers.
+        pipeline = replay.Pipeline.load(model_path, config)
+        bare = replay.run_offline(inp, pipeline, progress=False)
         pipeline = replay.Pipeline.load(model_path, config)
         run = replay.run_offline(inp, pipeline, progress=True, world_frame="map")  # outputs built too
         agents = [p.num_agents for _, p in run.pairs]
@@ -122,6 +125,11 @@ def main(argv: list[str] | None = None) -> int:
             f"replay: {n} predictions in {run.wall_s:.2f} s = {rate:.1f} predictions/s "
             f"({1e3 * run.wall_s / n:.1f} ms each, {1e3 * run.model_s / n:.1f} ms in the model); "
             f"{100 * outside:.1f}% of the time outside the model"
+        )
+        nb = len(bare.pairs)
+        print(
+            f"  without building output messages: {nb / bare.wall_s:.1f} predictions/s, "
+            f"{100 * (1 - bare.model_s / bare.wall_s):.1f}% of the time outside the model"
         )
         print(
             f"scoring (gt, top1, cv): {1e3 * score_s / n:.1f} ms per prediction, "

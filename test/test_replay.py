@@ -125,8 +125,9 @@ def test_scoring_uses_the_gt_token_and_the_recorded_future(setup: dict[str, Path
 
 def test_offline_replay_is_deterministic(setup: dict[str, Path]) -> None:
     rc1, out1, _ = _run(setup, "det1", "--figures", "0")
-    rc2, out2, _ = _run(setup, "det2", "--figures", "0")
+    rc2, out2, _ = _run(setup, "det2", "--figures", "0", "--no-markers")
     assert rc1 == rc2 == 0
+    assert set(bags.bag_topics(out2)) == set(replay.OUTPUT_TOPICS) - {"/pdpp/output/markers"}
     a, b = _whatif(out1), _whatif(out2)
     assert a.keys() == b.keys()
     for k in a:

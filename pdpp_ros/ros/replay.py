@@ -222,26 +222,26 @@ def summarise(scored: Iterable[Scored]) -> dict[str, dict[str, float]]:
 
 
 def output_messages(
-    pred: Prediction, world_frame: str, values: dict[str, Any]
+    pred: Prediction, world_frame: str, values: dict[str, Any], markers: bool = True
 ) -> list[tuple[str, float, Any]]:
-    """What the node publishes for one prediction, under ``/pdpp/output/...``."""
+    """What the node publishes for one prediction, under ``/pdpp/output/...`` (``markers=False``
+    leaves out the RViz markers, by far the costliest message to build)."""
     stamp = pred.stamp
-    return [
+    out = [
         (
             f"{OUT}/intentions",
             stamp,
             convert.intentions_to_cloud(stamp, world_frame, pred.intent_xy, pred.intent_prob),
         ),
         (f"{OUT}/whatif", stamp, convert.scenes_to_cloud(stamp, world_frame, pred.rows())),
-        (
-            f"{OUT}/markers",
-            stamp,
-            convert.prediction_markers(
-                stamp, world_frame, pred.intent_xy, pred.intent_prob, pred.scenes[:, 0]
-            ),
-        ),
         (f"{OUT}/diagnostics", stamp, convert.diagnostics(stamp, NODE_NAME, "OK", "replay", values)),
     ]
+    if markers:
+        msg = convert.prediction_markers(
+            stamp, world_frame, pred.intent_xy, pred.intent_prob, pred.scenes[:, 0]
+        )
+        out.append((f"{OUT}/markers", stamp, msg))
+    return out
 
 
 @dataclass
@@ -259,6 +259,7 @@ def run_offline(
     progress: bool = True,
     world_frame: str | None = None,
     model_name: str = "",
+    markers: bool = True,
 ) -> OfflineRun:
     """Feed the bag's events to the pipeline in order; predict at every trigger.
 
@@ -286,7 +287,7 @@ def run_offline(
                         "inputs_rejected": sum(pipeline.counters.values()),
                         "model": model_name,
                     }
-                    run.messages += output_messages(pred, world_frame, values)
+                    run.messages += output_messages(pred, world_frame, values, markers)
                 bar.set_postfix(predictions=len(run.pairs))
     bar.close()
     run.wall_s = time.perf_counter() - t0
@@ -637,6 +638,7 @@ def replay(
     wait_s: float = 30.0,
     drain_s: float = 3.0,
     progress: bool = True,
+    markers: bool = True,
 ) -> ReplayResult:
     """Run a replay (see the module docstring); raises :class:`ReplayError` or ``bags.BagError``."""
     bag, out_bag, report_dir = Path(bag), Path(out_bag), Path(report_dir)
@@ -676,7 +678,9 @@ def replay(
             raise ReplayError(f"cannot load the model {model}: {exc}") from exc
         data = pipeline.data_config
         sampler_pipeline = pipeline
-        run = run_offline(inp, pipeline, progress, world_frame=world_frame, model_name=str(model))
+        run = run_offline(
+            inp, pipeline, progress, world_frame=world_frame, model_name=str(model), markers=markers
+        )
         pairs, run_s, model_s, messages = run.pairs, run.wall_s, run.model_s, run.messages
     if not pairs:
         raise ReplayError(f"{bag}: no prediction was made (is the ego history long enough?)")
@@ -758,6 +762,7 @@ def replay_main(argv: list[str]) -> int:
     p.add_argument("--figures", type=int, default=4, help="what-if figures to draw")
     p.add_argument("--force", action="store_true", help="replace an existing output bag / report")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-markers", action="store_true", help="offline: leave the RViz markers out of OUT")
     p.add_argument(
         "--torch-threads", type=int, default=1, help="torch intra-op threads (the node's default: 1)"
     )
@@ -787,6 +792,7 @@ def replay_main(argv: list[str]) -> int:
             wait_s=args.wait,
             drain_s=args.drain,
             progress=not args.quiet,
+            markers=not args.no_markers,
         )
     except (ReplayError, bags.BagError) as exc:
         print(f"pdpp-replay: {exc}", file=sys.stderr)
