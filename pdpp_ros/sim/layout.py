@@ -478,9 +478,8 @@ def route(
         (k for k in lot.aisle_nodes[start.aisle] if (a0.along(lot.nodes[k]) - start.x) * d0 > 0.5),
         key=lambda k: abs(a0.along(lot.nodes[k]) - start.x),
     )
-    passed: list[int] = []
     while ahead and abs(a0.along(lot.nodes[ahead[0]]) - start.x) < turn_room:
-        passed.append(ahead.pop(0))  # too close to turn: go straight through it (or not at all)
+        ahead.pop(0)  # too close to turn: go straight through it (or not at all)
     if ahead:
         first = ahead[0]
         d_first = abs(a0.along(lot.nodes[first]) - start.x)

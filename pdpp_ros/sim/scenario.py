@@ -74,8 +74,7 @@ def get_lot(dlp_map: str | None, rng: np.random.Generator) -> Lot:
     key = str(dlp_map)
     if key not in _DLP_CACHE:
         _DLP_CACHE[key] = load_dlp_lot(key)
-    lot = _DLP_CACHE[key]
-    return lot
+    return _DLP_CACHE[key]
 
 
 @dataclass
@@ -88,7 +87,6 @@ class Episode:
     free_spots: np.ndarray  # (S,) bool: spots nobody parks in or targets
     ego_goal: tuple[str, int]  # ("spot", index) or ("exit", -1)
     duration: float
-    reverse_share: float
     parked: np.ndarray = field(
         default_factory=lambda: np.zeros((0, 5))
     )  # static cars: x, y, yaw, length, width
@@ -443,16 +441,14 @@ def build_episode(
 
     world_map = lot_map(lot, lot.spot_center[occupied], parked_yaw[occupied], parked_size[occupied])
     parked = np.column_stack([lot.spot_center[occupied], parked_yaw[occupied], parked_size[occupied]])
-    return Episode(
-        lot, world_map, specs, ~occupied & ~reserved, ego_goal, duration, sim.reverse_park_share, parked
-    )
+    return Episode(lot, world_map, specs, ~occupied & ~reserved, ego_goal, duration, parked)
 
 
 # ----------------------------------------------------------------------------------------------
 # Simulating and cutting samples
 
 
-def _ego_lane(world: World) -> LanePosition | None:
+def _ego_lane(world: World, lot: Lot) -> LanePosition | None:
     """Where the ego is on a straight lane part of its path (None during turns and manoeuvres)."""
     path = world.paths[0]
     s = float(world.state.s[0])
@@ -463,11 +459,8 @@ def _ego_lane(world: World) -> LanePosition | None:
     if aisle < 0 or (idx + 1 < len(path.s) and path.lane_aisle[idx + 1] != aisle):
         return None
     x, y, *_ = world._eval(np.array([0]), np.array([s]))
-    lot_aisle = _LOT_OF_WORLD[id(world)].aisles[aisle]
+    lot_aisle = lot.aisles[aisle]
     return LanePosition(aisle, lot_aisle.along(np.array([x[0], y[0]])), int(path.lane_dir[idx]))
-
-
-_LOT_OF_WORLD: dict[int, Lot] = {}
 
 
 def _tracks(world: World, xy, yaw, vel, mask, current: int) -> AgentTracks:
@@ -545,7 +538,6 @@ def run_episode(
         return None
     substeps = max(int(round(config.dt / sim.sim_dt)), 1)
     world = World(ep.specs, config.dt / substeps, sim.kinematics)
-    _LOT_OF_WORLD[id(world)] = ep.lot
     tp, tf = config.past_steps, config.future_steps
     n_rec = int(ep.duration / config.dt) + 1
     observations = []
@@ -553,14 +545,13 @@ def run_episode(
     lanes: dict[int, LanePosition] = {}
     for c in range(n_rec):
         if c >= tp - 1 and (c - (tp - 1)) % sim.sample_stride == 0 and c + tf < n_rec:
-            lane = _ego_lane(world)
+            lane = _ego_lane(world, ep.lot)
             if lane is not None and world.state.v[0] >= sim.min_ego_speed and world.present()[0]:
                 snapshots[c] = world.state.copy()
                 lanes[c] = lane
         observations.append(world.observe())
         for _ in range(substeps):
             world.step()
-    _LOT_OF_WORLD.pop(id(world), None)
     return EpisodeRun(ep, world, Recording.stack(observations), substeps, snapshots, lanes)
 
 

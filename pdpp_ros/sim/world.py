@@ -12,7 +12,7 @@ over agents with numpy; deterministic (no random numbers are drawn while steppin
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -30,16 +30,17 @@ class Kinematics:
     reverse_speed: float = 1.2  # m/s
     ped_accel_max: float = 1.0
     speed_lag_s: float = 0.6  # time constant of the speed controller
-    probe_count: int = 18
-    vehicle_probe_spacing: float = 0.7  # m: the path is checked 0 .. 12 m ahead of the bumper
-    ped_probe_spacing: float = 0.3
+    probe_count: int = 13
+    vehicle_probe_spacing: float = 1.0  # m: the path is checked 0 .. 12 m ahead of the bumper
+    ped_probe_spacing: float = 0.45  # (the probes are closer than the narrowest disc is wide)
     vehicle_margin: float = 0.25  # lateral clearance added to the widths in the path check
     ped_margin: float = 0.1  # pedestrians beside a lane do not block it
     ped_caution: float = 0.6  # extra clearance pedestrians keep from vehicles' paths
     min_gap: float = 1.0  # m kept to the agent ahead at standstill
     time_gap: float = 0.6  # s of extra gap per m/s
     ped_radius: float = 0.35
-    lookahead_s: tuple[float, float] = (1.0, 2.0)  # where others are predicted on their paths
+    contact_margin: float = 0.3  # m between vehicle bodies that counts as about to touch
+    lookahead_s: tuple[float, ...] = (0.7, 1.4, 2.1)  # where others are predicted on their paths
     step_aside_m: float = 0.7
     step_aside_rate: float = 0.8  # m/s
     step_aside_range_m: float = 3.0
@@ -390,11 +391,29 @@ class World:
             body = np.where(ped, kin.ped_radius, self.width[act] / 2) + margin
             caution = np.where(ped[pi] & ~o_ped[pj], kin.ped_caution, 0.0)
             thr2 = ((body[pi] + rad[pj] + caution) ** 2)[:, None, None]
-            d2 = (px[:, :, None] - disc_x[pj][:, None]) ** 2 + (py[:, :, None] - disc_y[pj][:, None]) ** 2
-            hit = (d2 < thr2) & valid[pi][:, :, None]
-            first = np.where(hit, dk[pi][:, :, None], np.inf).min(1)  # (P, 9)
-            cur_p = first[:, :3].min(1)
-            pred_p = first[:, 3:].min(1)
+            dk_p, valid_p = dk[pi], valid[pi]
+
+            def first_hit(sel_pairs: np.ndarray, discs: slice) -> np.ndarray:
+                """Distance along the path to the first probe touching any of the discs (P',)."""
+                dx = px[sel_pairs][:, :, None] - disc_x[pj[sel_pairs], discs][:, None]
+                dy = py[sel_pairs][:, :, None] - disc_y[pj[sel_pairs], discs][:, None]
+                hit = ((dx * dx + dy * dy) < thr2[sel_pairs]).any(2) & valid_p[sel_pairs]  # (P', K)
+                return np.where(hit.any(1), dk_p[sel_pairs][np.arange(len(hit)), hit.argmax(1)], np.inf)
+
+            cur_p = first_hit(np.arange(n_pairs), slice(0, 3))
+            movers = np.flatnonzero(moving[pj])  # only moving agents have predicted bodies
+            pred_p[movers] = first_hit(movers, slice(3, None))
+        # Body contact: a body part of ours (a turning car's swinging end) about to touch another
+        # body, with our motion closing the gap, stops us as if it were in the path.
+        if n_pairs:
+            own_x = (a_x[:, None] + a_hx[:, None] * offs[ai])[pi]  # (P, 3)
+            own_y = (a_y[:, None] + a_hy[:, None] * offs[ai])[pi]
+            gx = disc_x[pj, None, :3] - own_x[:, :, None]  # (P, 3 own, 3 other)
+            gy = disc_y[pj, None, :3] - own_y[:, :, None]
+            reach2 = (rad[ai][pi] + rad[pj] + kin.contact_margin)[:, None, None] ** 2
+            closing = gx * (a_hx * a_gear)[pi, None, None] + gy * (a_hy * a_gear)[pi, None, None] > 0
+            touching = ((gx * gx + gy * gy < reach2) & closing).any((1, 2)) & ~(ped[pi] | o_ped[pj])
+            cur_p = np.where(touching, 0.0, cur_p)
         # Conflict resolution on pairs: find each pair's reverse (j's view of i), if j is active.
         d_any = np.minimum(cur_p, pred_p)
         n_all = self.num_agents
@@ -476,7 +495,6 @@ class Recording:
     yaw: np.ndarray
     velocity: np.ndarray
     mask: np.ndarray
-    extra: dict = field(default_factory=dict)
 
     @staticmethod
     def stack(observations: list[Observation]) -> Recording:
