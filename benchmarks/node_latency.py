@@ -123,6 +123,7 @@ def run_node_benchmark(
     model_ms: list[tuple[float, float, str | None]] = []  # (model, in-node latency, prediction count)
     replaced = [0]
     stages: list[dict[str, float]] = []
+    paired_stamps: list[int] = []  # the prediction each diagnostics sample describes
     node.create_subscription(
         PointCloud2,
         f"{NS}/output/whatif",
@@ -137,9 +138,10 @@ def run_node_benchmark(
             pair = (float(got[1]["model_ms"]), float(got[1]["latency_ms"]), got[1].get("predictions"))
             if not model_ms or model_ms[-1][2] != pair[2]:
                 model_ms.append(pair)
-                stages.append(
-                    {k: float(got[1][k]) for k in ("wait_ms", "predict_ms", "publish_ms") if k in got[1]}
-                )
+                sec, _, nsec = got[1].get("last_prediction_stamp", "0.0").partition(".")
+                paired_stamps.append(int(sec) * 10**9 + int(nsec or 0))
+                keys = ("input_age_ms", "wait_ms", "predict_ms", "publish_ms")
+                stages.append({k: float(got[1][k]) for k in keys if k in got[1]})
             replaced[0] = int(got[1].get("triggers_replaced", 0))
 
     from diagnostic_msgs.msg import DiagnosticArray
@@ -188,11 +190,20 @@ def run_node_benchmark(
         except subprocess.TimeoutExpired:
             proc.kill()
     e2e = [(arr - ns * 1e-9) * 1e3 for ns, arr in arrivals if ns * 1e-9 >= warm_until]
+    # Everything but the model, per prediction: its end-to-end time minus its model time.
+    e2e_at = {ns: (arr - ns * 1e-9) * 1e3 for ns, arr in arrivals if ns * 1e-9 >= warm_until}
+    outside = [
+        (e2e_at[ns] - m, (e2e_at[ns] - m) / m)
+        for (m, _, _), ns in zip(model_ms, paired_stamps, strict=True)
+        if ns in e2e_at and m > 0
+    ]
     return {
         "e2e_ms": e2e,
         "node_model_ms": [m for m, _, _ in model_ms[4:]],
         "node_outside_ms": [lat - m for m, lat, _ in model_ms[4:]],
         "node_stages": stages[4:],
+        "outside_paired_ms": [o for o, _ in outside],
+        "outside_paired_ratio": [r for _, r in outside],
         "node_outside_ratio": [(lat - m) / m for m, lat, _ in model_ms[4:] if m > 0],
         "fed": fed,
         "map": world_map,
@@ -268,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     e2e, mod = percentiles(node["e2e_ms"]), percentiles(alone["model_ms"])
     node_mod = percentiles(node["node_model_ms"])
     outside = e2e["p50"] - mod["p50"]
+    paired = percentiles(node["outside_paired_ratio"])
     report = {
         "model": str(model),
         "model_origin": origin,
@@ -284,15 +296,19 @@ def main(argv: list[str] | None = None) -> int:
         "node_outside_over_model": percentiles(node["node_outside_ratio"]),
         **{
             f"node_{k}": percentiles([st[k] for st in node["node_stages"] if k in st])
-            for k in ("wait_ms", "predict_ms", "publish_ms")
+            for k in ("input_age_ms", "wait_ms", "predict_ms", "publish_ms")
         },
         "pipeline_ms": percentiles(alone["pipeline_ms"]),
         "history_and_sample_ms": percentiles(alone["prep_ms"]),
         "outside_model_ms_p50": outside,
         "outside_over_model_p50": outside / mod["p50"],
+        "outside_paired_ms": percentiles(node["outside_paired_ms"]),
+        "outside_paired_over_model": paired,
         "goals": {
             "p95_e2e_le_100ms": e2e["p95"] <= 100.0,
-            "outside_le_25pct_of_model": outside / mod["p50"] <= 0.25,
+            # Judged per prediction (end-to-end minus that prediction's own model time): the
+            # machine is shared, so model times measured at another moment do not compare.
+            "outside_le_25pct_of_model": bool(paired.get("n")) and paired["p50"] <= 0.25,
         },
     }
     print(f"model: {model} ({origin}); {report['agents']} agents, K_intent = {report['k_intent']}")
@@ -303,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         ("model only", "model_only_ms"),
         ("model, inside the node", "node_reported_model_ms"),
         ("node, outside the model", "node_outside_model_ms"),
+        ("odometry stamp -> node", "node_input_age_ms"),
         ("  trigger -> inference", "node_wait_ms"),
         ("  snapshot + prediction", "node_predict_ms"),
         ("  build + publish", "node_publish_ms"),
@@ -314,8 +331,15 @@ def main(argv: list[str] | None = None) -> int:
             cols = " ".join(f"{p[k]:8.2f}" for k in ("p50", "p90", "p95", "p99", "max"))
             print(f"{name:24s} {p['n']:4d} {cols}")
     print(
-        f"outside the model (p50 end-to-end - p50 model): {outside:.2f} ms = "
-        f"{100 * report['outside_over_model_p50']:.0f}% of the model time; "
+        f"outside the model, per prediction (end-to-end minus its model time, n={paired.get('n', 0)}): "
+        + (
+            f"p50 {100 * paired['p50']:.0f}%, p90 {100 * paired['p90']:.0f}% of the model time"
+            if paired.get("n")
+            else "-"
+        )
+    )
+    print(
+        f"(p50 end-to-end - p50 model-only, measured at different moments: {outside:.2f} ms); "
         f"goals: p95 <= 100 ms {'met' if report['goals']['p95_e2e_le_100ms'] else 'NOT met'}, "
         f"outside <= 25% {'met' if report['goals']['outside_le_25pct_of_model'] else 'NOT met'}"
     )

@@ -114,13 +114,15 @@ class PredictorNode(Node):
         self.events: Counter = Counter()  # whole-message rejections and node events
         self._events_lock = threading.Lock()  # callbacks of three groups count concurrently
         self._warned: dict[str, float] = {}
-        self._pending: tuple[float, Any, float] | None = None  # stamp (s), stamp message, receipt time
+        # stamp (s), stamp message, receipt time (perf_counter), input age at receipt (ms)
+        self._pending: tuple[float, Any, float, float] | None = None
         self._pending_lock = threading.Lock()
         self._model_error = ""
         self._model_path = ""
         self._latency_ms = float("nan")
         self._model_ms = float("nan")
         self._timing: dict[str, float] = {}
+        self._last_stamp = ""  # stamp of the last published prediction
         self._agents = 0
         self._rejected_at_last_diag = 0
 
@@ -218,6 +220,7 @@ class PredictorNode(Node):
 
     def _on_ego(self, msg: Odometry) -> None:
         received = time.perf_counter()
+        age_ms = (self.get_clock().now().nanoseconds - convert.to_nsec(msg.header.stamp)) * 1e-6
         self._bump("received_ego")
         if not self._frame_ok(msg.header.frame_id, "ego"):
             return
@@ -229,7 +232,7 @@ class PredictorNode(Node):
         with self._pending_lock:
             if self._pending is not None:
                 self._count("triggers_replaced", "a prediction was still running")
-            self._pending = (stamp, msg.header.stamp, received)
+            self._pending = (stamp, msg.header.stamp, received, age_ms)
         self._guard.trigger()
 
     def _on_map(self, msg: MarkerArray) -> None:
@@ -249,7 +252,7 @@ class PredictorNode(Node):
             item, self._pending = self._pending, None
         if item is None:
             return
-        stamp_s, stamp, received = item
+        stamp_s, stamp, received, age_ms = item
         started = time.perf_counter()
         snap = self.pipeline.snapshot(stamp_s)
         if snap is None:  # the history was cleared (time jump) since the trigger
@@ -270,11 +273,13 @@ class PredictorNode(Node):
         # Where the time went, for the diagnostics: waiting for the inference thread, the
         # prediction (model inside it), building and publishing the clouds.
         self._timing = {
+            "input_age_ms": age_ms,  # stamp -> receipt (transport and upstream delay)
             "wait_ms": (started - received) * 1e3,
             "predict_ms": (predicted - started) * 1e3,
             "publish_ms": (done - predicted) * 1e3,
         }
         self._latency_ms = (done - received) * 1e3
+        self._last_stamp = f"{stamp.sec}.{stamp.nanosec:09d}"
         self._publish_markers(pred, stamp)
         self._model_ms = pred.model_ms
         self._agents = pred.num_agents
@@ -354,6 +359,7 @@ class PredictorNode(Node):
             "latency_ms": f"{self._latency_ms:.2f}",
             "model_ms": f"{self._model_ms:.2f}",
             **{k: f"{v:.2f}" for k, v in self._timing.items()},
+            "last_prediction_stamp": self._last_stamp,
             "agents": self._agents,
             "inputs_rejected": rejected,
             "model": self._model_path,
