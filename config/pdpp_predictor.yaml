@@ -14,6 +14,7 @@
     radius_m: 30.0
     max_rate_hz: 2.5          # predictions per second of input stamps, at most
     stale_timeout_s: 2.0
+    track_hold_s: 0.5         # a track's last row is carried forward this long (constant velocity)
     max_tracked: 256          # raw agents buffered per tracks message
     max_query_poses: 32       # larger planner queries are refused (counted)
     publish_scenes: 6         # scenes per intention

@@ -114,7 +114,7 @@ class HistoryConfig:
     dt: float = 0.4  # model step, seconds
     stale_timeout_s: float = 2.0  # agents unseen this long are dropped
     max_gap_s: float = 1.0  # no interpolation across a longer gap between two observations
-    hold_s: float = 0.2  # an agent's last state is extrapolated at most this long to the grid time
+    hold_s: float = 0.5  # an agent's last state is extrapolated at most this long to the grid time
     max_tracked: int = 256  # raw agents kept per message, nearest to the ego first
     min_ego_steps: int = 2  # valid ego grid steps needed before a prediction
     ego_id: int = 0

@@ -39,6 +39,13 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("max_rate_hz", 2.5, "At most this many predictions per second of input stamps.", 0.05, 100.0),
     ParamSpec("stale_timeout_s", 2.0, "Agents unseen this long are dropped (seconds).", 0.05, 600.0),
     ParamSpec(
+        "track_hold_s",
+        0.5,
+        "A track's last row is carried forward (constant velocity) this long to the prediction stamp.",
+        0.0,
+        5.0,
+    ),
+    ParamSpec(
         "max_tracked", 256, "Raw agents buffered per tracks message, nearest the ego first.", 1, 100000
     ),
     ParamSpec("torch_threads", 1, "Torch intra-op threads for inference (0 = torch's default).", 0, 256),
@@ -103,6 +110,7 @@ class NodeParams:
     radius_m: float = 30.0
     max_rate_hz: float = 2.5
     stale_timeout_s: float = 2.0
+    track_hold_s: float = 0.5
     max_tracked: int = 256
     torch_threads: int = 1
     max_query_poses: int = 32
@@ -135,6 +143,7 @@ class NodeParams:
             radius_m=self.radius_m,
             max_rate_hz=self.max_rate_hz,
             stale_timeout_s=self.stale_timeout_s,
+            track_hold_s=self.track_hold_s,
             max_tracked=self.max_tracked,
             publish_scenes=self.publish_scenes,
             refine=self.refine,

@@ -39,6 +39,7 @@ class PipelineConfig:
     radius_m: float = 30.0
     max_rate_hz: float = 2.5
     stale_timeout_s: float = 2.0
+    track_hold_s: float = 0.5  # a track older than this at the prediction stamp is not "current"
     max_tracked: int = 256  # raw agents buffered per tracks message, nearest the ego first
     min_ego_steps: int = 2  # valid ego grid steps before the first prediction
     publish_scenes: int = 6  # scenes per intention in a Prediction (clipped at K_scene)
@@ -180,6 +181,7 @@ class Pipeline:
             past_steps=data.past_steps,
             dt=data.dt,
             stale_timeout_s=c.stale_timeout_s,
+            hold_s=c.track_hold_s,
             max_tracked=c.max_tracked,
             min_ego_steps=c.min_ego_steps,
             ego_id=c.ego_id,
