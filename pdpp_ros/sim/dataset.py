@@ -77,7 +77,8 @@ def generate_samples(
     them (``Sample.cf_goals``, ``cf_future``, ``cf_future_mask``). ``dlp_map``: path of DLP's
     ``parking_map.yml`` to simulate the real lot instead of generated ones. ``stats`` (optional)
     collects counters: episodes, samples, reacting (samples where another agent's future changes
-    with the ego's goal).
+    with the ego's goal). ``workers > 1`` runs episodes in "spawn" worker processes: a script
+    that calls this at import time needs the usual ``if __name__ == "__main__":`` guard.
     """
     config = config or DataConfig()
     if num_samples <= 0:
