@@ -204,6 +204,8 @@ def draw_whatif(
         intent_prob = intent_prob[index]
     scenes = np.asarray(whatif_numpy["scenes"])[index]  # (I, S, N, T_f, 2)
     scene_prob = np.asarray(whatif_numpy["scene_prob"])[index]  # (I, S)
+    agent_mask = whatif_numpy.get("agent_mask")
+    agent_mask = None if agent_mask is None else np.asarray(agent_mask)[index].astype(bool)
     n_int = intent_xy.shape[0]
     chosen = [k for k in intentions if 0 <= k < n_int]
     if not chosen:
@@ -219,7 +221,9 @@ def draw_whatif(
             _draw_future(
                 ax, sample, sample.future, sample.future_mask, color="#404040", lw=1.0, label="ground truth"
             )
-            pmask = np.ones(pred.shape[:2], bool) & sample.past_mask[:, -1:]
+            pmask = np.ones(pred.shape[:2], bool) & sample.past_mask[: len(pred), -1:]
+            if agent_mask is not None:
+                pmask &= agent_mask[: len(pred), None]
             _draw_future(ax, sample, pred, pmask, ls="--", lw=1.5, label="predicted top scene")
             ax.scatter(
                 [intent_xy[k, 0]],
