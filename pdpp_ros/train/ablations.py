@@ -1,0 +1,397 @@
+"""Ablation runner for the paper's Tables III-V on simulated data.
+
+``python -m pdpp_ros.train.ablations --budget small|paper --out docs/ABLATIONS.md``
+
+Trains and evaluates the ladders (every row of a ladder with the same data, Stage 1, denoiser,
+seed and epochs, so rows compare):
+
+* ``components`` (Table III): ParkDiffusion† (random joints from the +JS model's marginals),
+  +JS (supervised Stage 2), +JS+SGD (the L_GT consistency and collision terms), +JS+SGD+CKD;
+* ``k_intent`` (Table IV, top): K_intent 1 (GT token) / 6 / 12 / 18, each with its own Stage 1;
+* ``token_source`` (Table IV, bottom): Stage 1 ranking / Stage 1 random / GT + noise;
+* ``p_cf`` (Table V, top): 0 / 0.25 / 0.5 / 0.75;
+* ``teacher`` (Table V, bottom): none / EMA only / EMA + Denoiser(U) / EMA + SGD.
+
+Rows are scored by :func:`pdpp_ros.evaluate.evaluation.evaluate` under the GT token on the
+validation split (oracle metrics, as in the paper), plus the f-metrics and the counterfactual
+rows (simulated futures for alternative ego goals). Runs that recur across ladders (the full
+model) are trained once. The Markdown file states the budget and the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from pdpp_ros.config import to_dict
+from pdpp_ros.model.config import TrainConfig
+from pdpp_ros.schema import ShardDataset, write_shards
+from pdpp_ros.train.ckd import CKD, CKDConfig
+
+CF_KEYS = ("pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
+LADDERS = ("components", "k_intent", "token_source", "p_cf", "teacher")
+
+
+@dataclass
+class Budget:
+    """How much data and training one ablation run gets (the same for every row of a ladder)."""
+
+    name: str
+    train_samples: int
+    val_samples: int
+    val_counterfactuals: int  # alternative ego goals simulated per validation sample
+    stage1_epochs: int
+    denoiser_epochs: int
+    stage2_epochs: int
+    lr: float
+    batch_size: int
+    seed: int = 0
+    note: str = ""  # anything the tables must state about how this budget was run
+
+
+BUDGETS = {
+    # What a shared 2-core CPU finishes in well under an hour for the component ladder.
+    "small": Budget("small", 1000, 250, 2, 4, 6, 2, 1e-3, 32),
+    # The paper's protocol: DLP-sized split, 20 epochs per stage, AdamW 1e-4 (a GPU job).
+    "paper": Budget("paper", 51750, 5750, 3, 20, 20, 20, 1e-4, 64),
+}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One Stage 2 training: K_intent of its Stage 1 and the SGD / CKD settings."""
+
+    k_intent: int = 6
+    use_sgd: bool = True
+    teacher: str = "ema_sgd"
+    p_cf: float = 0.5
+    token_source: str = "ranking"
+
+    def key(self) -> str:
+        return f"k{self.k_intent}_sgd{int(self.use_sgd)}_{self.teacher}_p{self.p_cf:g}_{self.token_source}"
+
+
+FULL = Run()
+JS = Run(use_sgd=False, teacher="none", p_cf=0.0)
+JS_SGD = Run(teacher="none", p_cf=0.0)
+
+
+def ladder_rows(name: str) -> list[tuple[str | None, list[tuple[str, Run, str]]]]:
+    """Sections of (label, run, which row of the evaluation) for one ladder."""
+    if name == "components":
+        return [
+            (
+                None,
+                [
+                    ("ParkDiffusion†", JS, "parkdiffusion_dagger"),
+                    ("+ JS", JS, "pdpp"),
+                    ("+ JS + SGD", JS_SGD, "pdpp"),
+                    ("+ JS + SGD + CKD", FULL, "pdpp"),
+                ],
+            )
+        ]
+    if name == "k_intent":
+        return [
+            (
+                "Capacity K_intent",
+                [
+                    ("1 (GT token)", replace(FULL, k_intent=1), "pdpp"),
+                    ("6", FULL, "pdpp"),
+                    ("12", replace(FULL, k_intent=12), "pdpp"),
+                    ("18", replace(FULL, k_intent=18), "pdpp"),
+                ],
+            )
+        ]
+    if name == "token_source":
+        return [
+            (
+                "Token source at K_intent = 6",
+                [
+                    ("Stage 1 ranking", FULL, "pdpp"),
+                    ("Stage 1 random", replace(FULL, token_source="random"), "pdpp"),
+                    ("GT + noise", replace(FULL, token_source="gt_noise"), "pdpp"),
+                ],
+            )
+        ]
+    if name == "p_cf":
+        return [
+            (
+                "Counterfactual sampling probability p_cf",
+                [
+                    (f"{p:.2f}", replace(FULL, p_cf=p, teacher="none" if p == 0 else FULL.teacher), "pdpp")
+                    for p in (0.0, 0.25, 0.5, 0.75)
+                ],  # fmt: skip
+            )
+        ]
+    if name == "teacher":
+        return [
+            (
+                "Teacher configuration",
+                [
+                    ("None", JS_SGD, "pdpp"),
+                    ("EMA only", replace(FULL, teacher="ema"), "pdpp"),
+                    ("EMA + Denoiser(U)", replace(FULL, teacher="ema_denoiser_u"), "pdpp"),
+                    ("EMA + SGD", FULL, "pdpp"),
+                ],
+            )
+        ]
+    raise ValueError(f"unknown ladder {name!r}; choose from {LADDERS}")
+
+
+TITLES = {
+    "components": "Table III: main components",
+    "k_intent": "Table IV (top): ego intention tokenizer capacity",
+    "token_source": "Table IV (bottom): counterfactual token source",
+    "p_cf": "Table V (top): counterfactual sampling probability",
+    "teacher": "Table V (bottom): teacher configuration",
+}
+
+
+class AblationRunner:
+    """Builds data, Stage 1 models, the denoiser and Stage 2 runs under ``work`` (cached)."""
+
+    def __init__(self, budget: Budget, work: Path, progress: bool = True, log=print) -> None:
+        self.budget = budget
+        self.work = Path(work)
+        self.progress = progress
+        self.log = log
+        self.timings: dict[str, float] = {}
+        self.results: dict[str, dict[str, Any]] = {}
+
+    def _timed(self, name: str, fn):
+        start = time.time()
+        out = fn()
+        self.timings[name] = round(time.time() - start, 1)
+        self.log(f"[ablations] {name}: {self.timings[name]:.0f} s")
+        return out
+
+    # -- pieces ----------------------------------------------------------------------------
+    def data(self) -> tuple[ShardDataset, ShardDataset]:
+        b = self.budget
+        train_dir, val_dir = self.work / "data" / "train", self.work / "data" / "val"
+        if not (train_dir / "manifest.json").exists() or not (val_dir / "manifest.json").exists():
+            from pdpp_ros.sim import generate_samples
+        if not (train_dir / "manifest.json").exists():
+            samples = self._timed("data train", lambda: generate_samples(b.train_samples, seed=b.seed))
+            write_shards(samples, train_dir, _data_config(samples))
+        if not (val_dir / "manifest.json").exists():
+            samples = self._timed(
+                "data val",
+                lambda: generate_samples(
+                    b.val_samples, seed=b.seed + 1000, counterfactuals=b.val_counterfactuals
+                ),
+            )
+            write_shards(samples, val_dir, _data_config(samples))
+        return ShardDataset(train_dir), ShardDataset(val_dir)
+
+    def train_config(self, epochs: int, k_intent: int = 6) -> TrainConfig:
+        b = self.budget
+        cfg = TrainConfig(seed=b.seed)
+        cfg.optim.epochs = epochs
+        cfg.optim.lr = b.lr
+        cfg.optim.batch_size = b.batch_size
+        cfg.model.tokenizer.num_intents = k_intent
+        return cfg
+
+    def stage1(self, k_intent: int) -> Path:
+        from pdpp_ros.model.pdpp import PDPP
+        from pdpp_ros.train.stage1 import Stage1Trainer
+
+        out = self.work / f"stage1_k{k_intent}.pt"
+        if out.exists():
+            return out
+        train, val = self.data()
+        cfg = self.train_config(self.budget.stage1_epochs, k_intent)
+        cfg.model.data = train.config
+        trainer = Stage1Trainer(
+            PDPP.from_config(cfg.model), cfg, train, out, val_data=val, show_progress=self.progress
+        )
+        self._timed(f"stage1 K={k_intent}", trainer.fit)
+        return out
+
+    def denoiser(self) -> Path:
+        from pdpp_ros.train.denoiser import DenoiserTrainConfig, load_encoder, save_denoiser, train_denoiser
+
+        out = self.work / "denoiser.pt"
+        if out.exists():
+            return out
+        train, val = self.data()
+        encoder, model_cfg = load_encoder(self.stage1(6))
+        cfg = DenoiserTrainConfig(
+            epochs=self.budget.denoiser_epochs, batch_size=self.budget.batch_size, seed=self.budget.seed
+        )
+        den, history = self._timed(
+            "denoiser", lambda: train_denoiser(encoder, train, cfg, val, progress=self.progress)
+        )
+        save_denoiser(out, den, model_cfg, {"train": to_dict(cfg), "history": history})
+        return out
+
+    def stage2(self, run: Run) -> Path:
+        from pdpp_ros.train.denoiser import load_denoiser
+        from pdpp_ros.train.stage2 import Stage2Trainer, load_stage1_into
+
+        out = self.work / f"stage2_{run.key()}.pt"
+        if out.exists():
+            return out
+        train, val = self.data()
+        model = load_stage1_into(str(self.stage1(run.k_intent)))
+        cfg = self.train_config(self.budget.stage2_epochs, run.k_intent)
+        cfg.model = model.config
+        ckd_cfg = CKDConfig(
+            use_sgd=run.use_sgd,
+            teacher=run.teacher,
+            p_cf=run.p_cf,
+            token_source=run.token_source,
+            seed=self.budget.seed,
+        )
+        den = None
+        if ckd_cfg.needs_denoiser:
+            den = load_denoiser(self.denoiser())
+            model.attach_denoiser(den, den.config_dict())
+        trainer = Stage2Trainer(
+            model, cfg, train, out, val_data=val, show_progress=self.progress, meta={"ablation": run.key()}
+        )
+        if ckd_cfg.use_sgd or ckd_cfg.uses_cf:
+            CKD(ckd_cfg, den).install(trainer)
+        self._timed(f"stage2 {run.key()}", trainer.fit)
+        return out
+
+    def evaluate(self, run: Run) -> dict[str, Any]:
+        from pdpp_ros.evaluate.evaluation import EvalConfig, evaluate
+        from pdpp_ros.model.pdpp import load_model
+
+        key = run.key()
+        if key in self.results:
+            return self.results[key]
+        cache = self.work / f"eval_{key}.json"
+        if cache.exists():
+            self.results[key] = json.loads(cache.read_text())
+            return self.results[key]
+        path = self.stage2(run)
+        _, val = self.data()
+        model = load_model(path)
+        res = evaluate(model, val, EvalConfig(intention="gt", seed=self.budget.seed), progress=self.progress)
+        out = {"rows": res.rows, "counterfactual": res.counterfactual}
+        cache.write_text(json.dumps(out, indent=1))
+        self.results[key] = out
+        return out
+
+    # -- tables ----------------------------------------------------------------------------
+    def ladder_markdown(self, name: str) -> str:
+        from pdpp_ros.evaluate.tables import FINAL, counterfactual_table, ladder_table
+
+        sections = []
+        cf_parts = []
+        for title, rows in ladder_rows(name):
+            block = []
+            for label, run, which in rows:
+                block.append((label, self.evaluate(run)["rows"][which]))
+            sections.append((title, block))
+        lines = [f"### {TITLES[name]}", "", "Oracle metrics (min over K_scene), GT-token conditioning:", ""]
+        lines.append(ladder_table(sections))
+        lines += ["", "Final metrics (top scene) of the same runs:", ""]
+        lines.append(ladder_table(sections, columns=FINAL + ("samples",)))
+        seen: set[str] = set()
+        for _, rows in ladder_rows(name):
+            for label, run, which in rows:
+                if which != "pdpp" or run.key() in seen:
+                    continue
+                seen.add(run.key())
+                cf = self.evaluate(run)["counterfactual"]
+                if cf:
+                    pick = {
+                        k: cf[k] for k in ("pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query") if k in cf
+                    }
+                    cf_parts.append(f"*{label}*\n\n" + counterfactual_table(pick))
+        if cf_parts:
+            lines += [
+                "",
+                "Counterfactual futures (every valid alternative ego goal of a validation sample):",
+                "",
+            ]
+            lines += ["\n\n".join(cf_parts)]
+        return "\n".join(lines)
+
+
+def _data_config(samples):
+    from pdpp_ros.schema import DataConfig
+
+    del samples  # the simulator cuts samples with the default protocol
+    return DataConfig()
+
+
+def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, command: str) -> str:
+    b = runner.budget
+    head = [
+        "# Ablations on simulated data (paper Tables III-V)",
+        "",
+        f"Produced by `{command}`.",
+        "",
+        f"Budget `{b.name}`: {b.train_samples} training / {b.val_samples} validation samples of the "
+        f"simulator (seeds {b.seed} / {b.seed + 1000}, {b.val_counterfactuals} alternative ego goals "
+        f"per validation sample), Stage 1 {b.stage1_epochs} epochs, denoiser {b.denoiser_epochs} "
+        f"epochs, Stage 2 {b.stage2_epochs} epochs, AdamW lr {b.lr:g} (cosine), batch {b.batch_size}, "
+        f"seed {b.seed}; every row of a ladder uses this budget, the same data, Stage 1 and denoiser. "
+        "The paper trains 20 epochs per stage on 51750 DLP samples: numbers here are for comparing "
+        "rows, not for comparing with the paper's." + (f" {b.note}" if b.note else ""),
+        "",
+        "Metrics as in CONTRACT.md, under the GT token (the Stage 1 token nearest the true ego "
+        "endpoint); MR = minMR, OR = minOR. Inference does not apply the denoiser (it is a "
+        "training-time module, as in the paper). ParkDiffusion† = random joints from the +JS "
+        "model's marginals. Ladders run: " + ", ".join(ladders) + ".",
+        "",
+    ]
+    body = [runner.ladder_markdown(name) for name in ladders]
+    timings = ["", "Wall-clock seconds per step (shared 2-core CPU):", ""]
+    timings += [f"- {k}: {v:.0f}" for k, v in runner.timings.items()] or ["- (all cached)"]
+    text = "\n".join(head) + "\n\n".join(body) + "\n" + "\n".join(timings) + "\n"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    return text
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m pdpp_ros.train.ablations", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--budget", choices=sorted(BUDGETS), default="small")
+    p.add_argument("--out", default="docs/ABLATIONS.md")
+    p.add_argument(
+        "--ladders", default="components", help=f"comma-separated from {','.join(LADDERS)}, or all"
+    )
+    p.add_argument(
+        "--work", default=None, help="cache of data and checkpoints (default runs/ablations_BUDGET)"
+    )
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--note", default="", help="a remark printed with the budget in the report")
+    args = p.parse_args(list(argv) if argv is not None else None)
+    ladders = (
+        list(LADDERS) if args.ladders == "all" else [s.strip() for s in args.ladders.split(",") if s.strip()]
+    )
+    for name in ladders:
+        if name not in LADDERS:
+            p.error(f"unknown ladder {name!r}; choose from {', '.join(LADDERS)}")
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    budget = BUDGETS[args.budget]
+    if args.note:
+        budget = replace(budget, note=args.note)
+    work = Path(args.work or f"runs/ablations_{budget.name}")
+    runner = AblationRunner(budget, work, progress=not args.no_progress)
+    command = "python -m pdpp_ros.train.ablations " + " ".join(sys.argv[1:] if argv is None else argv)
+    write_report(runner, ladders, Path(args.out), command.strip())
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
