@@ -53,6 +53,7 @@ def trained(sim_data, tmp_path_factory) -> dict:
     s1 = Stage1Trainer(PDPP.from_config(cfg1.model), cfg1, train, root / "s1.pt", val, show_progress=False)
     s1.fit()
     cfg2 = tiny_config(5)
+    cfg2.optim.batch_size = 16  # more, smaller steps for the same compute
     s2 = Stage2Trainer(
         load_stage1_into(str(root / "s1.pt")), cfg2, train, root / "s2.pt", val, show_progress=False
     )

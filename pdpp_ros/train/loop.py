@@ -8,9 +8,10 @@ gradient all-reduce works for whatever a stage (or an extension's hooks) compute
 Each rank trains on its :class:`~torch.utils.data.distributed.DistributedSampler` share; rank 0
 alone validates, logs, writes checkpoints and curves.
 
-Files next to ``out`` (e.g. ``stage1.pt``): ``stage1.pt`` the best model (by validation loss,
-or training loss without a validation set), ``stage1.last.pt`` the latest state with the
-optimiser (what ``resume`` continues from), ``stage1_curves.png`` the loss curves.
+Files next to ``out`` (e.g. ``stage1.pt``): ``stage1.pt`` the best model (by the validation
+number ``best_metric``, or the training loss without a validation set), ``stage1.last.pt``
+the latest state with the optimiser (what ``resume`` continues from), ``stage1_curves.png``
+the loss curves.
 """
 
 from __future__ import annotations
@@ -165,6 +166,9 @@ class Trainer:
     """Generic epoch loop for one stage. Subclasses set ``stage`` and implement the three hooks."""
 
     stage = "stage"
+    # Validation number that picks the best checkpoint (lower is better); the training loss
+    # stands in when there is no validation set.
+    best_metric = "loss"
 
     def __init__(
         self,
@@ -328,7 +332,7 @@ class Trainer:
                 val = self.validate()
                 record.update({f"val_{k}": v for k, v in val.items()})
                 self.history.append(record)
-                score = record.get("val_loss", record["train_loss"])
+                score = record.get(f"val_{self.best_metric}", record["train_loss"])
                 improved = score < self.best
                 if improved:
                     self.best = score

@@ -26,6 +26,7 @@ from pdpp_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from pdpp_ros.model.config import TrainConfig
 from pdpp_ros.paths import PACKAGE_ROOT
 from pdpp_ros.schema import ShardDataset, ShardError, read_manifest
+from pdpp_ros.train.loop import last_path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,8 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-seed", type=int, default=2)
     p.add_argument("--val-counterfactuals", type=int, default=3)
     p.add_argument("--workers", type=int, default=2, help="simulator processes")
-    p.add_argument("--epochs1", type=int, default=3, help="Stage 1 epochs (the paper: 20)")
-    p.add_argument("--epochs2", type=int, default=4, help="Stage 2 epochs (the paper: 20)")
+    p.add_argument("--epochs1", type=int, default=2, help="Stage 1 epochs (the paper: 20)")
+    p.add_argument("--epochs2", type=int, default=3, help="Stage 2 epochs (the paper: 20)")
     p.add_argument(
         "--lr", type=float, default=1e-3, help="AdamW learning rate (the paper: 1e-4 for 20 epochs)"
     )
@@ -90,6 +91,24 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.seed = args.seed
     cfg.max_val_samples = args.max_val_samples
     return cfg
+
+
+def _last_val(payload: dict, key: str) -> float:
+    history = payload["meta"].get("history") or [{}]
+    return float(history[-1].get(key, float("inf")))
+
+
+def pick_best(stage2: Path, key: str = "val_min_ade") -> dict:
+    """The Stage 2 checkpoint to ship: the kept best or the latest epoch, whichever has the lower
+    validation ``key`` (a run whose best was chosen by another number still ships its best)."""
+    best = load_checkpoint(stage2)
+    last_file = last_path(stage2)
+    if last_file.exists():
+        last = load_checkpoint(last_file)
+        if _last_val(last, key) < _last_val(best, key):
+            print(f"[make_model] shipping the last epoch ({key} {_last_val(last, key):.3f} m) over {stage2}")
+            return last
+    return best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     t_stage2 = time.perf_counter() - t0
 
     # The shipped file: the best Stage 2 weights with Stage 1's history added to the metadata.
-    best = load_checkpoint(stage2)
+    best = pick_best(stage2)
     s1_meta = load_checkpoint(stage1)["meta"]
     shipped_meta = dict(best["meta"])
     shipped_meta["stage1"] = {

@@ -61,6 +61,9 @@ class Stage2Trainer(Trainer):
     """Supervised Stage 2 (L_SUP) with hook points for the CKD terms."""
 
     stage = "stage2"
+    # The selector's cross-entropy targets move as the marginals improve, so the summed loss is
+    # not monotone in quality; the joint minADE under the GT token picks the best epoch.
+    best_metric = "min_ade"
 
     def __init__(self, *args, **kwargs) -> None:
         self.loss_hooks: list[LossHook] = []
