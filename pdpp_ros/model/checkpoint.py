@@ -76,6 +76,9 @@ def save_checkpoint(
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; a checkpoint is for everyone to read
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
