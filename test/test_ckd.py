@@ -160,7 +160,7 @@ def test_options_switch_each_piece(setup, tmp_path):
         CKDConfig(teacher="bogus")
 
     out = tmp_path / "full.pt"
-    base = ["--data", str(root / "train"), "--tokenizer", str(stage1), "--epochs", "1", "--batch-size", "32"]
+    base = ["--data", str(root / "train"), "--tokenizer", str(stage1), "--epochs", "1", "--batch-size", "64"]
     argv = base + ["--out", str(out), "--no-progress", "--denoiser", str(den_path), "--p-cf", "1"]
     assert stage2_main(argv + ["--token-source", "random", "--teacher", "ema_denoiser_u"]) == 0
     model = load_model(out)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -350,9 +351,9 @@ def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, comm
         "",
     ]
     body = [runner.ladder_markdown(name) for name in ladders]
-    timings = ["", "Wall-clock seconds per step (shared 2-core CPU):", ""]
+    timings = ["", "Wall-clock seconds per training run (shared, busy 2-core CPU):", ""]
     timings += [f"- {k}: {v:.0f}" for k, v in runner.timings.items()] or ["- (all cached)"]
-    text = "\n".join(head) + "\n\n".join(body) + "\n" + "\n".join(timings) + "\n"
+    text = "\n".join(head) + "\n" + "\n\n".join(body) + "\n" + "\n".join(timings) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
     return text
@@ -387,7 +388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         budget = replace(budget, note=args.note)
     work = Path(args.work or f"runs/ablations_{budget.name}")
     runner = AblationRunner(budget, work, progress=not args.no_progress)
-    command = "python -m pdpp_ros.train.ablations " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m pdpp_ros.train.ablations " + shlex.join(sys.argv[1:] if argv is None else list(argv))
     write_report(runner, ladders, Path(args.out), command.strip())
     print(f"wrote {args.out}")
     return 0
