@@ -343,7 +343,10 @@ class Trainer:
                     meta=self.metadata(),
                     train_state=self._train_state(epoch),
                 )
-                plot_curves(self.history, curves_path(self.out), f"{self.stage}: {self.out.name}")
+                try:
+                    plot_curves(self.history, curves_path(self.out), f"{self.stage}: {self.out.name}")
+                except (ImportError, OSError, RuntimeError) as exc:  # a missing plot must not stop training
+                    tqdm.write(f"[{self.stage}] could not write the curves: {exc}")
                 msg = ", ".join(f"{k}={v:.4g}" for k, v in record.items() if isinstance(v, float))
                 tqdm.write(f"[{self.stage}] epoch {epoch + 1}/{epochs}: {msg}{' (best)' if improved else ''}")
             if self.dist.enabled:
