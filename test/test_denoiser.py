@@ -94,10 +94,9 @@ def test_refinement_lowers_C_on_violations_and_leaves_clean_scenes_nearly_unchan
     assert moved < 0.25
     moved_bad = float((den.refine_scenes(batch, bad, goal) - bad)[two, 0, :2].norm(dim=-1).mean())
     assert moved < 0.5 * moved_bad
-    assert (
-        float(total_potential(clean, scene, goal, pcfg).mean())
-        <= float(total_potential(gt, scene, goal, pcfg).mean()) + 0.05
-    )
+    # and their C stays near zero: any increase is tiny next to the violations' C
+    c_clean = float(total_potential(clean, scene, goal, pcfg).mean())
+    assert c_clean <= float(total_potential(gt, scene, goal, pcfg).mean()) + 0.01 * float(c_bad.mean())
 
 
 def test_refinement_schedule_and_switches(trained, data):
