@@ -114,6 +114,7 @@ def test_checkpoints_curves_and_metadata(trained):
 def test_stage2_hooks_add_terms_and_run_after_each_step(sim_data, trained, tmp_path):
     train, _ = sim_data
     cfg = tiny_config(1)
+    cfg.optim.batch_size = 64
     trainer = Stage2Trainer(
         load_stage1_into(str(trained["root"] / "s1.pt")), cfg, train, tmp_path / "h.pt", show_progress=False
     )
@@ -147,6 +148,8 @@ def test_cli_trains_resumes_and_reports_bad_input(sim_data, tmp_path, capsys):
         str(train.root),
         "--val",
         str(val.root),
+        "--max-val-samples",
+        "32",
         "--batch-size",
         "64",
         "--lr",
