@@ -18,9 +18,10 @@ from pdpp_ros.paths import shipped_file
 from pdpp_ros.ros import bags
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from shared_data import DLP_PARKING_MAP  # noqa: E402
 from test_node_helpers import save_tiny_model  # noqa: E402
 
-PARKING_MAP = Path("/work/shared/data/dlp/parking_map.yml")
+PARKING_MAP = DLP_PARKING_MAP
 
 
 def test_shipped_demo_bag_is_a_contract_bag() -> None:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import DLP_DIR
 
 from pdpp_ros import geometry
 from pdpp_ros.datasets import cli, dlp
@@ -14,9 +15,7 @@ from pdpp_ros.datasets.fixtures import FixtureAgent, write_dlp_scene
 from pdpp_ros.datasets.recording import DatasetError, SampleProtocol
 from pdpp_ros.schema import AgentClass, DataConfig, ShardDataset
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "dlp"
-if not REAL.exists():  # the shared folder sits next to the checkout
-    REAL = Path("/work/shared/data/dlp")
+REAL = DLP_DIR
 PARKING_MAP = REAL / "parking_map.yml"
 needs_real = pytest.mark.skipif(not PARKING_MAP.exists(), reason="real DLP files not available")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from shared_data import DLP_PARKING_MAP
 
 from pdpp_ros import geometry
 from pdpp_ros.schema import AgentClass, DataConfig
@@ -13,7 +14,7 @@ from pdpp_ros.sim.layout import LanePosition, LayoutError, generate_lot, load_dl
 from pdpp_ros.sim.scenario import MapTiler, SimConfig, build_episode, episode_samples, run_episode
 from pdpp_ros.sim.world import World
 
-DLP_MAP = "/work/shared/data/dlp/parking_map.yml"
+DLP_MAP = str(DLP_PARKING_MAP)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -6,13 +6,14 @@ import json
 
 import numpy as np
 import pytest
+from shared_data import DLP_PARKING_MAP
 
 from pdpp_ros import cli
 from pdpp_ros.schema import AgentClass, ShardDataset
 from pdpp_ros.sim import simulate_stream
 from pdpp_ros.sim.checks import parked_car_hits, trajectory_violations
 
-DLP_MAP = "/work/shared/data/dlp/parking_map.yml"
+DLP_MAP = str(DLP_PARKING_MAP)
 
 
 def test_data_sim_writes_shards_that_shard_dataset_reads(tmp_path, capsys):
