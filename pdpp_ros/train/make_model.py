@@ -9,8 +9,8 @@ Steps, each skipped when its output already exists (so an interrupted run contin
 4. copy the best Stage 2 checkpoint (weights, config, metadata; no optimiser state) and its
    curves to ``--out`` (default ``models/pdpp_sim.pt`` and ``models/pdpp_sim_curves.png``).
 
-The epoch budget is a command-line choice (``--epochs1``, ``--epochs2``); the defaults fit a
-busy 2-core CPU in about an hour. The paper trains 20 epochs per stage at lr 1e-4; a short
+The epoch budget is a command-line choice (``--epochs1``, ``--epochs2``); the defaults (6 + 6
+epochs) train in about 10 minutes on an idle 2-core CPU, after about 7 minutes of simulation. The paper trains 20 epochs per stage at lr 1e-4; a short
 budget uses a larger learning rate (``--lr``) and says so in the checkpoint's metadata.
 """
 
@@ -43,8 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-seed", type=int, default=2)
     p.add_argument("--val-counterfactuals", type=int, default=3)
     p.add_argument("--workers", type=int, default=2, help="simulator processes")
-    p.add_argument("--epochs1", type=int, default=2, help="Stage 1 epochs (the paper: 20)")
-    p.add_argument("--epochs2", type=int, default=3, help="Stage 2 epochs (the paper: 20)")
+    p.add_argument("--epochs1", type=int, default=6, help="Stage 1 epochs (the paper: 20)")
+    p.add_argument("--epochs2", type=int, default=6, help="Stage 2 epochs (the paper: 20)")
     p.add_argument(
         "--lr", type=float, default=1e-3, help="AdamW learning rate (the paper: 1e-4 for 20 epochs)"
     )
