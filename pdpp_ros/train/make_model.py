@@ -9,9 +9,10 @@ Steps, each skipped when its output already exists (so an interrupted run contin
 4. copy the best Stage 2 checkpoint (weights, config, metadata; no optimiser state) and its
    curves to ``--out`` (default ``models/pdpp_sim.pt`` and ``models/pdpp_sim_curves.png``).
 
-The epoch budget is a command-line choice (``--epochs1``, ``--epochs2``); the defaults (6 + 6
-epochs) train in about 10 minutes on an idle 2-core CPU, after about 7 minutes of simulation. The paper trains 20 epochs per stage at lr 1e-4; a short
-budget uses a larger learning rate (``--lr``) and says so in the checkpoint's metadata.
+The epoch budget is a command-line choice (``--epochs1``, ``--epochs2``); the defaults
+(6 + 6 epochs) train in about 10 minutes on an idle 2-core CPU, after about 7 minutes of
+simulation. The paper trains 20 epochs per stage at lr 1e-4; a short budget uses a larger
+learning rate (``--lr``) and says so in the checkpoint's metadata.
 """
 
 from __future__ import annotations
