@@ -285,15 +285,12 @@ def read_scene(
         heading = np.asarray(rows_h, np.float64)
         speed = signed_speeds(xy, heading, np.asarray(rows_v, np.float64))
         start, length = int(f.min()), int(f.max() - f.min() + 1)
-        t = Track(
-            id=number,
-            cls=agent_class(agent.get("type", "")),
-            size=np.asarray([float(v) for v in _field(agent, "size", where)], np.float64).reshape(2),
-            start=start,
-            xy=np.zeros((length, 2)),
-            yaw=np.zeros(length),
-            velocity=np.zeros((length, 2)),
-            valid=np.zeros(length, bool),
+        t = Track.empty(
+            number,
+            agent_class(agent.get("type", "")),
+            np.asarray([float(v) for v in _field(agent, "size", where)], np.float64).reshape(2),
+            start,
+            length,
             name=str(agent_token),
         )
         k = f - start

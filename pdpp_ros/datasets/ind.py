@@ -241,17 +241,8 @@ def read_recording(root: str | Path, recording: int, map_path: str | Path | None
         if length <= 0 or width <= 0:
             length, width = DEFAULT_SIZES[cls]
         start, n = int(f.min()), int(f.max() - f.min() + 1)
-        t = Track(
-            id=tid + 1,  # inD numbers tracks from 0; 0 stays free for the ego id of bags and the node
-            cls=cls,
-            size=np.array([length, width], np.float64),
-            start=start,
-            xy=np.zeros((n, 2)),
-            yaw=np.zeros(n),
-            velocity=np.zeros((n, 2)),
-            valid=np.zeros(n, bool),
-            name=str(tid),
-        )
+        # inD numbers tracks from 0; 0 stays free for the ego id of bags and the node.
+        t = Track.empty(tid + 1, cls, np.array([length, width], np.float64), start, n, name=str(tid))
         k = f - start
         t.xy[k] = np.stack([cols["xCenter"][rows], cols["yCenter"][rows]], axis=-1)
         t.yaw[k] = geometry.wrap_angle(np.radians(cols["heading"][rows]))

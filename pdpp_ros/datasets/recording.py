@@ -56,6 +56,21 @@ class Track:
     valid: np.ndarray
     name: str = ""  # the data set's own key (DLP agent token, inD track id)
 
+    @classmethod
+    def empty(cls, id: int, agent_class: int, size: np.ndarray, start: int, length: int, name: str) -> Track:
+        """A track of ``length`` rows from frame ``start``, all invalid until the reader fills them."""
+        return cls(
+            id=id,
+            cls=agent_class,
+            size=size,
+            start=start,
+            xy=np.zeros((length, 2)),
+            yaw=np.zeros(length),
+            velocity=np.zeros((length, 2)),
+            valid=np.zeros(length, bool),
+            name=name,
+        )
+
     @property
     def end(self) -> int:
         """One past the index of the last frame."""
