@@ -1,10 +1,16 @@
 """``pdpp_predictor``: the ROS 2 node around :class:`pdpp_ros.ros.pipeline.Pipeline`.
 
 Thin by design: parameters (table in :mod:`params`), subscriptions that convert messages with
-:mod:`convert` and hand arrays to the pipeline, and publishers. Inputs run in one callback
-group; inference runs in its own group under a ``MultiThreadedExecutor``, woken by a guard
-condition, so a running prediction never blocks the inputs. A trigger that arrives while a
-prediction runs replaces the pending one (counted as ``triggers_replaced``).
+:mod:`convert` and hand arrays to the pipeline, and publishers. Input, parameter and
+diagnostics callbacks run in a ``SingleThreadedExecutor``; inference (triggered predictions
+and planner queries) runs in the node's own inference thread, so a running prediction never
+blocks the inputs. A trigger that arrives while a prediction runs replaces the pending one
+(counted as ``triggers_replaced``); queries queue up to ``QUERY_BACKLOG`` deep.
+
+Why not a ``MultiThreadedExecutor`` with an inference callback group: on rclpy (Jazzy wheels
+and later) its dispatch loop wakes about a thousand times a second with nothing ready while
+a callback of another group runs, takes a whole core and the GIL, and made both inputs and
+inference 5-10x slower on a 2-core machine (``benchmarks/node_latency.py``, issue 5 notes).
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Any
 
 import rclpy
@@ -21,8 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -50,6 +55,7 @@ INFO_EVENTS = frozenset(
         "received_queries",
     }
 )
+QUERY_BACKLOG = 10  # queries waiting for the inference thread (the query topic's QoS depth)
 RELIABLE_10 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
 RELIABLE_1 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED_1 = QoSProfile(
@@ -116,7 +122,10 @@ class PredictorNode(Node):
         self._warned: dict[str, float] = {}
         # stamp (s), stamp message, receipt time (perf_counter), input age at receipt (ms)
         self._pending: tuple[float, Any, float, float] | None = None
-        self._pending_lock = threading.Lock()
+        self._queries: deque[tuple[Any, Any]] = deque()  # (stamp message, world endpoints)
+        # Guards the pending trigger, the query backlog and the stop flag; wakes the thread.
+        self._wake = threading.Condition()
+        self._stopping = False
         self._model_error = ""
         self._model_path = ""
         self._latency_ms = float("nan")
@@ -126,36 +135,22 @@ class PredictorNode(Node):
         self._agents = 0
         self._rejected_at_last_diag = 0
 
-        self._inputs = MutuallyExclusiveCallbackGroup()
-        self._infer = MutuallyExclusiveCallbackGroup()
-        self._diag = MutuallyExclusiveCallbackGroup()
         self.pub_intentions = self.create_publisher(PointCloud2, "~/output/intentions", RELIABLE_10)
         self.pub_whatif = self.create_publisher(PointCloud2, "~/output/whatif", RELIABLE_10)
         self.pub_query = self.create_publisher(PointCloud2, "~/output/query_result", RELIABLE_10)
         self.pub_markers = self.create_publisher(MarkerArray, "~/output/markers", RELIABLE_1)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(
-            PointCloud2, "~/input/tracks", self._on_tracks, RELIABLE_10, callback_group=self._inputs
-        )
-        self.create_subscription(
-            Odometry, "~/input/ego_odometry", self._on_ego, RELIABLE_10, callback_group=self._inputs
-        )
-        self.create_subscription(
-            MarkerArray, "~/input/map", self._on_map, LATCHED_1, callback_group=self._inputs
-        )
-        self.create_subscription(
-            PoseArray, "~/input/intention_query", self._on_query, RELIABLE_10, callback_group=self._infer
-        )
-        self._guard = self.create_guard_condition(self._on_infer, callback_group=self._infer)
+        self.create_subscription(PointCloud2, "~/input/tracks", self._on_tracks, RELIABLE_10)
+        self.create_subscription(Odometry, "~/input/ego_odometry", self._on_ego, RELIABLE_10)
+        self.create_subscription(MarkerArray, "~/input/map", self._on_map, LATCHED_1)
+        self.create_subscription(PoseArray, "~/input/intention_query", self._on_query, RELIABLE_10)
         _set_threads(self.params.torch_threads)
         self._load(self.params)
-        self._retry_timer = self.create_timer(
-            self.params.model_retry_s, self._retry_model, callback_group=self._infer
-        )
-        self._diag_timer = self.create_timer(
-            self.params.diagnostics_period_s, self._publish_diagnostics, callback_group=self._diag
-        )
+        self._retry_timer = self.create_timer(self.params.model_retry_s, self._retry_model)
+        self._diag_timer = self.create_timer(self.params.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._inference = threading.Thread(target=self._inference_loop, name="pdpp_inference", daemon=True)
+        self._inference.start()
 
     # -- helpers ---------------------------------------------------------------------------
     def _bump(self, key: str, n: int = 1) -> None:
@@ -201,6 +196,15 @@ class PredictorNode(Node):
         if self.pipeline.model is None:
             self._load(self.params)
 
+    def destroy_node(self) -> None:
+        """Stop the inference thread (it finishes a running prediction first), then the node."""
+        with self._wake:
+            self._stopping = True
+            self._wake.notify_all()
+        if self._inference.is_alive() and self._inference is not threading.current_thread():
+            self._inference.join(timeout=10.0)
+        super().destroy_node()
+
     # -- inputs ----------------------------------------------------------------------------
     def _on_tracks(self, msg: PointCloud2) -> None:
         self._bump("received_tracks")
@@ -229,11 +233,11 @@ class PredictorNode(Node):
         stamp = convert.to_sec(msg.header.stamp)
         if not self.pipeline.due(stamp, convert.odometry_to_ego(msg)) or self.pipeline.model is None:
             return
-        with self._pending_lock:
+        with self._wake:
             if self._pending is not None:
                 self._count("triggers_replaced", "a prediction was still running")
             self._pending = (stamp, msg.header.stamp, received, age_ms)
-        self._guard.trigger()
+            self._wake.notify()
 
     def _on_map(self, msg: MarkerArray) -> None:
         self._bump("received_map")
@@ -247,11 +251,29 @@ class PredictorNode(Node):
         self.pipeline.set_map(update.world_map)
 
     # -- inference -------------------------------------------------------------------------
-    def _on_infer(self) -> None:
-        with self._pending_lock:
-            item, self._pending = self._pending, None
-        if item is None:
-            return
+    def _inference_loop(self) -> None:
+        """The inference thread: queries first (a planner waits on them), then the trigger."""
+        while True:
+            with self._wake:
+                while not self._stopping and self._pending is None and not self._queries:
+                    self._wake.wait()
+                if self._stopping:
+                    return
+                query = self._queries.popleft() if self._queries else None
+                trigger = None
+                if query is None:
+                    trigger, self._pending = self._pending, None
+            try:
+                if query is not None:
+                    self._answer_query(*query)
+                elif trigger is not None:
+                    self._predict_trigger(trigger)
+            except Exception as exc:  # publishing after shutdown, or a bug: never kill the thread
+                if not self.context.ok():
+                    return
+                self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
+
+    def _predict_trigger(self, item: tuple[float, Any, float, float]) -> None:
         stamp_s, stamp, received, age_ms = item
         started = time.perf_counter()
         snap = self.pipeline.snapshot(stamp_s)
@@ -303,12 +325,17 @@ class PredictorNode(Node):
             )
         )
 
-    def _on_query(self, msg: PoseArray) -> None:
-        self._bump("received_queries")
-        frame = self.params.world_frame
+    def _refuse_query(self, stamp, reason: str, message: str) -> None:
+        """Count the reason; an empty result with the query's stamp tells the planner."""
+        self._count(reason, message)
         empty = {name: [] for name, _ in convert.SCENE_FIELDS}
+        self.pub_query.publish(convert.scenes_to_cloud(stamp, self.params.world_frame, empty))
+
+    def _on_query(self, msg: PoseArray) -> None:
+        """Check and convert the query here; the prediction runs in the inference thread."""
+        self._bump("received_queries")
         try:
-            endpoints = convert.poses_to_endpoints(msg, frame)
+            endpoints = convert.poses_to_endpoints(msg, self.params.world_frame)
             if len(endpoints) > self.params.max_query_poses:
                 raise convert.ConvertError(
                     "query_too_large",
@@ -316,20 +343,33 @@ class PredictorNode(Node):
                 )
             if self.pipeline.model is None:
                 raise convert.ConvertError("query_no_model", "no model loaded")
+        except convert.ConvertError as exc:
+            self._refuse_query(msg.header.stamp, exc.reason, str(exc))
+            return
+        with self._wake:
+            full = len(self._queries) >= QUERY_BACKLOG
+            if not full:
+                self._queries.append((msg.header.stamp, endpoints))
+                self._wake.notify()
+        if full:
+            self._refuse_query(
+                msg.header.stamp, "query_backlog_full", f"{QUERY_BACKLOG} queries already waiting"
+            )
+
+    def _answer_query(self, stamp, endpoints) -> None:
+        frame = self.params.world_frame
+        try:
             snap = self.pipeline.snapshot()
             if snap is None:
                 raise convert.ConvertError("query_no_history", "the ego has no history yet")
             pred = self.pipeline.predict_snapshot(snap, endpoints)
         except convert.ConvertError as exc:
-            self._count(exc.reason, str(exc))
-            # An empty result with the query's stamp tells the planner its query was refused.
-            self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, empty))
+            self._refuse_query(stamp, exc.reason, str(exc))
             return
-        except Exception as exc:
-            self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
-            self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, empty))
+        except Exception as exc:  # a model failure (or a model unloaded meanwhile)
+            self._refuse_query(stamp, "prediction_errors", f"{type(exc).__name__}: {exc}")
             return
-        self.pub_query.publish(convert.scenes_to_cloud(msg.header.stamp, frame, pred.rows()))
+        self.pub_query.publish(convert.scenes_to_cloud(stamp, frame, pred.rows()))
         self._bump("queries")
 
     # -- diagnostics -----------------------------------------------------------------------
@@ -397,14 +437,10 @@ class PredictorNode(Node):
             _set_threads(new.torch_threads)
         if new.diagnostics_period_s != old.diagnostics_period_s:
             self._diag_timer.cancel()
-            self._diag_timer = self.create_timer(
-                new.diagnostics_period_s, self._publish_diagnostics, callback_group=self._diag
-            )
+            self._diag_timer = self.create_timer(new.diagnostics_period_s, self._publish_diagnostics)
         if new.model_retry_s != old.model_retry_s:
             self._retry_timer.cancel()
-            self._retry_timer = self.create_timer(
-                new.model_retry_s, self._retry_model, callback_group=self._infer
-            )
+            self._retry_timer = self.create_timer(new.model_retry_s, self._retry_model)
         return SetParametersResult(successful=True)
 
 
@@ -447,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
         except ParameterError as exc:
             print(f"pdpp-predictor: invalid parameters: {exc}", file=sys.stderr)
             return 2
-        executor = MultiThreadedExecutor(num_threads=3, context=context)
+        executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
