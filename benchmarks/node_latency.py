@@ -7,7 +7,9 @@ odometry at 25 Hz with wall-clock stamps, and measures, in this process, the tim
 odometry stamp to the arrival of the what-if cloud it triggered (conversion, history, model,
 serialisation and DDS, both ways). Then it feeds the same inputs to the pipeline in-process
 and times ``PDPP.predict`` alone on every triggered snapshot. Prints percentiles and the
-share of the end-to-end time spent outside the model. Goals (CONTRACT/issue 5, 2-core CPU):
+share of the end-to-end time spent outside the model. Last, the same feed goes to a
+do-nothing rclpy subscriber in another process (``--floor-seconds``): the stamp-to-callback
+time of one hop, the floor that rclpy and DDS put under any node. Goals (issue 5, 2-core CPU):
 p95 end-to-end <= 100 ms; outside the model <= 25 % of the model time.
 
 Like the node tests this script talks to a real graph, so it imports rclpy (the package's
@@ -95,8 +97,40 @@ def resolve_model(path: str | None, tmp: Path) -> tuple[Path, str]:
     return out, "random init, default ModelConfig (no shipped model yet)"
 
 
+def bare_subscriber(domain: int, seconds: float, out: Path) -> None:
+    """A do-nothing rclpy subscriber to the same two inputs (the rclpy + DDS floor of one hop)."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import PointCloud2
+
+    from pdpp_ros.ros.node import RELIABLE_10
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node("pdpp_predictor", context=ctx)
+    ages: list[float] = []
+    clock = node.get_clock()
+
+    def on_ego(msg) -> None:
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        ages.append((clock.now().nanoseconds - stamp) * 1e-6)
+
+    node.create_subscription(PointCloud2, f"{NS}/input/tracks", lambda m: None, RELIABLE_10)
+    node.create_subscription(Odometry, f"{NS}/input/ego_odometry", on_ego, RELIABLE_10)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    out.write_text(json.dumps(ages[25:]), encoding="utf-8")  # skip discovery and warm-up
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
 def run_node_benchmark(
-    model: Path, seconds: float, agents: int, rate_hz: float, domain: int, log: Path
+    model: Path, seconds: float, agents: int, rate_hz: float, domain: int, log: Path, bare: bool = False
 ) -> dict:
     import rclpy
     from nav_msgs.msg import Odometry
@@ -110,8 +144,12 @@ def run_node_benchmark(
     from pdpp_ros.ros.node import LATCHED_1, RELIABLE_10
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
-    cmd = [str(Path(sys.executable).parent / "pdpp-predictor"), "--ros-args", "-p", f"model:={model}"]
-    cmd += ["-p", "diagnostics_period_s:=0.5", "-p", f"max_agents:={agents}"]
+    if bare:  # the same feed to a do-nothing subscriber instead of the node
+        cmd = [sys.executable, __file__, "--bare-subscriber", str(log.with_suffix(".json"))]
+        cmd += ["--seconds", str(seconds + 4.0), "--domain", str(domain)]
+    else:
+        cmd = [str(Path(sys.executable).parent / "pdpp-predictor"), "--ros-args", "-p", f"model:={model}"]
+        cmd += ["-p", "diagnostics_period_s:=0.5", "-p", f"max_agents:={agents}"]
     with open(log, "w", encoding="utf-8") as logf:
         proc = subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT)
     ctx = rclpy.Context()
@@ -184,11 +222,19 @@ def run_node_benchmark(
         ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
+        if bare:  # it stops by itself once it has written its figures
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                pass
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+    if bare:
+        out = log.with_suffix(".json")
+        return {"ages_ms": json.loads(out.read_text()) if out.exists() else []}
     e2e = [(arr - ns * 1e-9) * 1e3 for ns, arr in arrivals if ns * 1e-9 >= warm_until]
     # Everything but the model, per prediction: its end-to-end time minus its model time.
     e2e_at = {ns: (arr - ns * 1e-9) * 1e3 for ns, arr in arrivals if ns * 1e-9 >= warm_until}
@@ -265,7 +311,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate-hz", type=float, default=25.0, help="input rate (tracks and odometry)")
     ap.add_argument("--domain", type=int, default=1 + os.getpid() % 100)
     ap.add_argument("--out", type=Path, help="write the figures as JSON here")
+    ap.add_argument(
+        "--floor-seconds", type=float, default=10.0, help="feed a do-nothing subscriber this long (0: skip)"
+    )
+    ap.add_argument("--bare-subscriber", type=Path, help=argparse.SUPPRESS)  # the floor's own process
     args = ap.parse_args(argv)
+    if args.bare_subscriber:
+        bare_subscriber(args.domain, args.seconds, args.bare_subscriber)
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         model, origin = resolve_model(args.model, Path(tmp))
         node = run_node_benchmark(
@@ -276,6 +329,13 @@ def main(argv: list[str] | None = None) -> int:
             print("no predictions arrived", file=sys.stderr)
             return 1
         alone = model_only(model, node["fed"], node["map"], args.agents, repeats=len(node["e2e_ms"]))
+        floor = (
+            run_node_benchmark(
+                model, args.floor_seconds, args.agents, args.rate_hz, args.domain, Path(tmp) / "b.log", True
+            )["ages_ms"]
+            if args.floor_seconds > 0
+            else []
+        )
     e2e, mod = percentiles(node["e2e_ms"]), percentiles(alone["model_ms"])
     node_mod = percentiles(node["node_model_ms"])
     outside = e2e["p50"] - mod["p50"]
@@ -298,6 +358,7 @@ def main(argv: list[str] | None = None) -> int:
             f"node_{k}": percentiles([st[k] for st in node["node_stages"] if k in st])
             for k in ("input_age_ms", "wait_ms", "predict_ms", "publish_ms")
         },
+        "dds_floor_ms": percentiles(floor),
         "pipeline_ms": percentiles(alone["pipeline_ms"]),
         "history_and_sample_ms": percentiles(alone["prep_ms"]),
         "outside_model_ms_p50": outside,
@@ -320,6 +381,7 @@ def main(argv: list[str] | None = None) -> int:
         ("model, inside the node", "node_reported_model_ms"),
         ("node, outside the model", "node_outside_model_ms"),
         ("odometry stamp -> node", "node_input_age_ms"),
+        ("  same, bare subscriber", "dds_floor_ms"),
         ("  trigger -> inference", "node_wait_ms"),
         ("  snapshot + prediction", "node_predict_ms"),
         ("  build + publish", "node_publish_ms"),

@@ -376,9 +376,12 @@ class SceneBatch:
 def _pad(arrays: Sequence[np.ndarray], length: int, axis: int, fill: Any = 0) -> np.ndarray:
     out = []
     for a in arrays:
-        pad = [(0, 0)] * a.ndim
-        pad[axis] = (0, length - a.shape[axis])
-        out.append(np.pad(a, pad, constant_values=fill))
+        extra = length - a.shape[axis]
+        if extra:  # np.pad costs ~40 us a call; the node collates one sample, mostly unpadded
+            shape = list(a.shape)
+            shape[axis] = extra
+            a = np.concatenate([a, np.full(shape, fill, a.dtype)], axis=axis)
+        out.append(a)
     return np.stack(out)
 
 

@@ -18,7 +18,7 @@ N_FRAMES = 60
 
 def test_slow_model_does_not_block_inputs(tmp_path) -> None:
     torch.manual_seed(0)
-    # Wide enough that one prediction (~0.15 s on one core) outlasts several triggers.
+    # Wide enough that one prediction (~50 ms on one idle core) outlasts several triggers.
     cfg = ModelConfig(
         encoder=EncoderConfig(hidden=256, agent_layers=4),
         predictor=PredictorConfig(hidden=512, interaction_layers=3, token_dim=128, selector_hidden=512),
@@ -40,7 +40,7 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
                 )
                 g.pub_ego.publish(odo)
                 stamps.append(convert.to_nsec(odo.header.stamp))
-                g.spin_for(0.04)  # 25 Hz wall clock, the stamps rate; far faster than the model
+                g.spin_for(0.012)  # ~80 Hz wall clock (stamps 0.04 s apart): far faster than the model
             # All inputs are taken promptly although predictions are still running.
             assert g.spin_until(
                 lambda: (

@@ -125,7 +125,8 @@ class PDPP(nn.Module):
             raise ValueError("refine=True needs a denoiser, and this model has none (train/attach one first)")
         self.check_batch(batch)
         was_training = self.training
-        self.eval()
+        if was_training:  # Module.train walks every submodule: ~1 ms a call, so only when needed
+            self.eval()
         try:
             with torch.no_grad():
                 device = next(self.parameters()).device
@@ -165,7 +166,8 @@ class PDPP(nn.Module):
                     out.marginal_prob = pred.marginal_logits.softmax(-1)
                 return out
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
 
     # -- files -----------------------------------------------------------------------------
     def save(

@@ -27,6 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -135,11 +136,15 @@ class PredictorNode(Node):
         self._agents = 0
         self._rejected_at_last_diag = 0
 
-        self.pub_intentions = self.create_publisher(PointCloud2, "~/output/intentions", RELIABLE_10)
-        self.pub_whatif = self.create_publisher(PointCloud2, "~/output/whatif", RELIABLE_10)
-        self.pub_query = self.create_publisher(PointCloud2, "~/output/query_result", RELIABLE_10)
-        self.pub_markers = self.create_publisher(MarkerArray, "~/output/markers", RELIABLE_1)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # No default QoS-event handlers on the outputs: each is a waitable the executor polls on
+        # every wake-up, and a subscriber with incompatible QoS is warned on its own side; the
+        # inputs keep theirs (a mismatched publisher upstream is the failure users must see).
+        quiet = {"event_callbacks": PublisherEventCallbacks(use_default_callbacks=False)}
+        self.pub_intentions = self.create_publisher(PointCloud2, "~/output/intentions", RELIABLE_10, **quiet)
+        self.pub_whatif = self.create_publisher(PointCloud2, "~/output/whatif", RELIABLE_10, **quiet)
+        self.pub_query = self.create_publisher(PointCloud2, "~/output/query_result", RELIABLE_10, **quiet)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/output/markers", RELIABLE_1, **quiet)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
         self.create_subscription(PointCloud2, "~/input/tracks", self._on_tracks, RELIABLE_10)
         self.create_subscription(Odometry, "~/input/ego_odometry", self._on_ego, RELIABLE_10)
         self.create_subscription(MarkerArray, "~/input/map", self._on_map, LATCHED_1)
