@@ -61,6 +61,9 @@ class Budget:
 BUDGETS = {
     # What a shared 2-core CPU finishes in well under an hour for the component ladder.
     "small": Budget("small", 1000, 250, 2, 4, 6, 2, 1e-3, 32),
+    # Every ladder on an idle 2-core CPU in about an hour: ~750 Stage 2 steps, so the EMA
+    # teacher (tau 0.995, a ~200-step horizon) has moved well away from its start.
+    "medium": Budget("medium", 6000, 800, 2, 6, 6, 4, 1e-3, 32),
     # The paper's protocol: DLP-sized split, 20 epochs per stage, AdamW 1e-4 (a GPU job).
     "paper": Budget("paper", 51750, 5750, 3, 20, 20, 20, 1e-4, 64),
 }

@@ -5,9 +5,15 @@ Steps, each skipped when its output already exists (so an interrupted run contin
 1. simulate the training set (``--train-samples``, seed 1) and the held-out validation set
    (``--val-samples``, seed 2, K = 3 counterfactual goals per sample) into ``--work``;
 2. Stage 1 (encoder + tokenizer), resumed from ``WORK/stage1.last.pt`` when present;
-3. Stage 2 (conditional joint predictor, tokenizer frozen), likewise;
-4. copy the best Stage 2 checkpoint (weights, config, metadata; no optimiser state) and its
-   curves to ``--out`` (default ``models/pdpp_sim.pt`` and ``models/pdpp_sim_curves.png``).
+3. the safety-guided denoiser, pretrained on true joint futures with the Stage 1 encoder
+   frozen (``--denoiser-epochs``; 0 skips it and ships a model without refinement);
+4. Stage 2 (conditional joint predictor, tokenizer frozen), likewise resumed; with ``--ckd``
+   the full ParkDiffusion++ objective (the L_GT consistency and collision terms, and
+   counterfactual distillation from an EMA teacher refined by the denoiser), without it the
+   supervised objective (the ablations' "+JS" row, which the shipped model is today);
+5. copy the best Stage 2 checkpoint (weights, config, metadata, the denoiser; no optimiser
+   state) and its curves to ``--out`` (default ``models/pdpp_sim.pt`` and
+   ``models/pdpp_sim_curves.png``).
 
 The epoch budget is a command-line choice (``--epochs1``, ``--epochs2``); the defaults
 (6 + 6 epochs) train in about 10 minutes on an idle 2-core CPU, after about 7 minutes of
@@ -23,7 +29,8 @@ import sys
 import time
 from pathlib import Path
 
-from pdpp_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from pdpp_ros.config import to_dict
+from pdpp_ros.model.checkpoint import load_checkpoint
 from pdpp_ros.model.config import TrainConfig
 from pdpp_ros.paths import PACKAGE_ROOT
 from pdpp_ros.schema import ShardDataset, ShardError, read_manifest
@@ -52,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--max-val-samples", type=int, default=1000, help="validation samples per epoch")
     p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument(
+        "--denoiser-epochs", type=int, default=4, help="denoiser pretraining epochs (0: no denoiser)"
+    )
+    p.add_argument(
+        "--ckd",
+        action="store_true",
+        help="Stage 2 with SGD + counterfactual distillation (uses the denoiser)",
+    )
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -84,6 +99,26 @@ def ensure_dataset(
     )
 
 
+def ensure_denoiser(path: Path, stage1: Path, train, val, args: argparse.Namespace, progress: bool):
+    """The denoiser at ``path``, pretrained on ``stage1``'s frozen encoder unless already there."""
+    from pdpp_ros.train.denoiser import (
+        DenoiserTrainConfig,
+        load_denoiser,
+        load_encoder,
+        save_denoiser,
+        train_denoiser,
+    )
+
+    if path.exists():
+        print(f"[make_model] {path} already there, skipped")
+        return load_denoiser(path)
+    encoder, model_cfg = load_encoder(stage1)
+    cfg = DenoiserTrainConfig(epochs=args.denoiser_epochs, batch_size=args.batch_size, seed=args.seed)
+    den, history = train_denoiser(encoder, train, cfg, val, progress=progress)
+    save_denoiser(path, den, model_cfg, {"train": to_dict(cfg), "history": history})
+    return den
+
+
 def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg = TrainConfig()
     cfg.optim.epochs = epochs
@@ -114,6 +149,8 @@ def pick_best(stage2: Path, key: str = "val_min_ade") -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.ckd and args.denoiser_epochs <= 0:
+        build_parser().error("--ckd distils from a denoiser-refined teacher: give --denoiser-epochs > 0")
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.train.stage1 import Stage1Trainer
     from pdpp_ros.train.stage2 import Stage2Trainer, load_stage1_into
@@ -152,15 +189,29 @@ def main(argv: list[str] | None = None) -> int:
     ).fit()
     t_stage1 = time.perf_counter() - t0
 
-    stage2 = work / "stage2.pt"
+    denoiser = None
+    t_denoiser = 0.0
+    if args.denoiser_epochs > 0:
+        t0 = time.perf_counter()
+        denoiser = ensure_denoiser(work / "denoiser.pt", stage1, train, val, args, progress)
+        t_denoiser = time.perf_counter() - t0
+
+    stage2 = work / ("stage2_ckd.pt" if args.ckd else "stage2.pt")
     cfg2 = _train_config(args, args.epochs2)
     model = load_stage1_into(str(stage1))
     cfg2.model = model.config
+    if args.ckd:  # the teacher's refinement; a supervised Stage 2 gets the denoiser at shipping
+        model.attach_denoiser(denoiser, denoiser.config_dict())
     t0 = time.perf_counter()
-    meta = {**common_meta, "tokenizer_checkpoint": str(stage1)}
-    Stage2Trainer(
+    meta = {**common_meta, "tokenizer_checkpoint": str(stage1), "objective": "ckd" if args.ckd else "js"}
+    trainer = Stage2Trainer(
         model, cfg2, train, stage2, val, args.device, resume=True, show_progress=progress, meta=meta
-    ).fit()
+    )
+    if args.ckd:
+        from pdpp_ros.train.ckd import CKD, CKDConfig
+
+        CKD(CKDConfig(seed=args.seed), denoiser).install(trainer)
+    trainer.fit()
     t_stage2 = time.perf_counter() - t0
 
     # The shipped file: the best Stage 2 weights with Stage 1's history added to the metadata.
@@ -170,9 +221,17 @@ def main(argv: list[str] | None = None) -> int:
     shipped_meta["stage1"] = {
         k: s1_meta.get(k) for k in ("history", "epochs_done", "best_score", "train_config")
     }
-    shipped_meta["timing_s_this_invocation"] = {"data": t_data, "stage1": t_stage1, "stage2": t_stage2}
+    shipped_meta["timing_s_this_invocation"] = {
+        "data": t_data,
+        "stage1": t_stage1,
+        "denoiser": t_denoiser,
+        "stage2": t_stage2,
+    }
     out = Path(args.out)
-    save_checkpoint(out, best["state_dict"], best["config"], kind="model", meta=shipped_meta)
+    shipped = PDPP.from_checkpoint(best)
+    if denoiser is not None and shipped.denoiser is None:  # a supervised Stage 2 ran without it
+        shipped.attach_denoiser(denoiser, denoiser.config_dict())
+    shipped.save(out, meta=shipped_meta)
     curves1, curves2 = work / "stage1_curves.png", work / "stage2_curves.png"
     if curves2.exists():
         shutil.copyfile(curves2, out.with_name(out.stem + "_curves.png"))

@@ -1,0 +1,48 @@
+"""``make model`` end to end at a tiny budget: simulate, Stage 1, denoiser, Stage 2 with CKD, ship."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pdpp_ros.model.checkpoint import load_checkpoint
+from pdpp_ros.model.pdpp import load_model
+from pdpp_ros.schema import ShardDataset, collate
+from pdpp_ros.train import make_model
+
+TINY = ["--train-samples", "48", "--val-samples", "12", "--epochs1", "1", "--epochs2", "1"]
+TINY += ["--denoiser-epochs", "1", "--batch-size", "16", "--max-val-samples", "12", "--no-progress"]
+
+
+def test_make_model_ships_a_refinable_ckd_model_and_resumes(tmp_path, capsys) -> None:
+    work, out = tmp_path / "work", tmp_path / "models" / "m.pt"
+    args = TINY + ["--work", str(work), "--out", str(out), "--ckd", "--workers", "1"]
+    assert make_model.main(args) == 0
+    payload = load_checkpoint(out)
+    assert payload["meta"]["objective"] == "ckd"
+    assert payload["denoiser_config"] is not None
+    assert set(payload["meta"]["timing_s_this_invocation"]) == {"data", "stage1", "denoiser", "stage2"}
+    model = load_model(out)
+    assert model.denoiser is not None
+    batch = collate([ShardDataset(work / "sim_val")[i] for i in range(4)])
+    plain, refined = model.predict(batch), model.predict(batch, refine=True)
+    assert torch.isfinite(refined.scenes).all()
+    assert not torch.allclose(plain.scenes, refined.scenes)  # refinement changes the scenes
+    assert out.stat().st_size < 20e6
+
+    # A second run finds every step done: data, stages and denoiser are reused, not retrained.
+    capsys.readouterr()
+    assert make_model.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "samples already there, skipped" in printed and "denoiser.pt already there" in printed
+    again = load_model(out)
+    for (k, a), b in zip(model.state_dict().items(), again.state_dict().values(), strict=True):
+        assert np.array_equal(a.numpy(), b.numpy()), k
+
+
+def test_make_model_refuses_ckd_without_a_denoiser(tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        make_model.main(TINY[:-3] + ["--denoiser-epochs", "0", "--ckd", "--work", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "--denoiser-epochs" in capsys.readouterr().err
