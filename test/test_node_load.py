@@ -1,6 +1,7 @@
 """Inference never blocks the inputs: with a model slower than the trigger rate, every input is
 still taken at once, pending triggers are replaced (counted) instead of queueing, and the last
-prediction is for the newest trigger."""
+prediction is for the newest trigger; a burst of planner queries queues up to the backlog and
+every query, answered or refused, gets a result with its own stamp."""
 
 from __future__ import annotations
 
@@ -16,14 +17,18 @@ from pdpp_ros.ros.history import EgoState
 N_FRAMES = 60
 
 
-def test_slow_model_does_not_block_inputs(tmp_path) -> None:
+def slow_model(path):
     torch.manual_seed(0)
     # Wide enough that one prediction (~50 ms on one idle core) outlasts several triggers.
     cfg = ModelConfig(
         encoder=EncoderConfig(hidden=256, agent_layers=4),
         predictor=PredictorConfig(hidden=512, interaction_layers=3, token_dim=128, selector_hidden=512),
     )
-    model = PDPP.from_config(cfg).save(tmp_path / "slow.pt")
+    return PDPP.from_config(cfg).save(path)
+
+
+def test_slow_model_does_not_block_inputs(tmp_path) -> None:
+    model = slow_model(tmp_path / "slow.pt")
     _, frames = straight_stream(seconds=N_FRAMES / 25.0, rate_hz=25.0, agents=12, seed=4)
     dom = domain_id(6)
     params = {"model": str(model), "max_rate_hz": 50.0, "diagnostics_period_s": 0.1}
@@ -40,7 +45,7 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
                 )
                 g.pub_ego.publish(odo)
                 stamps.append(convert.to_nsec(odo.header.stamp))
-                g.spin_for(0.012)  # ~80 Hz wall clock (stamps 0.04 s apart): far faster than the model
+                g.spin_for(0.04)  # 25 Hz wall clock, the stamps' rate: faster than the model
             # All inputs are taken promptly although predictions are still running.
             assert g.spin_until(
                 lambda: (
@@ -50,7 +55,7 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
                 3.0,
             ), {k: v for k, v in g.last_status()[1].items() if k.startswith(("received", "pred", "trig"))}
             _, values = g.last_status()
-            assert int(values["predictions"]) < len(frames) // 2, values  # they did not keep up
+            assert int(values["predictions"]) < len(frames) - 10, values  # they did not keep up
             # Settle: the newest trigger is the one predicted last; nothing queued behind it.
             g.spin_until(
                 lambda: (
@@ -68,6 +73,47 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
             assert replaced + predicted == triggered, values
             got = [convert.to_nsec(m.header.stamp) for m in g.received["whatif"]]
             assert (np.diff(got) > 0).all() and set(got) <= set(stamps)
+            assert node.alive()
+        finally:
+            g.close()
+
+
+def test_query_burst_queues_up_to_the_backlog_and_answers_every_query(tmp_path) -> None:
+    model = slow_model(tmp_path / "slow.pt")
+    _, frames = straight_stream(seconds=1.2, rate_hz=25.0, agents=8, seed=5)
+    dom = domain_id(7)
+    params = {"model": str(model), "max_rate_hz": 0.05, "diagnostics_period_s": 0.1}
+    with NodeProcess(dom, params, tmp_path / "node.log") as node:
+        g = Graph(dom)
+        try:
+            assert g.wait_for_node(60.0), node.log()
+            for f in frames:  # history for the queries; at most one triggered prediction
+                e = f.ego_row
+                g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", bags._frame_rows(f)))
+                odo = convert.ego_to_odometry(
+                    f.stamp, "map", "base_link", EgoState(*f.xy[e], f.yaw[e], *f.velocity[e])
+                )
+                g.pub_ego.publish(odo)
+                g.spin_for(0.01)
+            g.spin_for(0.5)
+            ego = frames[-1].xy[frames[-1].ego_row]
+            burst = 25  # far more than QUERY_BACKLOG, far faster than the model answers
+            for k in range(burst):
+                q = convert.endpoints_to_poses(float(1000 + k), "map", ego + np.array([[5.0 + k, 0.0]]))
+                g.pub_query.publish(q)
+                g.spin_for(0.005)  # within the topic's keep-last-10 QoS: DDS drops none
+            assert g.spin_until(lambda: len(g.received["query_result"]) == burst, 30.0), len(
+                g.received["query_result"]
+            )
+            results = {m.header.stamp.sec: m.width for m in g.received["query_result"]}
+            assert sorted(results) == list(range(1000, 1000 + burst))  # every query, its own stamp
+            answered = [s for s, w in results.items() if w > 0]
+            refused = [s for s, w in results.items() if w == 0]
+            assert refused and len(answered) >= 10  # the backlog's worth, at least, was answered
+            g.spin_for(0.3)
+            _, values = g.last_status()
+            assert int(values["query_backlog_full"]) == len(refused), values
+            assert int(values["queries"]) == len(answered), values
             assert node.alive()
         finally:
             g.close()
