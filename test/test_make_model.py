@@ -20,7 +20,7 @@ def test_make_model_ships_a_refinable_ckd_model_and_resumes(tmp_path, capsys) ->
     args = TINY + ["--work", str(work), "--out", str(out), "--ckd", "--workers", "1"]
     assert make_model.main(args) == 0
     payload = load_checkpoint(out)
-    assert payload["meta"]["objective"] == "ckd"
+    assert payload["meta"]["objective"] == "ckd" and "--ckd" in payload["meta"]["shipped_by"]
     assert payload["denoiser_config"] is not None
     assert set(payload["meta"]["timing_s_this_invocation"]) == {"data", "stage1", "denoiser", "stage2"}
     model = load_model(out)

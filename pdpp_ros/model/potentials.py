@@ -189,14 +189,16 @@ def obstacle_cost(y: torch.Tensor, scene: PotentialScene, cfg: PotentialConfig, 
         mid = (pa + pb) / 2
         seg_half = ((pb - pa).norm(dim=-1) / 2).masked_fill(~segm, 0).amax()
         dist = torch.cdist(pts.detach(), mid) + (~segm)[:, None, :] * 1e6
-        near_d, near = dist.topk(k, dim=-1, largest=False)  # (B, Q, k)
         reach = size.norm(dim=-1) / 2 + margin + seg_half + 0.05
-        bi, qi = torch.nonzero((near_d[..., 0] < reach) & who, as_tuple=True)
-    if bi.numel() == 0:
-        return y.new_zeros(b, s)
+        # Poses with any segment within reach, then the k nearest segments of those only: most
+        # poses are far from every obstacle, and topk over all of them cost more than cdist.
+        bi, qi = torch.nonzero((dist.amin(dim=-1) < reach) & who, as_tuple=True)
+        if bi.numel() == 0:
+            return y.new_zeros(b, s)
+        near = dist[bi, qi].topk(k, dim=-1, largest=False).indices  # (C, k)
     yaw = motion_headings(y, _expand(scene.current_xy, s), _expand(scene.current_yaw, s), cfg.min_step_m)
     yaw = yaw.reshape(b, -1)[bi, qi]  # (C,)
-    sel = near[bi, qi]  # (C, k)
+    sel = near  # (C, k)
     ok = segm[bi[:, None], sel]
     ga, gb = pa[bi[:, None], sel], pb[bi[:, None], sel]  # (C, k, 2)
     u = torch.linspace(0, 1, cfg.obs_subdivisions + 1, device=y.device, dtype=y.dtype)

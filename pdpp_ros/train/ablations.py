@@ -1,6 +1,6 @@
 """Ablation runner for the paper's Tables III-V on simulated data.
 
-``python -m pdpp_ros.train.ablations --budget small|paper --out docs/ABLATIONS.md``
+``python -m pdpp_ros.train.ablations --budget small|medium|ladders|paper --out docs/ABLATIONS.md``
 
 Trains and evaluates the ladders (every row of a ladder with the same data, Stage 1, denoiser,
 seed and epochs, so rows compare):
@@ -64,6 +64,9 @@ BUDGETS = {
     # Every ladder on an idle 2-core CPU in about an hour: ~750 Stage 2 steps, so the EMA
     # teacher (tau 0.995, a ~200-step horizon) has moved well away from its start.
     "medium": Budget("medium", 6000, 800, 2, 6, 6, 4, 1e-3, 32),
+    # The SGD terms refine all 6 scenes of every sample 5 times per step (~1 s per batch of
+    # 32 on one core), so the ladders beyond Table III run on fewer samples, still ~190 steps.
+    "ladders": Budget("ladders", 1500, 600, 2, 6, 6, 4, 1e-3, 32),
     # The paper's protocol: DLP-sized split, 20 epochs per stage, AdamW 1e-4 (a GPU job).
     "paper": Budget("paper", 51750, 5750, 3, 20, 20, 20, 1e-4, 64),
 }

@@ -221,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     shipped_meta["stage1"] = {
         k: s1_meta.get(k) for k in ("history", "epochs_done", "best_score", "train_config")
     }
+    shipped_meta["shipped_by"] = common_meta["made_by"]  # ``made_by`` is the Stage 2 run's
     shipped_meta["timing_s_this_invocation"] = {
         "data": t_data,
         "stage1": t_stage1,
