@@ -102,6 +102,7 @@ def ladder_rows(name: str) -> list[tuple[str | None, list[tuple[str, Run, str]]]
                     ("+ JS", JS, "pdpp"),
                     ("+ JS + SGD", JS_SGD, "pdpp"),
                     ("+ JS + SGD + CKD", FULL, "pdpp"),
+                    ("+ JS + SGD + CKD, refined at inference", FULL, "pdpp_refined"),
                 ],
             )
         ]
@@ -271,11 +272,13 @@ class AblationRunner:
         self._timed(f"stage2 {run.key()}", trainer.fit)
         return out
 
-    def evaluate(self, run: Run) -> dict[str, Any]:
+    def evaluate(self, run: Run, refine: bool = False) -> dict[str, Any]:
+        """Scores of one run (cached): oracle/final rows and the counterfactual rows; with
+        ``refine`` the same checkpoint with the denoiser applied at inference."""
         from pdpp_ros.evaluate.evaluation import EvalConfig, evaluate
         from pdpp_ros.model.pdpp import load_model
 
-        key = run.key()
+        key = run.key() + ("_refined" if refine else "")
         if key in self.results:
             return self.results[key]
         cache = self.work / f"eval_{key}.json"
@@ -285,7 +288,8 @@ class AblationRunner:
         path = self.stage2(run)
         _, val = self.data()
         model = load_model(path)
-        res = evaluate(model, val, EvalConfig(intention="gt", seed=self.budget.seed), progress=self.progress)
+        config = EvalConfig(intention="gt", seed=self.budget.seed, refine=refine)
+        res = self._timed(f"eval {key}", lambda: evaluate(model, val, config, progress=self.progress))
         out = {"rows": res.rows, "counterfactual": res.counterfactual}
         cache.write_text(json.dumps(out, indent=1))
         self.results[key] = out
@@ -300,7 +304,8 @@ class AblationRunner:
         for title, rows in ladder_rows(name):
             block = []
             for label, run, which in rows:
-                block.append((label, self.evaluate(run)["rows"][which]))
+                refine = which == "pdpp_refined"
+                block.append((label, self.evaluate(run, refine)["rows"]["pdpp" if refine else which]))
             sections.append((title, block))
         lines = [f"### {TITLES[name]}", "", "Oracle metrics (min over K_scene), GT-token conditioning:", ""]
         lines.append(ladder_table(sections))
@@ -309,10 +314,12 @@ class AblationRunner:
         seen: set[str] = set()
         for _, rows in ladder_rows(name):
             for label, run, which in rows:
-                if which != "pdpp" or run.key() in seen:
+                refine = which == "pdpp_refined"
+                key = run.key() + ("_refined" if refine else "")
+                if which not in ("pdpp", "pdpp_refined") or key in seen:
                     continue
-                seen.add(run.key())
-                cf = self.evaluate(run)["counterfactual"]
+                seen.add(key)
+                cf = self.evaluate(run, refine)["counterfactual"]
                 if cf:
                     pick = {
                         k: cf[k] for k in ("pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query") if k in cf
@@ -352,12 +359,13 @@ def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, comm
         "",
         "Metrics as in CONTRACT.md, under the GT token (the Stage 1 token nearest the true ego "
         "endpoint); MR = minMR, OR = minOR. Inference does not apply the denoiser (it is a "
-        "training-time module, as in the paper). ParkDiffusion† = random joints from the +JS "
+        "training-time module, as in the paper) except in the row marked 'refined at inference' "
+        "(the same checkpoint, `predict(refine=True)`). ParkDiffusion† = random joints from the +JS "
         "model's marginals. Ladders run: " + ", ".join(ladders) + ".",
         "",
     ]
     body = [runner.ladder_markdown(name) for name in ladders]
-    timings = ["", "Wall-clock seconds per training run (shared, busy 2-core CPU):", ""]
+    timings = ["", "Wall-clock seconds per run (2-core CPU shared with other jobs of this session):", ""]
     timings += [f"- {k}: {v:.0f}" for k, v in runner.timings.items()] or ["- (all cached)"]
     text = "\n".join(head) + "\n" + "\n\n".join(body) + "\n" + "\n".join(timings) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
