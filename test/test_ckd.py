@@ -170,3 +170,31 @@ def test_options_switch_each_piece(setup, tmp_path):
     plain = tmp_path / "plain.pt"
     assert stage2_main(base + ["--out", str(plain), "--no-progress"]) == 0
     assert load_model(plain).denoiser is None
+
+
+def test_target_scenes_take_a_random_subset_and_all_means_the_paper(setup):
+    from pdpp_ros.train.denoiser import load_denoiser
+
+    root, data, stage1, den_path = setup
+    den = load_denoiser(den_path)
+    batch = data.batch(np.arange(4))
+    full = dict(use_sgd=True, teacher="ema_sgd", p_cf=1.0, seed=3)
+    sub = CKD(CKDConfig(**full, target_scenes=2), den)
+    draws = [sub._target_subset(6) for _ in range(20)]
+    assert all(len(d) == 2 and len(set(d.tolist())) == 2 and int(d.max()) < 6 for d in draws)
+    assert len({tuple(d.tolist()) for d in draws}) > 3  # random, not a fixed pair
+    assert CKD(CKDConfig(**full, target_scenes=6), den)._target_subset(6) is None
+
+    def first_step_logs(target_scenes: int) -> dict:
+        torch.manual_seed(0)
+        trainer = _trainer(root, data, stage1)
+        CKD(CKDConfig(**full, target_scenes=target_scenes), den).install(trainer)
+        trainer.set_train_mode()
+        _, logs = trainer.forward(batch)
+        return logs
+
+    paper, all6, two = first_step_logs(0), first_step_logs(6), first_step_logs(2)
+    assert paper == all6  # "all scenes" spelled either way is the same computation
+    assert all(np.isfinite(two[k]) for k in ("sgd_cons", "kd")) and two["sgd_cons"] != paper["sgd_cons"]
+    with pytest.raises(ValueError, match="target_scenes"):
+        CKDConfig(target_scenes=-1)

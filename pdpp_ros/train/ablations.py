@@ -56,6 +56,7 @@ class Budget:
     batch_size: int
     seed: int = 0
     note: str = ""  # anything the tables must state about how this budget was run
+    target_scenes: int = 0  # CKDConfig.target_scenes: denoiser targets per batch (0 = all scenes)
 
 
 BUDGETS = {
@@ -66,7 +67,7 @@ BUDGETS = {
     "medium": Budget("medium", 6000, 800, 2, 6, 6, 4, 1e-3, 32),
     # The SGD terms refine all 6 scenes of every sample 5 times per step (~1 s per batch of
     # 32 on one core), so the ladders beyond Table III run on fewer samples, still ~190 steps.
-    "ladders": Budget("ladders", 1500, 600, 2, 6, 6, 4, 1e-3, 32),
+    "ladders": Budget("ladders", 1500, 600, 2, 6, 6, 4, 1e-3, 32, target_scenes=2),
     # The paper's protocol: DLP-sized split, 20 epochs per stage, AdamW 1e-4 (a GPU job).
     "paper": Budget("paper", 51750, 5750, 3, 20, 20, 20, 1e-4, 64),
 }
@@ -258,6 +259,7 @@ class AblationRunner:
             teacher=run.teacher,
             p_cf=run.p_cf,
             token_source=run.token_source,
+            target_scenes=self.budget.target_scenes,
             seed=self.budget.seed,
         )
         den = None
@@ -353,7 +355,15 @@ def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, comm
         f"simulator (seeds {b.seed} / {b.seed + 1000}, {b.val_counterfactuals} alternative ego goals "
         f"per validation sample), Stage 1 {b.stage1_epochs} epochs, denoiser {b.denoiser_epochs} "
         f"epochs, Stage 2 {b.stage2_epochs} epochs, AdamW lr {b.lr:g} (cosine), batch {b.batch_size}, "
-        f"seed {b.seed}; every row of a ladder uses this budget, the same data, Stage 1 and denoiser. "
+        f"seed {b.seed}"
+        + (
+            f", denoiser targets (SGD consistency, teacher refinement) for {b.target_scenes} random "
+            "scenes of the 6 per batch (an unbiased estimate of the paper's mean over all scenes, "
+            "for a third of the refinement cost)"
+            if b.target_scenes
+            else ""
+        )
+        + "; every row of a ladder uses this budget, the same data, Stage 1 and denoiser. "
         "The paper trains 20 epochs per stage on 51750 DLP samples: numbers here are for comparing "
         "rows, not for comparing with the paper's." + (f" {b.note}" if b.note else ""),
         "",

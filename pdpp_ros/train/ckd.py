@@ -54,6 +54,10 @@ class CKDConfig:
     lambda_kd: float = 1.0
     lambda_safe: float = 0.05
     collision_delta_m: float = 0.2  # δ of CoL_δ
+    # Denoiser targets for this many of the K_scene scenes per batch (drawn at random; 0 = all,
+    # the paper). The squared errors are means over scenes, so a random subset is an unbiased
+    # estimate of them at a fraction of the cost: refinement dominates a CKD step on a CPU.
+    target_scenes: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -67,6 +71,8 @@ class CKDConfig:
             raise ValueError(f"CKDConfig.p_cf must be in [0, 1], got {self.p_cf}")
         if not 0.0 < self.ema_tau < 1.0:
             raise ValueError(f"CKDConfig.ema_tau must be in (0, 1), got {self.ema_tau}")
+        if self.target_scenes < 0:
+            raise ValueError(f"CKDConfig.target_scenes must be >= 0 (0 = all), got {self.target_scenes}")
 
     @property
     def uses_cf(self) -> bool:
@@ -161,6 +167,13 @@ class CKD:
         assert self.teacher is not None
         self.teacher.update_parameters(trainer.student_modules())
 
+    def _target_subset(self, scenes: int) -> Tensor | None:
+        """Indices of the scenes that get denoiser targets this batch (None: all of them)."""
+        k = self.cfg.target_scenes
+        if k <= 0 or k >= scenes:
+            return None
+        return torch.randperm(scenes, generator=self.generator)[:k]
+
     def _teacher_predict(self, trainer, step, intents: Tensor) -> JointPrediction:
         assert self.teacher is not None
         mods = self.teacher.module
@@ -177,8 +190,10 @@ class CKD:
         logs: dict[str, float] = {}
         if cfg.use_sgd:
             y_raw = step.prediction.scenes[:, 0]  # (B, S, N, T, 2), under k*
-            target = self.denoiser.refine_scenes(batch, y_raw.detach(), step.intents[:, 0])
-            cons = _masked_sq(y_raw, target, mask)
+            sub = self._target_subset(y_raw.shape[1])
+            y_sub = y_raw if sub is None else y_raw[:, sub.to(y_raw.device)]
+            target = self.denoiser.refine_scenes(batch, y_sub.detach(), step.intents[:, 0])
+            cons = _masked_sq(y_sub, target, mask)
             col = collision_penalty(y_raw, scene, self.potentials, cfg.collision_delta_m).mean()
             loss = loss + cfg.lambda_cons * cons + cfg.lambda_safe * col
             logs.update({"sgd_cons": cons.item(), "sgd_col": col.item()})
@@ -197,7 +212,8 @@ class CKD:
         if not bool(valid.any()):
             return step.sup_loss.new_zeros(()), {}
         teach = self._teacher_predict(trainer, step, intents)
-        y_teach = teach.scenes[:, 0]
+        sub = self._target_subset(teach.scenes.shape[2])
+        y_teach = teach.scenes[:, 0] if sub is None else teach.scenes[:, 0, sub.to(teach.scenes.device)]
         if cfg.teacher == "ema_sgd":
             y_teach = self.denoiser.refine_scenes(batch, y_teach, intents[:, 0])
         elif cfg.teacher == "ema_denoiser_u":
@@ -205,7 +221,8 @@ class CKD:
         y_teach = y_teach.detach()  # sg[·]
         stu = trainer.model.decode(step.ctx, intents)
         y_stu = scenes_with_modes(stu, teach.scene_modes)[:, 0]
-        kd = _masked_sq(y_stu, y_teach, batch.agent_mask, valid)
+        y_stu_sub = y_stu if sub is None else y_stu[:, sub.to(y_stu.device)]
+        kd = _masked_sq(y_stu_sub, y_teach, batch.agent_mask, valid)
         col = (collision_penalty(y_stu, scene, self.potentials, cfg.collision_delta_m).mean(-1) * valid).sum()
         col = col / valid.sum().clamp(min=1)
         return cfg.lambda_kd * kd + cfg.lambda_safe * col, {"kd": kd.item(), "kd_col": col.item()}
@@ -242,6 +259,12 @@ def add_stage2_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     g.add_argument("--lambda-kd", type=float, default=d.lambda_kd)
     g.add_argument("--lambda-safe", type=float, default=d.lambda_safe)
     g.add_argument("--collision-delta", type=float, default=d.collision_delta_m)
+    g.add_argument(
+        "--target-scenes",
+        type=int,
+        default=d.target_scenes,
+        help="denoiser targets for this many random scenes per batch (0 = all, the paper)",
+    )
     return parser
 
 
@@ -265,6 +288,7 @@ def ckd_config_from_args(args: argparse.Namespace, seed: int = 0) -> CKDConfig |
         lambda_kd=args.lambda_kd,
         lambda_safe=args.lambda_safe,
         collision_delta_m=args.collision_delta,
+        target_scenes=args.target_scenes,
         seed=seed,
     )
 
