@@ -27,6 +27,15 @@ def slow_model(path):
     return PDPP.from_config(cfg).save(path)
 
 
+def publish_frame(g: Graph, f):
+    """The frame's tracks, then its ego odometry (returned), as a tracker and odometry would."""
+    e = f.ego_row
+    g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", bags._frame_rows(f)))
+    odo = convert.ego_to_odometry(f.stamp, "map", "base_link", EgoState(*f.xy[e], f.yaw[e], *f.velocity[e]))
+    g.pub_ego.publish(odo)
+    return odo
+
+
 def test_slow_model_does_not_block_inputs(tmp_path) -> None:
     model = slow_model(tmp_path / "slow.pt")
     _, frames = straight_stream(seconds=N_FRAMES / 25.0, rate_hz=25.0, agents=12, seed=4)
@@ -38,12 +47,7 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
             assert g.wait_for_node(60.0), node.log()
             stamps = []
             for f in frames:
-                e = f.ego_row
-                g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", bags._frame_rows(f)))
-                odo = convert.ego_to_odometry(
-                    f.stamp, "map", "base_link", EgoState(*f.xy[e], f.yaw[e], *f.velocity[e])
-                )
-                g.pub_ego.publish(odo)
+                odo = publish_frame(g, f)
                 stamps.append(convert.to_nsec(odo.header.stamp))
                 g.spin_for(0.04)  # 25 Hz wall clock, the stamps' rate: faster than the model
             # All inputs are taken promptly although predictions are still running.
@@ -88,12 +92,7 @@ def test_query_burst_queues_up_to_the_backlog_and_answers_every_query(tmp_path) 
         try:
             assert g.wait_for_node(60.0), node.log()
             for f in frames:  # history for the queries; at most one triggered prediction
-                e = f.ego_row
-                g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", bags._frame_rows(f)))
-                odo = convert.ego_to_odometry(
-                    f.stamp, "map", "base_link", EgoState(*f.xy[e], f.yaw[e], *f.velocity[e])
-                )
-                g.pub_ego.publish(odo)
+                publish_frame(g, f)
                 g.spin_for(0.01)
             g.spin_for(0.5)
             ego = frames[-1].xy[frames[-1].ego_row]
