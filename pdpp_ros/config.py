@@ -65,3 +65,11 @@ def load_yaml(cls: type[T], path: str | Path) -> T:
     if data is not None and not isinstance(data, dict):
         raise ValueError(f"config {path}: expected a mapping at the top level")
     return from_dict(cls, data)
+
+
+def setting(default: Any, description: str, low: float | None = None, high: float | None = None) -> Any:
+    """A dataclass field that is also a documented setting: its description and inclusive range
+    travel in the field's metadata (``ros.params`` builds the node's parameter table from them)."""
+    factory = {"default_factory": type(default)} if dataclasses.is_dataclass(default) else {}
+    kwargs = factory or {"default": default}
+    return dataclasses.field(**kwargs, metadata={"description": description, "range": (low, high)})

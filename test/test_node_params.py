@@ -14,14 +14,22 @@ from test_node_helpers import PREDICTOR, REPO, Graph, NodeProcess, domain_id, sa
 from pdpp_ros.ros import bags, convert
 from pdpp_ros.ros.history import EgoState
 from pdpp_ros.ros.node import main
-from pdpp_ros.ros.params import SPECS, NodeParams, validate
+from pdpp_ros.ros.params import SPEC_BY_NAME, SPECS, NodeParams, validate
+from pdpp_ros.ros.pipeline import PipelineConfig
 
 
 def test_table_yaml_and_dataclass_agree() -> None:
-    names = {s.name.replace(".", "_") for s in SPECS}
-    assert names == {f.name for f in dataclasses.fields(NodeParams)}
-    assert all(getattr(NodeParams(), s.name.replace(".", "_")) == s.default for s in SPECS)
-    assert all(s.description for s in SPECS)
+    """Every default is written once (a field of NodeParams / PipelineConfig / MarkerParams); the
+    table is derived from them and the shipped YAML restates exactly those values."""
+    defaults = NodeParams()
+    for s in SPECS:
+        value = defaults
+        for attr in s.path:
+            value = getattr(value, attr)
+        assert value == s.default and s.description, s.name
+    assert len(SPECS) == len(SPEC_BY_NAME) == 22
+    pipeline = {f.name for f in dataclasses.fields(PipelineConfig)} - {"min_ego_steps"}
+    assert pipeline <= set(SPEC_BY_NAME) and "markers.enabled" in SPEC_BY_NAME
     data = yaml.safe_load((REPO / "config" / "pdpp_predictor.yaml").read_text(encoding="utf-8"))
     flat: dict = {}
 
@@ -31,6 +39,13 @@ def test_table_yaml_and_dataclass_agree() -> None:
 
     walk("", data["/**/pdpp_predictor"]["ros__parameters"])
     assert flat == {s.name: s.default for s in SPECS}
+
+
+def test_from_values_nests() -> None:
+    p = NodeParams.from_values({"ego_length": 5, "markers.enabled": False, "device": "cuda", "x": 1})
+    assert p.pipeline.ego_length == 5.0 and isinstance(p.pipeline.ego_length, float)
+    assert p.markers.enabled is False and p.device == "cuda" and p.pipeline.ego_width == 1.9
+    assert NodeParams.from_values({}) == NodeParams()
 
 
 def test_validate_messages() -> None:

@@ -27,6 +27,10 @@ REASON_TOO_MANY = "rows_beyond_max_tracked"
 REASON_TIME_JUMP = "time_jump_back"
 REASON_EGO_NONFINITE = "ego_nonfinite"
 
+# The ego's footprint when nobody says otherwise (odometry does not carry it; CONTRACT.md).
+EGO_LENGTH_M = 4.6
+EGO_WIDTH_M = 1.9
+
 
 @dataclass
 class TrackRows:
@@ -119,8 +123,8 @@ class HistoryConfig:
     min_ego_steps: int = 2  # valid ego grid steps needed before a prediction
     ego_id: int = 0
     ego_class: int = int(AgentClass.CAR)
-    ego_length: float = 4.6
-    ego_width: float = 1.9
+    ego_length: float = EGO_LENGTH_M
+    ego_width: float = EGO_WIDTH_M
 
 
 @dataclass

@@ -117,7 +117,7 @@ class PredictorNode(Node):
         if errors:
             raise ParameterError("; ".join(errors))
         self.params = NodeParams.from_values(values)
-        self.pipeline = Pipeline(None, self.params.pipeline_config())
+        self.pipeline = Pipeline(None, self.params.pipeline)
         self.events: Counter = Counter()  # whole-message rejections and node events
         self._events_lock = threading.Lock()  # callbacks of three groups count concurrently
         self._warned: dict[str, float] = {}
@@ -192,7 +192,7 @@ class PredictorNode(Node):
             return False
         self._model_error = ""
         self.pipeline.set_model(model, path)
-        if params.refine and model.denoiser is None:
+        if params.pipeline.refine and model.denoiser is None:
             self.get_logger().warning("refine=true but the model has no denoiser: predicting without it")
         self.get_logger().info(f"model {path} loaded on {params.device}")
         return True
@@ -315,7 +315,7 @@ class PredictorNode(Node):
     def _publish_markers(self, pred: Prediction, stamp) -> None:
         # Markers are for people watching: not built (a few ms of Python) when nobody is.
         p = self.params
-        if not p.markers_enabled or self.pub_markers.get_subscription_count() == 0:
+        if not p.markers.enabled or self.pub_markers.get_subscription_count() == 0:
             return
         self.pub_markers.publish(
             convert.prediction_markers(
@@ -324,9 +324,9 @@ class PredictorNode(Node):
                 pred.intent_xy,
                 pred.intent_prob,
                 pred.scenes[:, 0],
-                line_width=p.markers_line_width,
-                point_size=p.markers_point_size,
-                min_alpha=p.markers_min_alpha,
+                line_width=p.markers.line_width,
+                point_size=p.markers.point_size,
+                min_alpha=p.markers.min_alpha,
             )
         )
 
@@ -437,7 +437,7 @@ class PredictorNode(Node):
             self.pipeline.set_model(model, new.model or str(default_model_path()))
             self._model_path, self._model_error = new.model or str(default_model_path()), ""
         self.params = new
-        self.pipeline.configure(new.pipeline_config())
+        self.pipeline.configure(new.pipeline)
         if new.torch_threads != old.torch_threads:
             _set_threads(new.torch_threads)
         if new.diagnostics_period_s != old.diagnostics_period_s:
