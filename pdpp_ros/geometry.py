@@ -183,6 +183,55 @@ def resample_polyline(points: Array, spacing: float) -> Array:
     return np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], axis=-1)
 
 
+class MapTiles:
+    """One stream of a static map (soft or hard polylines) cut once into fixed-size pieces.
+
+    Each polyline is resampled at ``spacing`` and cut into pieces of ``points_per_piece``
+    points (consecutive pieces share an end point), in the world frame. :meth:`tile` then
+    only moves the pieces into an ego frame, measures and picks them, so a map that serves
+    many samples (the simulator, the node) is cut once. Non-finite or empty polylines are
+    skipped. ``points (P, L, 2)`` float64 world; ``valid (P, L)`` bool.
+    """
+
+    def __init__(self, polylines: list[Array], points_per_piece: int, spacing: float) -> None:
+        self.points_per_piece = points_per_piece
+        self.spacing = spacing
+        step = points_per_piece - 1
+        pieces: list[Array] = []
+        for line in polylines:
+            line = np.asarray(line, dtype=np.float64)
+            if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
+                continue
+            res = resample_polyline(line, spacing)
+            pieces.extend(
+                res[start : start + points_per_piece] for start in range(0, max(len(res) - 1, 1), step)
+            )
+        self.points = np.zeros((len(pieces), points_per_piece, 2))
+        self.valid = np.zeros((len(pieces), points_per_piece), bool)
+        for i, piece in enumerate(pieces):
+            self.points[i, : len(piece)] = piece
+            self.valid[i, : len(piece)] = True
+
+    def tile(self, origin: Array, radius: float, max_pieces: int) -> tuple[Array, Array]:
+        """The pieces near ``origin = (x, y, yaw)`` in its frame.
+
+        Pieces with no point within ``radius`` are dropped and the ``max_pieces`` nearest kept
+        (stable order on ties). Returns ``pieces (max_pieces, points_per_piece, 2)`` float32
+        and ``mask`` of the same leading shape (bool); unused slots and points are zero.
+        """
+        out = np.zeros((max_pieces, self.points_per_piece, 2), dtype=np.float32)
+        mask = np.zeros((max_pieces, self.points_per_piece), dtype=bool)
+        if len(self.points) == 0:
+            return out, mask
+        local = to_local(self.points, origin)
+        dist = np.where(self.valid, np.hypot(local[..., 0], local[..., 1]), np.inf).min(-1)
+        keep = np.flatnonzero(dist <= radius)
+        order = keep[np.argsort(dist[keep], kind="stable")][:max_pieces]
+        out[: len(order)] = np.where(self.valid[order][..., None], local[order], 0.0)
+        mask[: len(order)] = self.valid[order]
+        return out, mask
+
+
 def tile_polylines(
     polylines: list[Array],
     origin: Array,
@@ -191,38 +240,19 @@ def tile_polylines(
     points_per_piece: int,
     spacing: float,
 ) -> tuple[Array, Array]:
-    """World polylines into fixed-size local pieces near ``origin``.
+    """World polylines into fixed-size local pieces near ``origin``, for one origin:
+    :class:`MapTiles` ``(polylines, points_per_piece, spacing).tile(origin, radius, max_pieces)``.
 
-    Each polyline is resampled at ``spacing``, moved into the frame at ``origin``, cut into
-    pieces of ``points_per_piece`` points (consecutive pieces share an end point), and pieces
-    with no point within ``radius`` are dropped; the ``max_pieces`` nearest are kept.
-    Returns ``pieces (max_pieces, points_per_piece, 2)`` float32 and ``mask`` of the same
-    leading shape (bool).
+    Polylines whose bounding box lies farther than ``radius`` are skipped before cutting (the
+    same result, far cheaper on large maps: resampled points lie inside the bounding box).
     """
-    pieces: list[Array] = []
-    dists: list[float] = []
-    step = points_per_piece - 1
     center = np.asarray(origin, dtype=np.float64)[:2]
+    near = []
     for line in polylines:
         line = np.asarray(line, dtype=np.float64)
         if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
             continue
-        # Quick reject (same result, far cheaper on large maps): resampled points lie on the
-        # segments, inside the bounding box, so a box farther than ``radius`` yields no piece.
         gap = np.maximum(np.maximum(line.min(0) - center, center - line.max(0)), 0.0)
-        if gap[0] * gap[0] + gap[1] * gap[1] > (radius + 1e-6) ** 2:
-            continue
-        local = to_local(resample_polyline(line, spacing), origin)
-        for start in range(0, max(len(local) - 1, 1), step):
-            piece = local[start : start + points_per_piece]
-            d = float(np.hypot(piece[:, 0], piece[:, 1]).min())
-            if d <= radius:
-                pieces.append(piece)
-                dists.append(d)
-    out = np.zeros((max_pieces, points_per_piece, 2), dtype=np.float32)
-    mask = np.zeros((max_pieces, points_per_piece), dtype=bool)
-    for slot, idx in enumerate(np.argsort(dists, kind="stable")[:max_pieces]):
-        piece = pieces[idx]
-        out[slot, : len(piece)] = piece
-        mask[slot, : len(piece)] = True
-    return out, mask
+        if gap[0] * gap[0] + gap[1] * gap[1] <= (radius + 1e-6) ** 2:
+            near.append(line)
+    return MapTiles(near, points_per_piece, spacing).tile(origin, radius, max_pieces)

@@ -75,6 +75,30 @@ class MapPolylines:
         return not self.soft and not self.hard
 
 
+@dataclass(frozen=True)
+class TiledMap:
+    """A static map cut once into pieces (one :class:`geometry.MapTiles` per stream), for
+    callers that cut many samples on one map (the simulator, the node): ``build_sample`` then
+    only moves and picks the pieces, with exactly the result it gives for the polylines."""
+
+    soft: geometry.MapTiles
+    hard: geometry.MapTiles
+
+    @classmethod
+    def cut(cls, world_map: MapPolylines, config: DataConfig) -> TiledMap:
+        def stream(lines: list[np.ndarray]) -> geometry.MapTiles:
+            return geometry.MapTiles(lines, config.piece_points, config.piece_spacing_m)
+
+        return cls(stream(world_map.soft), stream(world_map.hard))
+
+    def fits(self, config: DataConfig) -> bool:
+        """Whether the pieces were cut with ``config``'s piece length and spacing."""
+        return all(
+            t.points_per_piece == config.piece_points and t.spacing == config.piece_spacing_m
+            for t in (self.soft, self.hard)
+        )
+
+
 @dataclass
 class AgentTracks:
     """World-frame agent states on the model's time grid (one row per agent).
@@ -222,7 +246,7 @@ def _state_features(xy: np.ndarray, yaw: np.ndarray, vel: np.ndarray, mask: np.n
 def build_sample(
     tracks: AgentTracks,
     ego_row: int,
-    world_map: MapPolylines,
+    world_map: MapPolylines | TiledMap,
     config: DataConfig,
     source: str = "sim",
     scene_id: str = "",
@@ -236,7 +260,8 @@ def build_sample(
     future steps after it. The ego (row ``ego_row``) becomes agent 0; the other agents valid
     at the current step are kept nearest first, within ``radius_m``, up to ``max_agents``.
     ``cf_tracks[k]`` are the same agents (same row order) re-simulated with the ego driving to
-    ``cf_goals_world[k]``; only their future part is used.
+    ``cf_goals_world[k]``; only their future part is used. ``world_map``: the polylines, or
+    the same map precut for ``config`` (:class:`TiledMap`; same pieces, cheaper).
     """
     cur = tracks.current
     tp, tf = config.past_steps, config.future_steps
@@ -278,22 +303,20 @@ def build_sample(
 
     future, future_mask = future_of(tracks)
 
-    soft, soft_mask = geometry.tile_polylines(
-        world_map.soft,
-        origin,
-        config.map_radius_m,
-        config.max_soft_pieces,
-        config.piece_points,
-        config.piece_spacing_m,
-    )
-    hard, hard_mask = geometry.tile_polylines(
-        world_map.hard,
-        origin,
-        config.map_radius_m,
-        config.max_hard_pieces,
-        config.piece_points,
-        config.piece_spacing_m,
-    )
+    radius = config.map_radius_m
+    if isinstance(world_map, TiledMap):
+        if not world_map.fits(config):
+            raise ValueError("the TiledMap was cut with other piece settings than the config's")
+        soft, soft_mask = world_map.soft.tile(origin, radius, config.max_soft_pieces)
+        hard, hard_mask = world_map.hard.tile(origin, radius, config.max_hard_pieces)
+    else:
+        points, spacing = config.piece_points, config.piece_spacing_m
+        soft, soft_mask = geometry.tile_polylines(
+            world_map.soft, origin, radius, config.max_soft_pieces, points, spacing
+        )
+        hard, hard_mask = geometry.tile_polylines(
+            world_map.hard, origin, radius, config.max_hard_pieces, points, spacing
+        )
 
     sample = Sample(
         past=past,

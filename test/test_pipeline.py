@@ -15,7 +15,7 @@ from pdpp_ros import geometry
 from pdpp_ros.ros import bags
 from pdpp_ros.ros.history import EgoState, TrackRows
 from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
-from pdpp_ros.schema import DataConfig, MapPolylines, WorldFrame, build_sample, collate
+from pdpp_ros.schema import MapPolylines, WorldFrame, build_sample, collate
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -231,25 +231,6 @@ def test_snapshot_ignores_inputs_newer_than_its_stamp(model_path: Path) -> None:
         np.testing.assert_array_equal(
             getattr(later.tracks, name), getattr(at_trigger.tracks, name), err_msg=name
         )
-
-
-def test_map_tiles_equal_tile_polylines() -> None:
-    """The precut map gives exactly geometry.tile_polylines' pieces, for any origin."""
-    from test_node_helpers import sim_stream
-
-    from pdpp_ros.ros.pipeline import MapTiles
-
-    wm, frames = sim_stream(seconds=0.5, rate_hz=10.0, seed=0)
-    cfg = DataConfig()
-    odd = [np.array([[0.0, 0.0]]), np.array([[1.0, 1.0], [1.0, 1.0]]), np.array([[0.0, 0.0], [np.nan, 1.0]])]
-    rng = np.random.default_rng(0)
-    for lines, max_pieces in ((wm.soft + odd, cfg.max_soft_pieces), (wm.hard, cfg.max_hard_pieces), ([], 8)):
-        tiles = MapTiles(lines, cfg.piece_points, cfg.piece_spacing_m)
-        for origin in [np.array([*frames[0].xy[0], 0.3]), *rng.uniform([-20, -20, -3], [120, 80, 3], (6, 3))]:
-            want = geometry.tile_polylines(lines, origin, cfg.map_radius_m, max_pieces, cfg.piece_points, 1.0)
-            got = tiles.tile(origin, cfg.map_radius_m, max_pieces)
-            np.testing.assert_array_equal(got[1], want[1])
-            np.testing.assert_array_equal(got[0], want[0])
 
 
 def test_precut_map_prediction_equals_build_sample(model_path: Path) -> None:

@@ -51,6 +51,30 @@ def test_build_sample_is_ego_centric_and_round_trips_to_world():
     assert s.map_soft_mask.any()
 
 
+def test_build_sample_from_a_tiled_map_equals_the_polylines():
+    """The simulator and the node cut the map once (TiledMap); the sample must not change."""
+    import dataclasses
+
+    from pdpp_ros.schema import TiledMap
+
+    cfg = DataConfig()
+    ring = np.array([[-6.0, -3.0], [6.0, -3.0], [6.0, 3.0], [-6.0, 3.0], [-6.0, -3.0]])
+    world_map = MapPolylines(
+        soft=[np.array([[x, -15.0], [x, 15.0]]) for x in np.arange(-40.0, 41.0, 2.5)],
+        hard=[ring + [dx, 0.0] for dx in (-20.0, 0.0, 35.0)],
+    )
+    tiles = TiledMap.cut(world_map, cfg)
+    for seed in range(3):
+        tracks = straight_tracks(3, seed=seed)
+        want = build_sample(tracks, 0, world_map, cfg)
+        got = build_sample(tracks, 0, tiles, cfg)
+        assert want.map_soft_mask.any() and want.map_hard_mask.any()
+        for name in ("map_soft", "map_soft_mask", "map_hard", "map_hard_mask"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    with pytest.raises(ValueError, match="piece settings"):
+        build_sample(straight_tracks(3), 0, tiles, dataclasses.replace(cfg, piece_spacing_m=0.5))
+
+
 def test_collate_pads_and_masks():
     cfg = DataConfig()
     a = build_sample(straight_tracks(2), 0, MapPolylines(), cfg)

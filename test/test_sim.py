@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 from shared_data import DLP_PARKING_MAP
 
-from pdpp_ros import geometry
 from pdpp_ros.schema import AgentClass, DataConfig
 from pdpp_ros.sim import generate_samples
 from pdpp_ros.sim.checks import MAX_ACCEL, parked_car_hits, trajectory_violations, vehicle_overlaps
 from pdpp_ros.sim.layout import LanePosition, LayoutError, generate_lot, load_dlp_lot, route
-from pdpp_ros.sim.scenario import MapTiler, SimConfig, build_episode, episode_samples, run_episode
+from pdpp_ros.sim.scenario import SimConfig, build_episode, episode_samples, run_episode
 from pdpp_ros.sim.world import World
 
 DLP_MAP = str(DLP_PARKING_MAP)
@@ -75,20 +74,6 @@ def test_missing_or_broken_map_gives_a_clear_error(tmp_path):
     bad.write_text("PARKING_AREAS: [1, 2\n")
     with pytest.raises(LayoutError, match="not valid YAML"):
         load_dlp_lot(bad)
-
-
-def test_map_tiler_matches_geometry_tile_polylines():
-    cfg = DataConfig()
-    ep = next(e for e in (build_episode(1, k, None, SimConfig()) for k in range(5)) if e is not None)
-    for lines, pieces in ((ep.world_map.soft, cfg.max_soft_pieces), (ep.world_map.hard, cfg.max_hard_pieces)):
-        tiler = MapTiler(lines, cfg, pieces)
-        for origin in ([10.0, 20.0, 0.3], [40.0, 5.0, -2.0], [-50.0, -50.0, 0.0]):
-            got, got_mask = tiler.tile(np.array(origin))
-            want, want_mask = geometry.tile_polylines(
-                lines, np.array(origin), cfg.map_radius_m, pieces, cfg.piece_points, cfg.piece_spacing_m
-            )
-            np.testing.assert_array_equal(got_mask, want_mask)
-            np.testing.assert_array_equal(got, want)
 
 
 # ----------------------------------------------------------------------------------------------

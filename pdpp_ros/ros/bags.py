@@ -7,12 +7,12 @@ reads the bags. A bag is a rosbag2 folder (``metadata.yaml`` + ``.mcap``) or a b
 
 Input topics: ``/pdpp/input/tracks`` (PointCloud2), ``/pdpp/input/ego_odometry`` (Odometry),
 ``/pdpp/input/map`` (MarkerArray, transient-local). Output bags of ``pdpp-replay`` use the
-generic :func:`write_bag` / :func:`read_bag`.
+generic :func:`write_bag` / :func:`read_bag` with the output table of :mod:`pdpp_ros.ros.outputs`
+(its topics, types and QoS).
 """
 
 from __future__ import annotations
 
-import importlib
 import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -26,8 +26,9 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from pdpp_ros.ros import convert
+from pdpp_ros.ros import convert, outputs
 from pdpp_ros.ros.history import EGO_LENGTH_M, EGO_WIDTH_M, EgoState, TrackRows
+from pdpp_ros.ros.outputs import msg_class
 from pdpp_ros.schema import AgentClass, MapPolylines, WorldFrame
 
 TRACKS_TOPIC = "/pdpp/input/tracks"
@@ -38,7 +39,7 @@ INPUT_TYPES = {
     EGO_TOPIC: "nav_msgs/msg/Odometry",
     MAP_TOPIC: "visualization_msgs/msg/MarkerArray",
 }
-OUTPUT_PREFIX = "/pdpp/output"
+OUTPUT_PREFIX = outputs.BAG_PREFIX
 
 # metadata.yaml custom_data keys: what an odometry message cannot carry about the ego.
 _META = {
@@ -53,13 +54,14 @@ class BagError(RuntimeError):
     """A bag that is missing, corrupt, truncated, or lacks the expected topics / types."""
 
 
-def _qos(depth: int, transient_local: bool = False) -> Qos:
+def bag_qos(spec: outputs.QosSpec) -> Qos:
+    """The offered QoS a bag records for a topic, from the contract's :class:`outputs.QosSpec`."""
     zero = QosTime(0, 0)
     return Qos(
         QosHistory.KEEP_LAST,
-        depth,
+        spec.depth,
         QosReliability.RELIABLE,
-        QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+        QosDurability.TRANSIENT_LOCAL if spec.latched else QosDurability.VOLATILE,
         zero,
         zero,
         QosLiveliness.AUTOMATIC,
@@ -68,8 +70,7 @@ def _qos(depth: int, transient_local: bool = False) -> Qos:
     )
 
 
-RELIABLE_10 = _qos(10)
-LATCHED_1 = _qos(1, transient_local=True)
+INPUT_QOS = {TRACKS_TOPIC: outputs.RELIABLE_10, EGO_TOPIC: outputs.RELIABLE_10, MAP_TOPIC: outputs.LATCHED_1}
 
 
 @cache
@@ -83,12 +84,6 @@ def msgtype_of(msg: Any) -> str:
     return f"{module[0]}/{module[1]}/{type(msg).__name__}"
 
 
-@cache
-def msg_class(msgtype: str) -> type:
-    pkg, kind, name = msgtype.split("/")
-    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
-
-
 def _stamp_ns(stamp: float | int) -> int:
     return stamp if isinstance(stamp, int) else int(round(stamp * 1e9))
 
@@ -96,14 +91,14 @@ def _stamp_ns(stamp: float | int) -> int:
 def write_bag(
     path: str | Path,
     messages: Iterable[tuple[str, float | int, Any]],
-    qos: Mapping[str, Qos] | None = None,
+    qos: Mapping[str, outputs.QosSpec] | None = None,
     custom_data: Mapping[str, str] | None = None,
 ) -> Path:
     """Write ``(topic, stamp, rclpy message)`` triples as a rosbag2 MCAP folder at ``path``.
 
     ``stamp`` is seconds (float) or nanoseconds (int) and becomes the log time. Connections
-    are created on first use; ``qos[topic]`` is recorded as the offered QoS (default
-    keep-last 10, reliable). Returns the bag folder.
+    are created on first use; ``qos[topic]`` (a :class:`outputs.QosSpec`) is recorded as the
+    offered QoS (default keep-last 10, reliable). Returns the bag folder.
     """
     path = Path(path)
     qos = dict(qos or {})
@@ -120,8 +115,9 @@ def write_bag(
             conn = conns.get(topic)
             msgtype = msgtype_of(msg)
             if conn is None:
+                offered = bag_qos(qos.get(topic, outputs.RELIABLE_10))
                 conn = conns[topic] = writer.add_connection(
-                    topic, msgtype, typestore=ts, offered_qos_profiles=[qos.get(topic, RELIABLE_10)]
+                    topic, msgtype, typestore=ts, offered_qos_profiles=[offered]
                 )
             elif conn.msgtype != msgtype:
                 raise BagError(f"{topic}: {msgtype} written to a {conn.msgtype} topic")
@@ -200,8 +196,7 @@ def write_input_bag(
             )
             prev = frame
 
-    qos = {TRACKS_TOPIC: RELIABLE_10, EGO_TOPIC: RELIABLE_10, MAP_TOPIC: LATCHED_1}
-    return write_bag(path, messages(), qos=qos, custom_data=custom)
+    return write_bag(path, messages(), qos=INPUT_QOS, custom_data=custom)
 
 
 def _chain(first: WorldFrame, rest: Iterator[WorldFrame]) -> Iterator[WorldFrame]:

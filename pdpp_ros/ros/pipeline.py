@@ -24,105 +24,38 @@ import numpy as np
 import torch
 
 from pdpp_ros import geometry
-from pdpp_ros.config import setting
-from pdpp_ros.ros.history import (
-    EGO_LENGTH_M,
-    EGO_WIDTH_M,
-    EgoState,
-    HistoryConfig,
-    TrackHistory,
-    TrackRows,
-    sanitize_tracks,
-)
-from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, Sample, build_sample, collate
+from pdpp_ros.ros.history import EgoState, HistoryConfig, TrackHistory, TrackRows, sanitize_tracks
+from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, Sample, TiledMap, build_sample, collate
 
 
 @dataclass
 class PipelineConfig:
-    """What the node's parameters set on the prediction core (defaults: CONTRACT.md). Each
-    :func:`setting` is a node parameter of the same name (``ros.params`` reads them from here)."""
+    """What the node's parameters set on the prediction core (defaults: CONTRACT.md)."""
 
-    ego_id: int = setting(0, "Track id published for the ego in the scene rows.", 0, 2**32 - 1)
-    ego_length: float = setting(
-        EGO_LENGTH_M, "Ego length in metres (the odometry does not carry it).", 0.5, 30.0
-    )
-    ego_width: float = setting(EGO_WIDTH_M, "Ego width in metres.", 0.3, 10.0)
-    max_agents: int = setting(16, "Agents per prediction, the ego included (nearest first).", 1, 256)
-    radius_m: float = setting(
-        30.0, "Agents farther than this from the ego are left out (metres).", 1.0, 1000.0
-    )
-    max_rate_hz: float = setting(
-        2.5, "At most this many predictions per second of input stamps.", 0.05, 100.0
-    )
-    stale_timeout_s: float = setting(2.0, "Agents unseen this long are dropped (seconds).", 0.05, 600.0)
-    track_hold_s: float = setting(
-        0.5,
-        "A track's last row is carried forward (constant velocity) this long to the prediction stamp.",
-        0.0,
-        5.0,
-    )
-    max_tracked: int = setting(
-        256, "Raw agents buffered per tracks message, nearest the ego first.", 1, 100000
-    )
-    min_ego_steps: int = 2  # valid ego grid steps before the first prediction (not a parameter)
-    publish_scenes: int = setting(6, "Scenes published per intention (at most the model's K_scene).", 1, 64)
-    refine: bool = setting(False, "Apply the safety-guided denoiser at inference when the model has one.")
-
-
-class MapTiles:
-    """One stream of a static map cut once into world-frame pieces (the origin-free half of
-    :func:`geometry.tile_polylines`), so each prediction only moves, measures and picks them.
-
-    ``tile(origin, radius, max_pieces)`` returns exactly what ``geometry.tile_polylines`` does
-    for the same polylines (same resampling, cuts, distances, stable nearest-first order), in
-    a few vectorised operations instead of a Python loop over every polyline.
-    points (P, L, 2) float64 world; valid (P, L) bool.
-    """
-
-    def __init__(self, polylines: list[np.ndarray], points_per_piece: int, spacing: float) -> None:
-        self.points_per_piece = points_per_piece
-        self.spacing = spacing
-        step = points_per_piece - 1
-        pieces: list[np.ndarray] = []
-        for line in polylines:
-            line = np.asarray(line, dtype=np.float64)
-            if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
-                continue
-            res = geometry.resample_polyline(line, spacing)
-            pieces.extend(
-                res[start : start + points_per_piece] for start in range(0, max(len(res) - 1, 1), step)
-            )
-        self.points = np.zeros((len(pieces), points_per_piece, 2))
-        self.valid = np.zeros((len(pieces), points_per_piece), bool)
-        for i, piece in enumerate(pieces):
-            self.points[i, : len(piece)] = piece
-            self.valid[i, : len(piece)] = True
-
-    def tile(self, origin: np.ndarray, radius: float, max_pieces: int) -> tuple[np.ndarray, np.ndarray]:
-        """(max_pieces, L, 2) float32 local pieces and their (max_pieces, L) mask."""
-        out = np.zeros((max_pieces, self.points_per_piece, 2), dtype=np.float32)
-        mask = np.zeros((max_pieces, self.points_per_piece), dtype=bool)
-        if len(self.points) == 0:
-            return out, mask
-        local = geometry.to_local(self.points, origin)
-        dist = np.where(self.valid, np.hypot(local[..., 0], local[..., 1]), np.inf).min(-1)
-        keep = np.flatnonzero(dist <= radius)
-        order = keep[np.argsort(dist[keep], kind="stable")][:max_pieces]
-        out[: len(order)] = np.where(self.valid[order][..., None], local[order], 0.0)
-        mask[: len(order)] = self.valid[order]
-        return out, mask
+    ego_id: int = 0
+    ego_length: float = 4.6
+    ego_width: float = 1.9
+    max_agents: int = 16  # ego included
+    radius_m: float = 30.0
+    max_rate_hz: float = 2.5
+    stale_timeout_s: float = 2.0
+    track_hold_s: float = 0.5  # a track older than this at the prediction stamp is not "current"
+    max_tracked: int = 256  # raw agents buffered per tracks message, nearest the ego first
+    min_ego_steps: int = 2  # valid ego grid steps before the first prediction
+    publish_scenes: int = 6  # scenes per intention in a Prediction (clipped at K_scene)
+    refine: bool = False  # apply the model's denoiser, when it has one
 
 
 @dataclass
 class Snapshot:
     """The inputs of one prediction: past-only tracks (ego row 0), the map, the stamp, and
-    optionally the map's precut pieces (``(soft, hard)`` :class:`MapTiles`, from ``world_map``)."""
+    optionally the map's precut pieces (:class:`~pdpp_ros.schema.TiledMap` of ``world_map``)."""
 
     stamp: float
     tracks: AgentTracks
     world_map: MapPolylines
     has_map: bool
-    tiles: tuple[MapTiles, MapTiles] | None = None
+    tiles: TiledMap | None = None
 
 
 @dataclass
@@ -185,7 +118,7 @@ class Pipeline:
         self._lock = threading.Lock()
         self._map = MapPolylines()
         self._has_map = False
-        self._tiles: tuple[MapTiles, MapTiles] | None = None
+        self._tiles: TiledMap | None = None
         self._last_trigger: float | None = None
         self._seen_tracks = False
         data = model.config.data if model is not None else DataConfig()
@@ -249,10 +182,7 @@ class Pipeline:
     def set_map(self, world_map: MapPolylines) -> None:
         """Replace the whole map (it is cut into pieces here, once, not at every prediction)."""
         data = self.data_config
-        tiles = (
-            MapTiles(world_map.soft, data.piece_points, data.piece_spacing_m),
-            MapTiles(world_map.hard, data.piece_points, data.piece_spacing_m),
-        )
+        tiles = TiledMap.cut(world_map, data)
         with self._lock:
             self._map = world_map
             self._tiles = tiles
@@ -336,26 +266,12 @@ class Pipeline:
         return None if snap is None else self.predict_snapshot(snap, endpoints_world)
 
     def sample(self, snap: Snapshot) -> Sample:
-        """The model's :class:`Sample` for a snapshot: ``build_sample`` for the agents; the map
-        pieces from the precut :class:`MapTiles` when they fit this data config (identical to
-        what ``build_sample`` would cut, at a fraction of the cost), else from ``build_sample``."""
+        """The model's :class:`Sample` for a snapshot, cut from the precut map when it fits this
+        data config (the same pieces as from the polylines, at a fraction of the cost)."""
         data = self.data_config
         tiles = snap.tiles
-        fits = tiles is not None and all(
-            t.points_per_piece == data.piece_points and t.spacing == data.piece_spacing_m for t in tiles
-        )
-        world_map = MapPolylines() if fits else snap.world_map
-        sample = build_sample(snap.tracks, 0, world_map, data, source="live", time=snap.stamp)
-        if fits:
-            soft, hard = tiles  # type: ignore[misc]
-            sample.map_soft, sample.map_soft_mask = soft.tile(
-                sample.origin, data.map_radius_m, data.max_soft_pieces
-            )
-            sample.map_hard, sample.map_hard_mask = hard.tile(
-                sample.origin, data.map_radius_m, data.max_hard_pieces
-            )
-            sample.validate()
-        return sample
+        world_map = tiles if tiles is not None and tiles.fits(data) else snap.world_map
+        return build_sample(snap.tracks, 0, world_map, data, source="live", time=snap.stamp)
 
     def predict_snapshot(self, snap: Snapshot, endpoints_world: np.ndarray | None = None) -> Prediction:
         """Run the model on a snapshot (raises ``RuntimeError`` when no model is loaded)."""

@@ -12,13 +12,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pdpp_ros import geometry
 from pdpp_ros.schema import (
     AgentClass,
     AgentTracks,
     DataConfig,
     MapPolylines,
     Sample,
+    TiledMap,
     WorldFrame,
     build_sample,
 )
@@ -468,48 +468,6 @@ def _tracks(world: World, xy, yaw, vel, mask, current: int) -> AgentTracks:
     return AgentTracks(world.ids, world.cls, sizes, xy, yaw, vel, mask, current)
 
 
-class MapTiler:
-    """:func:`pdpp_ros.geometry.tile_polylines` for one static map and many origins, vectorised.
-
-    The polylines are resampled and cut into pieces once (in the world frame, exactly as the
-    tiler does); :meth:`tile` then only moves, ranks and crops them, and returns the same
-    ``(pieces, mask)`` as ``geometry.tile_polylines`` with the same arguments.
-    """
-
-    def __init__(self, polylines: list[np.ndarray], config: DataConfig, max_pieces: int) -> None:
-        self.radius = config.map_radius_m
-        self.max_pieces = max_pieces
-        self.points = config.piece_points
-        step = self.points - 1
-        pieces, counts = [], []
-        for line in polylines:
-            line = np.asarray(line, dtype=np.float64)
-            if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
-                continue
-            dense = geometry.resample_polyline(line, config.piece_spacing_m)
-            for start in range(0, max(len(dense) - 1, 1), step):
-                piece = dense[start : start + self.points]
-                padded = np.zeros((self.points, 2))
-                padded[: len(piece)] = piece
-                pieces.append(padded)
-                counts.append(len(piece))
-        self.pieces = np.array(pieces).reshape(-1, self.points, 2)
-        self.valid = np.arange(self.points)[None] < np.array(counts, np.int64)[:, None]
-
-    def tile(self, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        out = np.zeros((self.max_pieces, self.points, 2), dtype=np.float32)
-        mask = np.zeros((self.max_pieces, self.points), dtype=bool)
-        if len(self.pieces) == 0:
-            return out, mask
-        local = geometry.to_local(self.pieces, origin)
-        dist = np.where(self.valid, np.hypot(local[..., 0], local[..., 1]), np.inf).min(1)
-        near = np.flatnonzero(dist <= self.radius)
-        order = near[np.argsort(dist[near], kind="stable")][: self.max_pieces]
-        out[: len(order)] = np.where(self.valid[order, :, None], local[order], 0.0)
-        mask[: len(order)] = self.valid[order]
-        return out, mask
-
-
 @dataclass
 class EpisodeRun:
     """A simulated episode: its world after the run, the recording on the model's time grid, and
@@ -573,8 +531,7 @@ def episode_samples(
     ep, world, rec, snapshots, lanes = run.episode, run.world, run.recording, run.snapshots, run.lanes
     substeps = run.substeps
     tp, tf = config.past_steps, config.future_steps
-    soft_tiler = MapTiler(ep.world_map.soft, config, config.max_soft_pieces)
-    hard_tiler = MapTiler(ep.world_map.hard, config, config.max_hard_pieces)
+    tiles = TiledMap.cut(ep.world_map, config)
     source = "sim-dlp" if dlp_map else "sim"
     n = world.num_agents
     # 1. Which times make samples, and the alternative goals of each.
@@ -615,7 +572,7 @@ def episode_samples(
             sample = build_sample(
                 tracks,
                 0,
-                MapPolylines(),  # tiled below, the same way but faster
+                tiles,
                 config,
                 source=source,
                 scene_id=f"{source}-{seed}-{episode}",
@@ -623,8 +580,6 @@ def episode_samples(
                 cf_goals_world=np.array(goals) if goals else None,
                 cf_tracks=cf_tracks or None,
             )
-            sample.map_soft, sample.map_soft_mask = soft_tiler.tile(sample.origin)
-            sample.map_hard, sample.map_hard_mask = hard_tiler.tile(sample.origin)
             samples.append(sample)
             if stats is not None and len(goals):
                 stats["reacting"] = stats.get("reacting", 0) + int(_reacts(sample))
