@@ -3,6 +3,7 @@ simulated data: only the student learns, the teacher follows the EMA rule, the d
 pulls the student to the refined teacher, the stage 2 options switch each piece."""
 
 import argparse
+import dataclasses
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import torch
 
 from pdpp_ros.model.config import TrainConfig
 from pdpp_ros.model.pdpp import PDPP, load_model
-from pdpp_ros.model.potentials import PotentialScene
+from pdpp_ros.model.potentials import PotentialConfig, PotentialScene
 from pdpp_ros.model.tokenizer import IntentTokens
 from pdpp_ros.schema import DataConfig, ShardDataset, write_shards
 from pdpp_ros.sim import generate_samples
@@ -122,6 +123,16 @@ def test_distillation_pulls_the_student_to_the_refined_teacher(setup):
     # Adam's first step knocks the student off the teacher; the distillation then pulls it back.
     assert kd[-1] < 0.5 * max(kd[1:3])
     assert kd[-1] < kd[-2] < kd[-3]
+
+
+def test_unguided_teacher_has_every_potential_off():
+    """The "Denoiser(U)" teacher switches off every ``use_*`` field of the potentials' config,
+    found from the config itself (a new potential cannot silently stay on)."""
+    ckd = CKD(CKDConfig(use_sgd=False, teacher="ema"), None)
+    switches = [f.name for f in dataclasses.fields(PotentialConfig) if f.name.startswith("use_")]
+    assert len(switches) >= 5 and not any(getattr(ckd.unguided, s) for s in switches)
+    assert ckd.unguided.enabled() == {}
+    assert all(getattr(ckd.potentials, s) for s in switches)  # the guided teacher keeps them
 
 
 def test_counterfactual_token_sources():

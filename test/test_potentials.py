@@ -1,10 +1,13 @@
 """Potentials: each term's gradient moves a scene the right way, switches and weights work."""
 
+import dataclasses
+
 import numpy as np
 import torch
 
 from pdpp_ros import geometry
 from pdpp_ros.model.potentials import (
+    TERMS,
     PotentialConfig,
     PotentialScene,
     collision_penalty,
@@ -136,7 +139,7 @@ def test_smoothness_penalises_jerky_motion():
 def test_switches_weights_and_collision_penalty():
     batch = scene_of([[0, 0], [0, 1.0]], [[1, 0], [1, 0]], hard=[[[-20, -0.5], [20, -0.5]]])
     scene, goal, y = PotentialScene.from_batch(batch), torch.zeros(1, 2), future(batch)
-    off = PotentialConfig(use_ov=False, use_obs=False, use_tube=False, use_end=False, use_sm=False)
+    off = PotentialConfig.unguided()
     assert potential_terms(y, scene, goal, off) == {}
     assert total_potential(y, scene, goal, off).item() == 0.0
     only_ov = PotentialConfig(use_obs=False, use_tube=False, use_end=False, use_sm=False, w_ov=2.0)
@@ -145,3 +148,17 @@ def test_switches_weights_and_collision_penalty():
     col = collision_penalty(y, scene, cfg, delta=0.0)
     assert col.item() > 0
     assert collision_penalty(y, scene, cfg, delta=0.5).item() > col.item()  # larger clearance costs more
+
+
+def test_terms_registry_matches_the_switches_and_unguided_has_every_one_off():
+    """TERMS is the one list of potentials: every ``use_*`` switch of the config is in it (a new
+    potential added only as a field would stay on in the unguided teacher), each has a weight,
+    all-on computes every term, and ``unguided`` turns every switch off."""
+    fields = {f.name: f.default for f in dataclasses.fields(PotentialConfig)}
+    switches = {name[4:] for name in fields if name.startswith("use_")}
+    assert switches == set(TERMS) and all(f"w_{t}" in fields for t in TERMS)
+    batch = scene_of([[0, 0], [0, 1.0]], [[1, 0], [1, 0]], hard=[[[-20, -0.5], [20, -0.5]]])
+    scene, goal, y = PotentialScene.from_batch(batch), torch.zeros(1, 2), future(batch)
+    assert set(potential_terms(y, scene, goal, PotentialConfig())) == set(TERMS)
+    off = PotentialConfig.unguided(w_ov=3.0)
+    assert not any(getattr(off, f"use_{t}") for t in switches) and off.enabled() == {} and off.w_ov == 3.0

@@ -16,7 +16,6 @@ rebuilds it from the config dict a checkpoint stores next to the weights.
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +24,7 @@ from torch import Tensor, nn
 
 from pdpp_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pdpp_ros.model.config import ModelConfig
+from pdpp_ros.model.denoiser import build_denoiser
 from pdpp_ros.model.encoder import SceneContext, SceneEncoder
 from pdpp_ros.model.predictor import ConditionalJointPredictor, JointPrediction
 from pdpp_ros.model.tokenizer import IntentTokenizer, IntentTokens
@@ -194,9 +194,8 @@ class PDPP(nn.Module):
         denoiser_config = payload.get("denoiser_config")
         if denoiser_config is not None:
             try:
-                module = importlib.import_module("pdpp_ros.model.denoiser")
-                model.attach_denoiser(module.build_denoiser(denoiser_config), denoiser_config)
-            except (ImportError, AttributeError, TypeError, ValueError) as exc:
+                model.attach_denoiser(build_denoiser(denoiser_config), denoiser_config)
+            except (AttributeError, TypeError, ValueError) as exc:
                 raise CheckpointError(f"{payload.get('path')}: cannot rebuild its denoiser: {exc}") from exc
         try:
             model.load_state_dict(payload["state_dict"], strict=True)

@@ -54,6 +54,11 @@ class PotentialConfig:
         """The switched-on terms and their weights."""
         return {t: getattr(self, f"w_{t}") for t in TERMS if getattr(self, f"use_{t}")}
 
+    @classmethod
+    def unguided(cls, **overrides) -> PotentialConfig:
+        """C = 0, every term of :data:`TERMS` switched off: the ablation's "Denoiser(U)"."""
+        return cls(**{f"use_{t}": False for t in TERMS}, **overrides)
+
 
 @dataclass
 class PotentialScene:

@@ -28,11 +28,12 @@ from pdpp_ros.model.denoiser import SafetyDenoiser
 from pdpp_ros.model.potentials import PotentialConfig, PotentialScene, collision_penalty
 from pdpp_ros.model.predictor import JointPrediction
 from pdpp_ros.model.tokenizer import IntentTokens
+from pdpp_ros.train.denoiser import load_denoiser
 
 
 def unguided_potentials() -> PotentialConfig:
-    """C = 0: the ablation's "Denoiser(U)" (projection steps only)."""
-    return PotentialConfig(use_ov=False, use_obs=False, use_tube=False, use_end=False, use_sm=False)
+    """C = 0: the ablation's "Denoiser(U)" (projection steps only); see ``PotentialConfig.unguided``."""
+    return PotentialConfig.unguided()
 
 
 TEACHERS = ("none", "ema", "ema_denoiser_u", "ema_sgd")
@@ -301,8 +302,6 @@ def setup_stage2(trainer, args: argparse.Namespace) -> CKD | None:
         return None
     den = None
     if args.denoiser is not None:
-        from pdpp_ros.train.denoiser import load_denoiser
-
         den = load_denoiser(args.denoiser).to(trainer.device)
         trainer.model.attach_denoiser(den, den.config_dict())
     return CKD(cfg, den).install(trainer)

@@ -7,16 +7,16 @@ Examples::
         --out models/pdpp_sim.pt
     torchrun --nproc_per_node=2 -m pdpp_ros.train.cli stage1 --data ... --out ...
 
-Extending Stage 2 (counterfactual distillation): if ``pdpp_ros.train.ckd`` defines
-``add_stage2_arguments(parser)`` and ``setup_stage2(trainer, args)``, the stage 2 command
-calls them: the first adds options to :func:`stage2_parser`, the second installs loss/step
-hooks on the :class:`~pdpp_ros.train.stage2.Stage2Trainer` (and may attach a denoiser).
+Stage 2's counterfactual distillation lives in :mod:`pdpp_ros.train.ckd`: the stage 2 command
+adds its options (``ckd.add_stage2_arguments``) to :func:`stage2_parser` and lets it install
+its loss/step hooks on the :class:`~pdpp_ros.train.stage2.Stage2Trainer`
+(``ckd.setup_stage2``, which may attach a denoiser). ``pdpp-train denoiser`` is
+:func:`pdpp_ros.train.denoiser.main`.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from pathlib import Path
 
@@ -24,6 +24,7 @@ from pdpp_ros.config import load_yaml
 from pdpp_ros.model.checkpoint import CheckpointError
 from pdpp_ros.model.config import TrainConfig
 from pdpp_ros.schema import ShardDataset, ShardError
+from pdpp_ros.train import ckd, denoiser
 
 
 def _common_parser(prog: str, description: str) -> argparse.ArgumentParser:
@@ -75,13 +76,6 @@ def _datasets(args: argparse.Namespace) -> tuple[ShardDataset, ShardDataset | No
     return train, val
 
 
-def _ckd_extension():
-    try:
-        return importlib.import_module("pdpp_ros.train.ckd")
-    except ImportError:
-        return None
-
-
 def run_stage1(args: argparse.Namespace) -> Path:
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.train.stage1 import Stage1Trainer
@@ -122,9 +116,7 @@ def build_stage2_trainer(args: argparse.Namespace):
         show_progress=not args.no_progress,
         meta={"tokenizer_checkpoint": str(args.tokenizer)},
     )
-    ext = _ckd_extension()
-    if ext is not None and hasattr(ext, "setup_stage2"):
-        ext.setup_stage2(trainer, args)
+    ckd.setup_stage2(trainer, args)
     return trainer
 
 
@@ -148,22 +140,13 @@ def stage1_main(argv: list[str]) -> int:
 
 
 def stage2_main(argv: list[str]) -> int:
-    parser = stage2_parser()
-    ext = _ckd_extension()
-    if ext is not None and hasattr(ext, "add_stage2_arguments"):
-        ext.add_stage2_arguments(parser)
-    args = parser.parse_args(argv)
+    args = ckd.add_stage2_arguments(stage2_parser()).parse_args(argv)
     return _guard(run_stage2, args, "pdpp-train stage2")
 
 
 def denoiser_main(argv: list[str]) -> int:
     """Delegates to ``pdpp_ros.train.denoiser.main`` (the denoiser's own trainer)."""
-    try:
-        module = importlib.import_module("pdpp_ros.train.denoiser")
-    except ImportError as exc:
-        print(f"pdpp-train denoiser: unavailable ({exc})", file=sys.stderr)
-        return 1
-    return int(module.main(argv) or 0)
+    return int(denoiser.main(argv) or 0)
 
 
 def main(argv: list[str] | None = None) -> int:
