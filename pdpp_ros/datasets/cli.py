@@ -1,7 +1,12 @@
-"""``pdpp-data dlp|ind`` (training shards) and ``pdpp-bag dlp|ind`` (contract input bags).
+"""``pdpp-data NAME`` (training shards) and ``pdpp-bag NAME`` (contract input bags) for every
+reader of :data:`READERS` (``dlp``, ``ind``).
 
-Bag commands import :mod:`pdpp_ros.ros.bags` lazily, so the data commands never load ROS.
-Each ``*_main(argv) -> int`` returns 0 on success, 2 on bad input (with a message on stderr).
+A reader is one :class:`Reader` row: its own options and how they pick the recordings (and the
+train / validation split) or the one recording of a bag. The commands around it are shared:
+:func:`data_main` writes the shards, :func:`bag_main` the bag. A new data set adds a module
+with a ``Recording`` reader and one row here. Bag commands import :mod:`pdpp_ros.ros.bags`
+lazily, so the data commands never load ROS. Each ``*_main(argv) -> int`` returns 0 on
+success, 2 on bad input (with a message on stderr).
 """
 
 from __future__ import annotations
@@ -10,7 +15,9 @@ import argparse
 import shutil
 import sys
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from datetime import datetime, timezone
+from functools import partial
 from pathlib import Path
 
 from tqdm import tqdm
@@ -78,85 +85,8 @@ def _write_split(
     return total
 
 
-def data_dlp_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(
-        prog="pdpp-data dlp", description="DLP scenes -> training shards (ParkPredict+ protocol)"
-    )
-    _protocol_args(p)
-    p.add_argument("--parking-map", type=Path, help="parking_map.yml (default: ROOT/parking_map.yml)")
-    p.add_argument("--scenes", help="comma-separated scenes (default: every DJI_XXXX_scene.json in ROOT)")
-    p.add_argument("--val-scenes", help="comma-separated validation scenes (default: every 10th scene)")
-    args = p.parse_args(argv)
-    try:
-        scenes = _csv(args.scenes) or dlp.scene_names(args.root)
-        if not scenes:
-            raise DatasetError(f"{args.root}: no DJI_XXXX_scene.json files")
-        val = _csv(args.val_scenes) if args.val_scenes is not None else default_dlp_val(scenes)
-        unknown = sorted(set(val) - set(scenes))
-        if unknown:
-            raise DatasetError(f"validation scenes {unknown} are not among the scenes read")
-        pmap = args.parking_map or args.root / dlp.PARKING_MAP_NAME
-        dlp.read_parking_map(pmap)  # fail before any scene is read
-        config = DataConfig(max_agents=args.max_agents)
-        meta = {"source": "dlp", "parking_map": str(pmap), "min_ego_motion_m": args.min_ego_motion}
-
-        def read(scene: object) -> Recording:
-            return dlp.read_scene(args.root, str(scene), pmap)
-
-        train = [s for s in scenes if s not in val]
-        n_train = _write_split("train", train, read, args.out, config, args, meta)
-        n_val = _write_split("val", val, read, args.out, config, args, meta)
-    except DatasetError as exc:
-        print(f"pdpp-data dlp: {exc}", file=sys.stderr)
-        return 2
-    print(f"pdpp-data dlp: {n_train} train / {n_val} val samples")
-    return 0
-
-
-def data_ind_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="pdpp-data ind", description="inD recordings -> training shards")
-    _protocol_args(p)
-    p.add_argument("--locations", default="1,2", help="location ids (default 1,2: Bendplatz, Frankenburg)")
-    p.add_argument("--recordings", help="comma-separated recording numbers (default: all of the locations)")
-    p.add_argument(
-        "--val-recordings", help="comma-separated validation recordings (default: last per location)"
-    )
-    p.add_argument("--map", type=Path, help="lanelet2 .osm (default: ROOT/maps/lanelets/*/locationN.osm)")
-    args = p.parse_args(argv)
-    try:
-        locations = [int(v) for v in _csv(args.locations)]
-        wanted = [int(v) for v in _csv(args.recordings)] or ind.recording_ids(args.root)
-        by_location: dict[int, list[int]] = {}
-        for rec in wanted:
-            d = ind._data_dir(args.root, rec)
-            loc = int(ind.read_recording_meta(d / f"{rec:02d}_recordingMeta.csv")["locationId"])
-            if loc in locations or args.recordings:
-                by_location.setdefault(loc, []).append(rec)
-        recs = sorted(r for rs in by_location.values() for r in rs)
-        if not recs:
-            raise DatasetError(f"{args.root}: no recordings of locations {locations}")
-        val = (
-            [int(v) for v in _csv(args.val_recordings)]
-            if args.val_recordings
-            else default_ind_val(by_location)
-        )
-        config = DataConfig(max_agents=args.max_agents)
-        meta = {"source": "ind", "locations": sorted(by_location), "min_ego_motion_m": args.min_ego_motion}
-
-        def read(rec: object) -> Recording:
-            return ind.read_recording(args.root, int(rec), args.map)  # type: ignore[arg-type]
-
-        n_train = _write_split("train", [r for r in recs if r not in val], read, args.out, config, args, meta)
-        n_val = _write_split("val", [r for r in recs if r in val], read, args.out, config, args, meta)
-    except (DatasetError, ValueError) as exc:
-        print(f"pdpp-data ind: {exc}", file=sys.stderr)
-        return 2
-    print(f"pdpp-data ind: {n_train} train / {n_val} val samples")
-    return 0
-
-
 # ----------------------------------------------------------------------------------------------
-# Bags
+# Shared by the bag commands
 
 
 def _bag_args(p: argparse.ArgumentParser) -> None:
@@ -208,48 +138,184 @@ def _write_recording_bag(rec: Recording, ego: Track | None, args, stamp_offset: 
     return 0
 
 
-def bag_dlp_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(
-        prog="pdpp-bag dlp", description="a DLP scene -> a contract input bag (25 Hz)"
-    )
-    _bag_args(p)
+# ----------------------------------------------------------------------------------------------
+# The readers
+
+
+@dataclass(frozen=True)
+class Splits:
+    """What ``pdpp-data`` writes: the recordings of each split, how to read one, the shards' meta."""
+
+    train: list
+    val: list
+    read: Callable[[object], Recording]
+    meta: dict
+
+
+@dataclass(frozen=True)
+class Reader:
+    """One data set's row: its options and how they select recordings (see the module docstring)."""
+
+    data_description: str
+    add_data_args: Callable[[argparse.ArgumentParser], None]
+    splits: Callable[[argparse.Namespace], Splits]  # raises DatasetError (or ``errors``)
+    bag_description: str
+    add_bag_args: Callable[[argparse.ArgumentParser], None]
+    # The recording, the chosen ego (None: the longest moving vehicle) and the stamp offset.
+    open_bag: Callable[[argparse.Namespace], tuple[Recording, Track | None, float]]
+    errors: tuple[type[Exception], ...] = (DatasetError,)
+
+
+def _dlp_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--parking-map", type=Path, help="parking_map.yml (default: ROOT/parking_map.yml)")
+    p.add_argument("--scenes", help="comma-separated scenes (default: every DJI_XXXX_scene.json in ROOT)")
+    p.add_argument("--val-scenes", help="comma-separated validation scenes (default: every 10th scene)")
+
+
+def _dlp_splits(args: argparse.Namespace) -> Splits:
+    scenes = _csv(args.scenes) or dlp.scene_names(args.root)
+    if not scenes:
+        raise DatasetError(f"{args.root}: no DJI_XXXX_scene.json files")
+    val = _csv(args.val_scenes) if args.val_scenes is not None else default_dlp_val(scenes)
+    unknown = sorted(set(val) - set(scenes))
+    if unknown:
+        raise DatasetError(f"validation scenes {unknown} are not among the scenes read")
+    pmap = args.parking_map or args.root / dlp.PARKING_MAP_NAME
+    dlp.read_parking_map(pmap)  # fail before any scene is read
+    meta = {"source": "dlp", "parking_map": str(pmap), "min_ego_motion_m": args.min_ego_motion}
+
+    def read(scene: object) -> Recording:
+        return dlp.read_scene(args.root, str(scene), pmap)
+
+    return Splits([s for s in scenes if s not in val], val, read, meta)
+
+
+def _dlp_bag_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", required=True, help="DJI_XXXX")
     p.add_argument("--ego", help="agent token (or a unique prefix); default: the longest moving vehicle")
     p.add_argument("--parking-map", type=Path, help="parking_map.yml (default: ROOT/parking_map.yml)")
-    args = p.parse_args(argv)
+
+
+def _dlp_open_bag(args: argparse.Namespace) -> tuple[Recording, Track | None, float]:
+    rec = dlp.read_scene(args.root, args.scene, args.parking_map)
+    ego = rec.find_track(args.ego) if args.ego else None
+    # Bag stamps: the scene's wall-clock start (as UTC) plus the frame times.
     try:
-        rec = dlp.read_scene(args.root, args.scene, args.parking_map)
-        ego = rec.find_track(args.ego) if args.ego else None
-        # Bag stamps: the scene's wall-clock start (as UTC) plus the frame times.
-        try:
-            when = datetime.strptime(str(rec.meta.get("timestamp", "")), "%Y-%m-%d %H:%M:%S")
-            offset = when.replace(tzinfo=timezone.utc).timestamp()
-        except ValueError:
-            offset = 0.0
-        return _write_recording_bag(rec, ego, args, offset, "pdpp-bag dlp")
-    except DatasetError as exc:
-        print(f"pdpp-bag dlp: {exc}", file=sys.stderr)
-        return 2
+        when = datetime.strptime(str(rec.meta.get("timestamp", "")), "%Y-%m-%d %H:%M:%S")
+        offset = when.replace(tzinfo=timezone.utc).timestamp()
+    except ValueError:
+        offset = 0.0
+    return rec, ego, offset
 
 
-def bag_ind_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(
-        prog="pdpp-bag ind", description="an inD recording -> a contract input bag (25 Hz)"
+def _ind_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--locations", default="1,2", help="location ids (default 1,2: Bendplatz, Frankenburg)")
+    p.add_argument("--recordings", help="comma-separated recording numbers (default: all of the locations)")
+    p.add_argument(
+        "--val-recordings", help="comma-separated validation recordings (default: last per location)"
     )
-    _bag_args(p)
+    p.add_argument("--map", type=Path, help="lanelet2 .osm (default: ROOT/maps/lanelets/*/locationN.osm)")
+
+
+def _ind_splits(args: argparse.Namespace) -> Splits:
+    locations = [int(v) for v in _csv(args.locations)]
+    wanted = [int(v) for v in _csv(args.recordings)] or ind.recording_ids(args.root)
+    by_location: dict[int, list[int]] = {}
+    for rec in wanted:
+        d = ind._data_dir(args.root, rec)
+        loc = int(ind.read_recording_meta(d / f"{rec:02d}_recordingMeta.csv")["locationId"])
+        if loc in locations or args.recordings:
+            by_location.setdefault(loc, []).append(rec)
+    recs = sorted(r for rs in by_location.values() for r in rs)
+    if not recs:
+        raise DatasetError(f"{args.root}: no recordings of locations {locations}")
+    val = [int(v) for v in _csv(args.val_recordings)] if args.val_recordings else default_ind_val(by_location)
+    meta = {"source": "ind", "locations": sorted(by_location), "min_ego_motion_m": args.min_ego_motion}
+
+    def read(rec: object) -> Recording:
+        return ind.read_recording(args.root, int(rec), args.map)  # type: ignore[arg-type]
+
+    return Splits([r for r in recs if r not in val], [r for r in recs if r in val], read, meta)
+
+
+def _ind_bag_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recording", required=True, help="XX (e.g. 18)")
     p.add_argument("--ego", help="trackId; default: the longest moving vehicle")
     p.add_argument("--map", type=Path, help="lanelet2 .osm (default: ROOT/maps/lanelets/*/locationN.osm)")
+
+
+def _ind_open_bag(args: argparse.Namespace) -> tuple[Recording, Track | None, float]:
+    try:
+        number = int(args.recording)
+    except ValueError as exc:
+        raise DatasetError(f"--recording {args.recording!r} is not a number") from exc
+    rec = ind.read_recording(args.root, number, args.map)
+    ego = rec.find_track(str(int(args.ego))) if args.ego else None
+    # Stamps start at 1 s so that no message carries the "unset" zero stamp.
+    return rec, ego, 1.0
+
+
+READERS: dict[str, Reader] = {
+    "dlp": Reader(
+        data_description="DLP scenes -> training shards (ParkPredict+ protocol)",
+        add_data_args=_dlp_data_args,
+        splits=_dlp_splits,
+        bag_description="a DLP scene -> a contract input bag (25 Hz)",
+        add_bag_args=_dlp_bag_args,
+        open_bag=_dlp_open_bag,
+    ),
+    "ind": Reader(
+        data_description="inD recordings -> training shards",
+        add_data_args=_ind_data_args,
+        splits=_ind_splits,
+        bag_description="an inD recording -> a contract input bag (25 Hz)",
+        add_bag_args=_ind_bag_args,
+        open_bag=_ind_open_bag,
+        errors=(DatasetError, ValueError),
+    ),
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# The commands
+
+
+def data_main(name: str, argv: list[str]) -> int:
+    """``pdpp-data NAME``: the reader's recordings -> train/ and val/ shard folders."""
+    reader, prog = READERS[name], f"pdpp-data {name}"
+    p = argparse.ArgumentParser(prog=prog, description=reader.data_description)
+    _protocol_args(p)
+    reader.add_data_args(p)
     args = p.parse_args(argv)
     try:
-        try:
-            number = int(args.recording)
-        except ValueError as exc:
-            raise DatasetError(f"--recording {args.recording!r} is not a number") from exc
-        rec = ind.read_recording(args.root, number, args.map)
-        ego = rec.find_track(str(int(args.ego))) if args.ego else None
-        # Stamps start at 1 s so that no message carries the "unset" zero stamp.
-        return _write_recording_bag(rec, ego, args, 1.0, "pdpp-bag ind")
-    except (DatasetError, ValueError) as exc:
-        print(f"pdpp-bag ind: {exc}", file=sys.stderr)
+        splits = reader.splits(args)
+        config = DataConfig(max_agents=args.max_agents)
+        n_train = _write_split("train", splits.train, splits.read, args.out, config, args, splits.meta)
+        n_val = _write_split("val", splits.val, splits.read, args.out, config, args, splits.meta)
+    except reader.errors as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    print(f"{prog}: {n_train} train / {n_val} val samples")
+    return 0
+
+
+def bag_main(name: str, argv: list[str]) -> int:
+    """``pdpp-bag NAME``: one recording (a window of it) -> a contract input bag."""
+    reader, prog = READERS[name], f"pdpp-bag {name}"
+    p = argparse.ArgumentParser(prog=prog, description=reader.bag_description)
+    _bag_args(p)
+    reader.add_bag_args(p)
+    args = p.parse_args(argv)
+    try:
+        rec, ego, offset = reader.open_bag(args)
+        return _write_recording_bag(rec, ego, args, offset, prog)
+    except reader.errors as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+
+
+# The console-script entry points (pdpp_ros/cli.py names them).
+data_dlp_main = partial(data_main, "dlp")
+data_ind_main = partial(data_main, "ind")
+bag_dlp_main = partial(bag_main, "dlp")
+bag_ind_main = partial(bag_main, "ind")
