@@ -1,0 +1,311 @@
+"""Geometry and metric overlap tests against references that share no code with
+``pdpp_ros.geometry``: boxes as dense point sets (complex-number rotations), brute-force loops
+for the metric formulas, and property-based inputs (hypothesis) at arbitrary yaw.
+
+The point-set reference decides only the cases it can decide for sure: a sample point of one
+shape inside the other proves contact; sampled shapes further apart than the sampling spacing
+(and neither inside the other) prove separation. Cases in between are left undecided.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pdpp_ros import geometry
+from pdpp_ros.evaluate import metrics
+from pdpp_ros.schema import AgentClass
+
+PROPS = settings(
+    max_examples=150,
+    deadline=None,
+    database=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+GRID = 41  # samples per box side in the reference
+
+coord = st.floats(-6.0, 6.0, allow_nan=False)
+yaw = st.floats(-2 * math.pi, 2 * math.pi, allow_nan=False)
+side = st.floats(0.3, 5.0, allow_nan=False)
+
+
+# -- the reference: shapes as point sets -----------------------------------------------------
+
+
+class RefBox:
+    """An oriented box as points: ``centre + (u + i v) * e^{i yaw}`` over a grid of (u, v)."""
+
+    def __init__(self, x: float, y: float, yaw: float, length: float, width: float) -> None:
+        self.c, self.rot = complex(x, y), complex(math.cos(yaw), math.sin(yaw))
+        self.hl, self.hw = length / 2, width / 2
+        u, v = np.meshgrid(np.linspace(-self.hl, self.hl, GRID), np.linspace(-self.hw, self.hw, GRID))
+        self.points = (u + 1j * v).ravel() * self.rot + self.c
+        self.spacing = max(length, width) / (GRID - 1)
+
+    def contains(self, z: np.ndarray, slack: float = 0.0) -> np.ndarray:
+        q = (np.asarray(z) - self.c) / self.rot
+        return (np.abs(q.real) <= self.hl + slack) & (np.abs(q.imag) <= self.hw + slack)
+
+    def min_distance(self, z: np.ndarray) -> float:
+        """Smallest distance from the points ``z`` to this box's sample points."""
+        z = np.asarray(z).ravel()
+        return float(np.abs(z[:, None] - self.points[None, :]).min())
+
+
+def ref_boxes(a: RefBox, b: RefBox) -> bool | None:
+    if a.contains(b.points).any() or b.contains(a.points).any():
+        return True
+    if a.min_distance(b.points) > 2 * (a.spacing + b.spacing):
+        return False
+    return None
+
+
+def ref_disc_box(cx: float, cy: float, r: float, box: RefBox) -> bool | None:
+    d = box.min_distance(np.array([complex(cx, cy)]))
+    if d <= r:
+        return True
+    if d > r + box.spacing:
+        return False
+    return None
+
+
+def ref_segment_box(a: complex, b: complex, box: RefBox) -> bool | None:
+    line = a + (b - a) * np.linspace(0.0, 1.0, 400)
+    if box.contains(line).any():
+        return True
+    step = abs(b - a) / 399
+    if box.min_distance(line) > 2 * (box.spacing + step):
+        return False
+    return None
+
+
+def corners(box: RefBox) -> np.ndarray:
+    """The four corners computed the reference's way (for the code under test's SAT)."""
+    z = np.array([box.hl + 1j * box.hw, -box.hl + 1j * box.hw, -box.hl - 1j * box.hw, box.hl - 1j * box.hw])
+    w = z * box.rot + box.c
+    return np.stack([w.real, w.imag], -1)
+
+
+# -- geometry against the reference ------------------------------------------------------------
+
+
+@PROPS
+@given(coord, coord, yaw, side, side, coord, coord, yaw, side, side)
+def test_box_overlap_at_any_yaw_matches_point_sets(x1, y1, a1, l1, w1, x2, y2, a2, l2, w2) -> None:
+    a, b = RefBox(x1, y1, a1, l1, w1), RefBox(x2, y2, a2, l2, w2)
+    want = ref_boxes(a, b)
+    got = bool(
+        geometry.polygons_intersect(
+            geometry.box_corners(np.array([x1, y1]), a1, l1, w1),
+            geometry.box_corners(np.array([x2, y2]), a2, l2, w2),
+        )
+    )
+    if want is not None:
+        assert got == want
+    # box_corners puts the corners where the reference does (counter-clockwise from front-left)
+    np.testing.assert_allclose(geometry.box_corners(np.array([x1, y1]), a1, l1, w1), corners(a), atol=1e-9)
+
+
+@PROPS
+@given(coord, coord, yaw, side, side, coord, coord, st.floats(0.05, 2.0))
+def test_disc_hits_box_at_any_yaw_matches_point_sets(bx, by, byaw, length, width, cx, cy, r) -> None:
+    box = RefBox(bx, by, byaw, length, width)
+    want = ref_disc_box(cx, cy, r, box)
+    got = bool(
+        metrics.disc_hits_box(
+            np.array([cx, cy]), np.array(r), np.array([bx, by]), np.array(byaw), length / 2, width / 2
+        )
+    )
+    if want is not None:
+        assert got == want
+
+
+@PROPS
+@given(coord, coord, yaw, side, side, coord, coord, coord, coord)
+def test_segment_hits_box_at_any_yaw_matches_point_sets(bx, by, byaw, length, width, ax, ay, ex, ey) -> None:
+    box = RefBox(bx, by, byaw, length, width)
+    want = ref_segment_box(complex(ax, ay), complex(ex, ey), box)
+    got = bool(
+        metrics.segment_hits_box(
+            np.array([ax, ay]), np.array([ex, ey]), np.array([bx, by]), np.array(byaw), length / 2, width / 2
+        )
+    )
+    if want is not None:
+        assert got == want
+    # The same segment against the box's polygon, through the geometry module.
+    poly = geometry.box_corners(np.array([bx, by]), byaw, length, width)
+    if want is not None:
+        assert geometry.polygon_hits_polyline(poly, np.array([[ax, ay], [ex, ey]])) == want
+
+
+def test_disc_against_a_rotated_box_by_hand() -> None:
+    """A 4 m x 1 m box at yaw 30 deg: its front end lies towards (cos 30, sin 30). A 0.2 m disc
+    1.8 m along the box axis touches it; mirrored across the box's axis (yaw -30) it does not."""
+    box_xy, hl, hw = np.zeros(2), 2.0, 0.5
+    along = 1.8 * np.array([math.cos(math.radians(30)), math.sin(math.radians(30))])
+    assert metrics.disc_hits_box(along, 0.2, box_xy, math.radians(30), hl, hw)
+    assert not metrics.disc_hits_box(along, 0.2, box_xy, math.radians(-30), hl, hw)
+    # 0.5 m sideways (to the box's left) plus 0.15 m: within the 0.2 m radius only on that side
+    left = 0.65 * np.array([-math.sin(math.radians(30)), math.cos(math.radians(30))])
+    assert metrics.disc_hits_box(left, 0.2, box_xy, math.radians(30), hl, hw)
+    assert not metrics.disc_hits_box(left, 0.1, box_xy, math.radians(30), hl, hw)
+
+
+@PROPS
+@given(coord, coord, yaw, coord, coord)
+def test_local_world_round_trip_and_distances(ox, oy, oyaw, px, py) -> None:
+    origin = np.array([ox, oy, oyaw])
+    p = np.array([px, py])
+    local = geometry.to_local(p, origin)
+    # reference: complex division by the origin's rotation
+    q = (complex(px, py) - complex(ox, oy)) / complex(math.cos(oyaw), math.sin(oyaw))
+    np.testing.assert_allclose(local, [q.real, q.imag], atol=1e-9)
+    np.testing.assert_allclose(geometry.to_world(local, origin), p, atol=1e-9)
+    np.testing.assert_allclose(
+        geometry.vectors_to_world(geometry.vectors_to_local(p, oyaw), oyaw), p, atol=1e-9
+    )
+    w = float(geometry.wrap_angle(oyaw))
+    assert -math.pi <= w < math.pi and math.isclose(math.cos(w), math.cos(oyaw), abs_tol=1e-9)
+    assert math.isclose(math.sin(w), math.sin(oyaw), abs_tol=1e-9)
+
+
+@PROPS
+@given(coord, coord, coord, coord, coord, coord)
+def test_point_segment_distance_matches_sampling(px, py, ax, ay, bx, by) -> None:
+    line = complex(ax, ay) + (complex(bx, by) - complex(ax, ay)) * np.linspace(0, 1, 2001)
+    want = float(np.abs(line - complex(px, py)).min())
+    got = float(geometry.point_segment_distance(np.array([px, py]), np.array([ax, ay]), np.array([bx, by])))
+    step = abs(complex(bx, by) - complex(ax, ay)) / 2000
+    assert want - step - 1e-9 <= got <= want + 1e-9
+
+
+@PROPS
+@given(coord, coord, coord, coord, coord, coord, coord, coord)
+def test_segments_intersect_matches_sampling(a, b, c, d, e, f, g, h) -> None:
+    p = complex(a, b) + (complex(c, d) - complex(a, b)) * np.linspace(0, 1, 600)
+    q = complex(e, f) + (complex(g, h) - complex(e, f)) * np.linspace(0, 1, 600)
+    gap = float(np.abs(p[:, None] - q[None, :]).min())
+    step = max(abs(p[1] - p[0]), abs(q[1] - q[0]))
+    got = bool(
+        geometry.segments_intersect(np.array([a, b]), np.array([c, d]), np.array([e, f]), np.array([g, h]))
+    )
+    if gap > 2 * step:
+        assert not got
+    # symmetric in the two segments and in their direction
+    assert got == bool(
+        geometry.segments_intersect(np.array([g, h]), np.array([e, f]), np.array([c, d]), np.array([a, b]))
+    )
+
+
+# -- the metrics' overlap, pair by pair --------------------------------------------------------
+
+
+def _scene(xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One sample, one scene, N agents at one step: scenes (1, 1, N, 1, 2), headings (1, 1, N, 1)."""
+    return xy[None, None, :, None], heading[None, None, :, None]
+
+
+@PROPS
+@given(
+    st.lists(st.tuples(coord, coord, yaw, side, side, st.booleans()), min_size=2, max_size=4),
+)
+def test_scene_overlap_is_the_or_of_the_reference_pairs(agents) -> None:
+    xy = np.array([[a[0], a[1]] for a in agents])
+    heading = np.array([a[2] for a in agents])
+    size = np.array([[a[3], a[4]] for a in agents])
+    ped = np.array([a[5] for a in agents])
+    cls = np.where(ped, AgentClass.PEDESTRIAN, AgentClass.CAR)
+    scenes, headings = _scene(xy, heading)
+    empty_map = np.zeros((1, 0, 2, 2)), np.zeros((1, 0, 2), bool)
+    got = bool(
+        metrics.scene_overlaps(
+            scenes, headings, cls[None], size[None], np.ones((1, len(agents)), bool), *empty_map
+        )[0, 0]
+    )
+    verdicts = []
+    for i in range(len(agents)):
+        for j in range(i + 1, len(agents)):
+            if ped[i] and ped[j]:
+                continue  # pedestrian pairs are never tested
+            if ped[i] or ped[j]:
+                v, p = (j, i) if ped[i] else (i, j)
+                r = max(size[p]) / 2
+                verdicts.append(ref_disc_box(xy[p, 0], xy[p, 1], r, RefBox(*xy[v], heading[v], *size[v])))
+            else:
+                verdicts.append(
+                    ref_boxes(RefBox(*xy[i], heading[i], *size[i]), RefBox(*xy[j], heading[j], *size[j]))
+                )
+    if True in verdicts:
+        assert got
+    elif all(v is False for v in verdicts):
+        assert not got
+
+
+# -- metric formulas against brute-force loops -------------------------------------------------
+
+
+@PROPS
+@given(st.integers(0, 2**31 - 1))
+def test_displacement_errors_match_loops(seed) -> None:
+    rng = np.random.default_rng(seed)
+    b, s, n, t = 2, 3, 4, 5
+    scenes = rng.normal(size=(b, s, n, t, 2))
+    future = rng.normal(size=(b, n, t, 2))
+    mask = rng.random((b, n, t)) < 0.6
+    ade, fde, evaluated = metrics.displacement_errors(scenes, future, mask)
+    for bi in range(b):
+        for ni in range(n):
+            steps = [ti for ti in range(t) if mask[bi, ni, ti]]
+            assert evaluated[bi, ni] == bool(steps)
+            for si in range(s):
+                if not steps:
+                    assert math.isnan(ade[bi, si, ni]) and math.isnan(fde[bi, si, ni])
+                    continue
+                d = [math.dist(scenes[bi, si, ni, ti], future[bi, ni, ti]) for ti in steps]
+                assert ade[bi, si, ni] == pytest.approx(sum(d) / len(d))
+                assert fde[bi, si, ni] == pytest.approx(d[-1])
+
+
+def _ap_by_hand(p: list[float], rel: list[bool]) -> float:
+    """Area under the precision-recall curve with tied scores as one threshold (step-wise)."""
+    if not any(rel):
+        return 0.0
+    total = sum(rel)
+    ap, prev_recall = 0.0, 0.0
+    for thr in sorted(set(p), reverse=True):
+        chosen = [r for q, r in zip(p, rel, strict=True) if q >= thr]
+        recall = sum(chosen) / total
+        precision = sum(chosen) / len(chosen)
+        ap += (recall - prev_recall) * precision
+        prev_recall = recall
+    return ap
+
+
+@PROPS
+@given(
+    st.lists(st.tuples(st.sampled_from([0.05, 0.1, 0.2, 0.3, 0.35]), st.booleans()), min_size=1, max_size=7)
+)
+def test_average_precision_matches_the_pr_curve(cands) -> None:
+    p = [c[0] for c in cands]
+    rel = [c[1] for c in cands]
+    got = float(metrics.average_precision(np.array([p]), np.array([rel]))[0])
+    assert got == pytest.approx(_ap_by_hand(p, rel))
+    assert 0.0 <= got <= 1.0
+
+
+@PROPS
+@given(st.integers(0, 2**31 - 1), st.floats(0.5, 3.0))
+def test_scene_hits_are_every_evaluated_agent_within_the_threshold(seed, thr) -> None:
+    rng = np.random.default_rng(seed)
+    fde = rng.uniform(0, 4, size=(2, 3, 4))
+    evaluated = rng.random((2, 4)) < 0.7
+    hits = metrics.scene_hits(fde, evaluated, thr)
+    for bi in range(2):
+        for si in range(3):
+            agents = [fde[bi, si, ni] for ni in range(4) if evaluated[bi, ni]]
+            assert hits[bi, si] == (bool(agents) and all(f <= thr for f in agents))
