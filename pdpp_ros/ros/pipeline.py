@@ -24,26 +24,49 @@ import numpy as np
 import torch
 
 from pdpp_ros import geometry
-from pdpp_ros.ros.history import EgoState, HistoryConfig, TrackHistory, TrackRows, sanitize_tracks
+from pdpp_ros.config import setting
+from pdpp_ros.ros.history import (
+    EGO_LENGTH_M,
+    EGO_WIDTH_M,
+    EgoState,
+    HistoryConfig,
+    TrackHistory,
+    TrackRows,
+    sanitize_tracks,
+)
 from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, Sample, TiledMap, build_sample, collate
 
 
 @dataclass
 class PipelineConfig:
-    """What the node's parameters set on the prediction core (defaults: CONTRACT.md)."""
+    """What the node's parameters set on the prediction core (defaults: CONTRACT.md). Each
+    :func:`setting` is a node parameter of the same name (``ros.params`` reads them from here)."""
 
-    ego_id: int = 0
-    ego_length: float = 4.6
-    ego_width: float = 1.9
-    max_agents: int = 16  # ego included
-    radius_m: float = 30.0
-    max_rate_hz: float = 2.5
-    stale_timeout_s: float = 2.0
-    track_hold_s: float = 0.5  # a track older than this at the prediction stamp is not "current"
-    max_tracked: int = 256  # raw agents buffered per tracks message, nearest the ego first
-    min_ego_steps: int = 2  # valid ego grid steps before the first prediction
-    publish_scenes: int = 6  # scenes per intention in a Prediction (clipped at K_scene)
-    refine: bool = False  # apply the model's denoiser, when it has one
+    ego_id: int = setting(0, "Track id published for the ego in the scene rows.", 0, 2**32 - 1)
+    ego_length: float = setting(
+        EGO_LENGTH_M, "Ego length in metres (the odometry does not carry it).", 0.5, 30.0
+    )
+    ego_width: float = setting(EGO_WIDTH_M, "Ego width in metres.", 0.3, 10.0)
+    max_agents: int = setting(16, "Agents per prediction, the ego included (nearest first).", 1, 256)
+    radius_m: float = setting(
+        30.0, "Agents farther than this from the ego are left out (metres).", 1.0, 1000.0
+    )
+    max_rate_hz: float = setting(
+        2.5, "At most this many predictions per second of input stamps.", 0.05, 100.0
+    )
+    stale_timeout_s: float = setting(2.0, "Agents unseen this long are dropped (seconds).", 0.05, 600.0)
+    track_hold_s: float = setting(
+        0.5,
+        "A track's last row is carried forward (constant velocity) this long to the prediction stamp.",
+        0.0,
+        5.0,
+    )
+    max_tracked: int = setting(
+        256, "Raw agents buffered per tracks message, nearest the ego first.", 1, 100000
+    )
+    min_ego_steps: int = 2  # valid ego grid steps before the first prediction (not a parameter)
+    publish_scenes: int = setting(6, "Scenes published per intention (at most the model's K_scene).", 1, 64)
+    refine: bool = setting(False, "Apply the safety-guided denoiser at inference when the model has one.")
 
 
 @dataclass
