@@ -2,23 +2,10 @@
 
 import numpy as np
 import pytest
-import torch
+from model_support import tiny_model
 
 from pdpp_ros.evaluate import baselines as BL
-from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig, TokenizerConfig
-from pdpp_ros.model.pdpp import PDPP
 from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, build_sample, collate
-
-
-def tiny_model(seed: int = 0) -> PDPP:
-    torch.manual_seed(seed)
-    return PDPP.from_config(
-        ModelConfig(
-            encoder=EncoderConfig(hidden=16, agent_layers=1, map_layers=1, heads=2),
-            tokenizer=TokenizerConfig(mode_embed_dim=8, hidden=16),
-            predictor=PredictorConfig(token_dim=16, hidden=16, mode_feature_dim=8, selector_hidden=16),
-        )
-    )
 
 
 def straight_tracks(n: int, seed: int, steps: int = 20) -> AgentTracks:

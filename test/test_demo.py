@@ -18,8 +18,8 @@ from pdpp_ros.paths import shipped_file
 from pdpp_ros.ros import bags
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from node_support import save_tiny_model  # noqa: E402
 from shared_data import DLP_PARKING_MAP  # noqa: E402
-from test_node_helpers import save_tiny_model  # noqa: E402
 
 PARKING_MAP = DLP_PARKING_MAP
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_model import synthetic_samples
+from model_support import synthetic_samples
 
 from pdpp_ros.config import load_yaml, save_yaml
 from pdpp_ros.model.checkpoint import CheckpointError, load_checkpoint

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from test_node_helpers import REPO, Graph, NodeProcess, domain_id, save_tiny_model, sim_stream
+from node_support import REPO, Graph, NodeProcess, domain_id, save_tiny_model, sim_stream
 
 from pdpp_ros.ros import bags, convert
 from pdpp_ros.ros.history import EgoState, TrackRows

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from geometry_msgs.msg import Point
-from test_node_helpers import Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
+from node_support import Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
 from visualization_msgs.msg import Marker, MarkerArray
 
 from pdpp_ros.ros import bags, convert

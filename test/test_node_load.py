@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from test_node_helpers import Graph, NodeProcess, domain_id, straight_stream
+from node_support import Graph, NodeProcess, domain_id, straight_stream
 
 from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig
 from pdpp_ros.model.pdpp import PDPP

@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
-from test_node_helpers import save_tiny_model, straight_stream
+from node_support import save_tiny_model, straight_stream
 
 from pdpp_ros import geometry
 from pdpp_ros.ros import bags
@@ -17,19 +16,7 @@ from pdpp_ros.ros.history import EgoState, TrackRows
 from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
 from pdpp_ros.schema import MapPolylines, WorldFrame, build_sample, collate
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread: on the shared 2-core machine oversubscription costs 40x."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def model_path(tmp_path_factory) -> Path:
-    return save_tiny_model(tmp_path_factory.mktemp("model") / "tiny.pt")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def split(frame: WorldFrame) -> tuple[TrackRows, EgoState]:
@@ -67,9 +54,9 @@ def transform_frames(frames: list[WorldFrame], wm: MapPolylines, pose: np.ndarra
     return out, moved
 
 
-def test_prediction_contract_and_manual_inference(model_path: Path) -> None:
+def test_prediction_contract_and_manual_inference(tiny_model_path: Path) -> None:
     wm, frames = straight_stream(seconds=5.0, rate_hz=10.0, agents=6, seed=1)
-    pipe = Pipeline.load(model_path)
+    pipe = Pipeline.load(tiny_model_path)
     pipe.set_map(wm)
     snaps = feed(pipe, frames)
     pred = pipe.predict_snapshot(snaps[-1])
@@ -97,14 +84,14 @@ def test_prediction_contract_and_manual_inference(model_path: Path) -> None:
     assert rows["id"][0] == 0 and rows["intention"][-1] == i - 1 and rows["scene"][-1] == s - 1
 
 
-def test_rigid_motion_of_the_world_moves_the_prediction(model_path: Path) -> None:
+def test_rigid_motion_of_the_world_moves_the_prediction(tiny_model_path: Path) -> None:
     """The model is ego-centric: moving the whole world must move the prediction with it."""
     wm, frames = straight_stream(seconds=5.0, rate_hz=10.0, agents=5, seed=2)
     pose = np.array([120.0, -45.0, 2.1])
     moved, moved_map = transform_frames(frames, wm, pose)
     preds = []
     for fr, m in ((frames, wm), (moved, moved_map)):
-        pipe = Pipeline.load(model_path)
+        pipe = Pipeline.load(tiny_model_path)
         pipe.set_map(m)
         preds.append(pipe.predict_snapshot(feed(pipe, fr)[-1]))
     a, b = preds
@@ -114,9 +101,9 @@ def test_rigid_motion_of_the_world_moves_the_prediction(model_path: Path) -> Non
     np.testing.assert_allclose(b.scene_prob, a.scene_prob, atol=1e-5)
 
 
-def test_headings_follow_the_motion(model_path: Path) -> None:
+def test_headings_follow_the_motion(tiny_model_path: Path) -> None:
     wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=3, seed=3)
-    pipe = Pipeline.load(model_path)
+    pipe = Pipeline.load(tiny_model_path)
     pred = pipe.predict_snapshot(feed(pipe, frames)[-1])
     d = np.diff(pred.scenes, axis=-2)  # (I, S, N, T-1, 2)
     moving = np.hypot(d[..., 0], d[..., 1]) >= 0.05
@@ -126,9 +113,9 @@ def test_headings_follow_the_motion(model_path: Path) -> None:
     np.testing.assert_allclose(geometry.wrap_angle(got - want)[moving], 0.0, atol=1e-6)
 
 
-def test_rate_limit_on_stamps_and_time_jump(model_path: Path) -> None:
+def test_rate_limit_on_stamps_and_time_jump(tiny_model_path: Path) -> None:
     wm, frames = straight_stream(seconds=4.0, rate_hz=25.0, agents=2, seed=0)
-    pipe = Pipeline.load(model_path, PipelineConfig(max_rate_hz=2.5))
+    pipe = Pipeline.load(tiny_model_path, PipelineConfig(max_rate_hz=2.5))
     snaps = feed(pipe, frames)
     stamps = np.array([s.stamp for s in snaps])
     assert len(stamps) >= 8 and (np.diff(stamps) >= 0.4 - 1e-6).all() and (np.diff(stamps) < 0.45).all()
@@ -139,9 +126,9 @@ def test_rate_limit_on_stamps_and_time_jump(model_path: Path) -> None:
     assert again[0].tracks.mask[0].sum() == 2
 
 
-def test_query_uses_the_given_endpoints(model_path: Path) -> None:
+def test_query_uses_the_given_endpoints(tiny_model_path: Path) -> None:
     wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=4, seed=4)
-    pipe = Pipeline.load(model_path, PipelineConfig(publish_scenes=3))
+    pipe = Pipeline.load(tiny_model_path, PipelineConfig(publish_scenes=3))
     pipe.set_map(wm)
     feed(pipe, frames)
     ends = np.array([[10.0, 2.0], [3.0, -4.0]])
@@ -152,9 +139,9 @@ def test_query_uses_the_given_endpoints(model_path: Path) -> None:
     assert pred.stamp == frames[-1].stamp
 
 
-def test_limits_and_failures(model_path: Path) -> None:
+def test_limits_and_failures(tiny_model_path: Path) -> None:
     wm, frames = straight_stream(seconds=3.0, rate_hz=10.0, agents=12, seed=5)
-    pipe = Pipeline.load(model_path, PipelineConfig(max_agents=4, radius_m=1000.0, refine=True))
+    pipe = Pipeline.load(tiny_model_path, PipelineConfig(max_agents=4, radius_m=1000.0, refine=True))
     pred = pipe.predict_snapshot(feed(pipe, frames)[-1])
     assert pred.num_agents == 4 and not pred.refined  # no denoiser in this model: refine is skipped
     near = np.hypot(*(frames[-1].xy[1:] - frames[-1].xy[0]).T)
@@ -166,11 +153,11 @@ def test_limits_and_failures(model_path: Path) -> None:
         none.predict()
 
 
-def test_bag_replay_equals_direct_feed(model_path: Path, tmp_path: Path) -> None:
+def test_bag_replay_equals_direct_feed(tiny_model_path: Path, tmp_path: Path) -> None:
     """A bag written by write_input_bag and fed back event by event gives the same predictions."""
     wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=3, seed=6)
     data = bags.read_input_bag(bags.write_input_bag(tmp_path / "in", frames, wm))
-    pipe = Pipeline.load(model_path)
+    pipe = Pipeline.load(tiny_model_path)
     got = []
     for kind, stamp, payload in data.events:
         if kind == "map":
@@ -179,7 +166,7 @@ def test_bag_replay_equals_direct_feed(model_path: Path, tmp_path: Path) -> None
             pipe.update_tracks(stamp, payload)
         elif (snap := pipe.on_ego(stamp, payload)) is not None:
             got.append(pipe.predict_snapshot(snap))
-    ref = Pipeline.load(model_path)
+    ref = Pipeline.load(tiny_model_path)
     ref.set_map(wm)
     want = [ref.predict_snapshot(s) for s in feed(ref, frames)]
     assert len(got) == len(want) > 3
@@ -204,13 +191,13 @@ def test_refine_uses_the_models_denoiser(tmp_path: Path) -> None:
     np.testing.assert_allclose(refined.intent_xy, raw.intent_xy)  # the intentions are not refined
 
 
-def test_snapshot_ignores_inputs_newer_than_its_stamp(model_path: Path) -> None:
+def test_snapshot_ignores_inputs_newer_than_its_stamp(tiny_model_path: Path) -> None:
     """The node builds the snapshot in its inference thread, after more inputs may have come:
     the answer must equal the snapshot taken at the trigger. The tracker here lags the
     odometry by 0.05 s and reports no velocity, so holding its last row (correct) and
     interpolating towards a newer one (wrong) give different states."""
     wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=4, seed=8)
-    pipe = Pipeline.load(model_path)
+    pipe = Pipeline.load(tiny_model_path)
 
     def run(chunk: list[WorldFrame]) -> list:
         snaps = []
@@ -233,11 +220,11 @@ def test_snapshot_ignores_inputs_newer_than_its_stamp(model_path: Path) -> None:
         )
 
 
-def test_precut_map_prediction_equals_build_sample(model_path: Path) -> None:
-    from test_node_helpers import sim_stream
+def test_precut_map_prediction_equals_build_sample(tiny_model_path: Path) -> None:
+    from node_support import sim_stream
 
     wm, frames = sim_stream(seconds=4.0, rate_hz=10.0, seed=0)
-    pipe = Pipeline.load(model_path)
+    pipe = Pipeline.load(tiny_model_path)
     pipe.set_map(wm)
     snap = feed(pipe, frames)[-1]
     assert snap.tiles is not None and snap.tracks.ids.size > 1

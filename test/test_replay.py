@@ -15,8 +15,8 @@ from pdpp_ros.datasets.fixtures import FixtureAgent, write_dlp_scene
 from pdpp_ros.ros import bags, convert, replay
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from node_support import NodeProcess, domain_id, save_tiny_model  # noqa: E402
 from shared_data import DLP_PARKING_MAP  # noqa: E402
-from test_node_helpers import NodeProcess, domain_id, save_tiny_model  # noqa: E402
 
 PARKING_MAP = DLP_PARKING_MAP
 SECONDS = 6.0

@@ -1,6 +1,7 @@
-"""Shared pieces of the node tests: a simulated input stream, a tiny random checkpoint, the node
-as its own process, and a test-side rclpy graph (publishers for the inputs, subscribers for
-every output). Not a test module itself (it holds no tests)."""
+"""Helpers of the node, pipeline and replay tests (a helper module, no tests): a simulated input
+stream, a tiny random checkpoint, the node as its own process, and a test-side rclpy graph
+(publishers for the inputs, subscribers for every output). Fixtures built on them are in
+``conftest.py``."""
 
 from __future__ import annotations
 

@@ -1,0 +1,26 @@
+"""Fixtures shared by the test modules. Plain helpers live in ``node_support.py`` (node,
+pipeline and replay tests) and ``model_support.py`` (model, evaluation, baselines); pytest
+puts this folder on ``sys.path``, so test modules import them by name."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from node_support import save_tiny_model
+
+
+@pytest.fixture(scope="module")
+def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny random checkpoint (``node_support.save_tiny_model``), one per test module."""
+    return save_tiny_model(tmp_path_factory.mktemp("model") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for the module: on the shared 2-core machine oversubscription costs 40x."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
