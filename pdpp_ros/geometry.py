@@ -56,8 +56,8 @@ def heading_from_motion(xy: Array, initial_yaw: Array | float, min_step: float =
     """Headings along trajectories ``(..., T, 2)`` from the direction of motion.
 
     Where the displacement of a step is under ``min_step`` metres the last known heading is
-    kept (``initial_yaw`` before the first step), as CONTRACT.md's overlap metric asks.
-    Returns ``(..., T)``.
+    kept (``initial_yaw`` before the first step): CONTRACT.md v1's rule. The metrics and the
+    potentials follow v1.1's :func:`kinematic_headings`. Returns ``(..., T)``.
     """
     xy = np.asarray(xy, dtype=np.float64)
     prev = np.concatenate([xy[..., :1, :] * np.nan, xy[..., :-1, :]], axis=-2)
@@ -73,6 +73,41 @@ def heading_from_motion(xy: Array, initial_yaw: Array | float, min_step: float =
         last = np.where(moving, np.arctan2(d[..., 1], d[..., 0]), last)
         yaw[..., t] = last
     return yaw
+
+
+KAPPA_MAX = 0.4  # 1/m: the largest heading change per metre driven (CONTRACT.md v1.1)
+
+
+def kinematic_headings(
+    xy: Array, start_xy: Array, start_yaw: Array | float, kappa_max: float = KAPPA_MAX
+) -> Array:
+    """Headings of predicted vehicles along trajectories (CONTRACT.md v1.1, "Headings of
+    predicted vehicles").
+
+    ``xy (..., T, 2)`` are the future positions, ``start_xy (..., 2)`` and ``start_yaw (...)``
+    the current pose (psi_0). At each step the direction ``theta_t`` of the displacement
+    ``ds_t`` is taken modulo pi: of ``theta_t`` and ``theta_t + pi`` the one nearer
+    ``psi_{t-1}`` (so a reversing vehicle keeps its heading); ``psi_t`` moves from
+    ``psi_{t-1}`` towards it by at most ``kappa_max * |ds_t|``. A vehicle thus turns only as far
+    as it drives, and centimetre jitter turns it by centimetre-sized angles. Returns
+    ``psi_1 .. psi_T`` ``(..., T)`` in [-pi, pi).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    start = np.broadcast_to(np.asarray(start_xy, dtype=np.float64), xy.shape[:-2] + (2,))
+    prev = np.concatenate([start[..., None, :], xy[..., :-1, :]], axis=-2)
+    step = xy - prev
+    dist = np.hypot(step[..., 0], step[..., 1])
+    theta = np.arctan2(step[..., 1], step[..., 0])
+    psi = np.broadcast_to(np.asarray(start_yaw, dtype=np.float64), xy.shape[:-2]).copy()
+    out = np.empty(xy.shape[:-1])
+    for t in range(xy.shape[-2]):
+        delta = wrap_angle(theta[..., t] - psi)
+        # modulo pi, into [-pi/2, pi/2]: the nearer of theta and theta + pi
+        delta = np.where(delta > np.pi / 2, delta - np.pi, np.where(delta < -np.pi / 2, delta + np.pi, delta))
+        limit = kappa_max * dist[..., t]
+        psi = wrap_angle(psi + np.clip(delta, -limit, limit))
+        out[..., t] = psi
+    return out
 
 
 def box_corners(center: Array, yaw: Array, length: Array, width: Array) -> Array:

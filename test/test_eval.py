@@ -171,7 +171,7 @@ def test_pdpp_row_matches_per_sample_scoring(files):
         k = int(np.linalg.norm(wi["intent_xy"][0] - s.ego_endpoint, axis=-1).argmin())
         per.append(score_sample(wi["scenes"][0, k], wi["scene_prob"][0, k], s))
     for name in METRICS:
-        assert rows["pdpp"][name] == pytest.approx(np.mean([p[name] for p in per]), abs=1e-5), name
+        assert rows["pdpp"][name] == pytest.approx(np.nanmean([p[name] for p in per]), abs=1e-5), name
     assert rows["pdpp"]["samples"] == 6
 
 
@@ -294,7 +294,7 @@ def test_evaluate_on_simulated_parking_data():
     # an untrained model is worse than constant velocity on real motion
     assert result.rows["cv"]["minADE"] < result.rows["pdpp"]["minADE"]
     for row in list(result.rows.values()) + list(result.counterfactual.values()):
-        for name in METRICS:
-            assert np.isfinite(row[name]), name
+        for name in METRICS:  # mAP_hit has no value where no sample has a hit
+            assert np.isfinite(row[name]) or (name == "mAP_hit" and row["minMR"] == 1.0), name
         for name in ("minMR", "minOR", "mAP", "fMR", "fOR"):
             assert 0.0 <= row[name] <= 1.0

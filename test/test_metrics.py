@@ -219,9 +219,9 @@ def test_segment_box_test_matches_geometry_module():
     assert 0.1 < fast.mean() < 0.9  # both outcomes are exercised
 
 
-def test_headings_from_motion_and_last_known_heading():
+def test_parked_car_keeps_its_heading_under_jitter():
     """A parked car facing +y (current heading) and a pedestrian 2.1 m in front of its centre:
-    they overlap only with the current heading kept (the car barely moves)."""
+    1 cm of sideways jitter does not turn the car, so they still overlap."""
     ped_xy = np.tile([0.0, 2.1], (T, 1))
     parked = np.tile([0.0, 0.0], (T, 1)) + np.array([0.01, 0.0])  # moves 1 cm sideways once
     scenes = np.stack([parked, ped_xy])[None]
@@ -231,10 +231,101 @@ def test_headings_from_motion_and_last_known_heading():
     kw = dict(classes=[CAR, PED], sizes=[[4.0, 2.0], [0.0, 0.0]])
     assert score(scenes, [1.0], gt, cur=cur_up, **kw)["minOR"] == 1.0
     assert score(scenes, [1.0], gt, cur=cur_x, **kw)["minOR"] == 0.0
-    # a car driving +x from the current pose gets heading 0 although its current heading is +y
+    # a car driving +x from a current heading +y turns towards it by at most 0.4 rad per metre
     moving = line(0, 0, 1.0, 0)
     heads = M.predicted_headings(moving[None, None, None], cur_up[None, :1])
-    np.testing.assert_allclose(heads[0, 0, 0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(heads[0, 0, 0], [np.pi / 2 - 0.4, np.pi / 2 - 0.8, np.pi / 2 - 1.2, 0.0])
+
+
+def test_jittering_parked_car_beside_neighbours_does_not_overlap():
+    """Three 4.5 x 1.8 m cars parked side by side facing +y in 2.7 m slots; the middle one's
+    prediction jitters 5 cm sideways at every step. The v1 rule (face the motion above 5 cm)
+    turned it by 90 degrees into both neighbours; the kinematic rule by at most 0.4 rad/m times
+    the 0.3 m it jitters in all (0.02 rad a step, towards the x axis either way)."""
+    steps = 6
+    xs = np.array([-2.7, 0.0, 2.7])
+    scene = np.repeat(np.stack([xs, np.zeros(3)], -1)[:, None], steps, 1)  # (3, T, 2)
+    scene[1, :, 0] += 0.05 * (np.arange(steps) % 2 == 0)  # 5 cm right, back, right, ...
+    cur = current_of(np.stack([xs, np.zeros(3)], -1), np.full(3, np.pi / 2))
+    sizes = np.tile([4.5, 1.8], (3, 1))
+    args = (
+        np.full((1, 3), CAR),
+        sizes[None],
+        np.ones((1, 3), bool),
+        np.zeros((1, 0, 2, 2)),
+        np.zeros((1, 0, 2), bool),
+    )
+    kin = M.predicted_headings(scene[None, None], cur[None])
+    np.testing.assert_allclose(kin[0, 0, 1], np.pi / 2 - 0.02 * np.arange(1, steps + 1))
+    assert np.abs(kin[0, 0, [0, 2]] - np.pi / 2).max() == 0.0
+    assert not M.scene_overlaps(scene[None, None], kin, *args)[0, 0]
+    out = score([scene], [1.0], scene, cur=cur, sizes=sizes)
+    assert out["minOR"] == 0.0 and out["fOR"] == 0.0
+    # the v1 headings of the same motion do overlap: the test can tell the rules apart
+    path = np.concatenate([cur[:, None, :2], scene], 1)
+    v1 = geometry.heading_from_motion(path, np.full(3, np.pi / 2))[None, None, :, 1:]
+    assert M.scene_overlaps(scene[None, None], v1, *args)[0, 0]
+
+
+def test_car_really_turning_into_a_wall_overlaps():
+    """A car turns left 0.3 rad per 1 m step (within kappa_max) towards a wall at y = 3.2: its
+    heading follows the motion exactly, and the turned box reaches the wall at step 3, which an
+    unturned box at the same centres would not."""
+    turn = 0.3 * np.arange(1, 4)
+    path = np.cumsum(np.stack([np.cos(turn), np.sin(turn)], -1), 0)  # (3, 2)
+    cur = current_of([[0.0, 0.0]], [0.0])
+    heads = M.predicted_headings(path[None, None, None], cur[None])
+    np.testing.assert_allclose(heads[0, 0, 0], turn)
+    wall = np.array([[[-10.0, 3.2], [10.0, 3.2]]])
+    size = [[4.5, 1.8]]
+    out = score(
+        [path[None]], [1.0], path[None], cur=cur, sizes=size, hard=wall, hard_mask=np.ones((1, 2), bool)
+    )
+    assert out["minOR"] == 1.0
+    assert overlaps(path[2:], turn[2:], [CAR], size, wall, np.ones((1, 2), bool))
+    assert not overlaps(path[1:2], turn[1:2], [CAR], size, wall, np.ones((1, 2), bool))  # step 2: not yet
+    assert not overlaps(path[2:], [0.0], [CAR], size, wall, np.ones((1, 2), bool))
+
+
+def test_ground_truth_scene_keeps_recorded_headings_and_gaps():
+    """The recorded futures as one scene: zero error, mAP 1, the recorded yaw (not the motion's)
+    and no overlaps at steps an agent is not there."""
+    gt, cur = far_apart_case()
+    future = np.concatenate([gt, np.zeros((2, T, 1))], -1)
+    future[1, :, 1] = 1.0  # agent 1 drives along y = 1, 1 m beside agent 0 ...
+    future[1, :, 2] = 0.7  # ... recorded facing 0.7 rad: its box then reaches agent 0's
+    mask = np.ones((2, T), bool)
+    cur[1, :2] = [0.0, 1.0]
+    scenes, probs, heads, present = M.ground_truth_scenes(
+        future[None], mask[None], np.ones((1, 2), bool), cur[None]
+    )
+    assert scenes.shape == (1, 1, 2, T, 2) and probs.tolist() == [[1.0]]
+    np.testing.assert_allclose(heads[0, 0, 1], 0.7)
+    arrays = dict(
+        future=future[None],
+        future_mask=mask[None],
+        agent_mask=np.ones((1, 2), bool),
+        agent_class=np.full((1, 2), CAR),
+        agent_size=np.tile([4.0, 0.5], (1, 2, 1)),
+        current=cur[None],
+        map_hard=np.zeros((1, 0, 2, 2)),
+        map_hard_mask=np.zeros((1, 0, 2), bool),
+    )
+    out = M.score_batch(scenes, probs, **arrays, headings=heads, present=present)
+    assert out["minADE"][0] == 0.0 and out["mAP"][0] == 1.0 and out["mAP_hit"][0] == 1.0
+    assert out["minOR"][0] == 1.0  # recorded yaw 0.7: the boxes cross
+    assert M.score_batch(scenes, probs, **arrays)["minOR"][0] == 0.0  # kinematic: both face +x
+    # agent 1 seen at step 0 only, 5 m ahead of agent 0 on its line: held there, agent 0 would
+    # drive into it at step 2, but a step without ground truth takes no part
+    arrays["future"][0, 1, :, :] = [6.0, 0.0, 0.0]
+    arrays["future_mask"] = np.array([[[True] * T, [True] + [False] * (T - 1)]])
+    cur[1, :2] = [6.0, 0.0]
+    scenes, probs, heads, present = M.ground_truth_scenes(
+        arrays["future"], arrays["future_mask"], arrays["agent_mask"], cur[None]
+    )
+    np.testing.assert_allclose(scenes[0, 0, 1], np.tile([6.0, 0.0], (T, 1)))
+    assert M.score_batch(scenes, probs, **arrays, headings=heads, present=present)["minOR"][0] == 0.0
+    assert M.score_batch(scenes, probs, **arrays, headings=heads)["minOR"][0] == 1.0  # without it
 
 
 def test_overlap_over_time_and_scenes():
@@ -369,3 +460,22 @@ def test_vectorised_overlaps_match_brute_force():
         ref = brute_force_overlaps(scenes[k], yaw[k], classes[k], sizes[k], hard[k], hard_mask[k])
         np.testing.assert_array_equal(fast[k], ref)
     assert 0.2 < fast.mean() < 0.8, fast.mean()  # both outcomes are exercised
+
+
+def test_map_hit_averages_over_the_samples_with_a_hit():
+    """mAP counts a sample without any hit as 0; mAP_hit leaves it out (CONTRACT.md v1.1)."""
+    gt, cur = far_apart_case()
+    off = gt.copy()
+    off[1, -1, 1] += 3.0
+    ranked = score([gt, off, gt], [0.2, 0.5, 0.3], gt, cur=cur)  # ranking: miss, hit, hit
+    assert ranked["mAP"] == pytest.approx((1 / 2 + 2 / 3) / 2)
+    assert ranked["mAP_hit"] == ranked["mAP"]
+    missed = score([off, off], [0.6, 0.4], gt, cur=cur)
+    assert missed["mAP"] == 0.0 and np.isnan(missed["mAP_hit"])
+    acc = M.MetricAccumulator()
+    acc.add(ranked)
+    acc.add(missed)
+    summary = acc.summary()
+    assert summary["mAP"] == pytest.approx((1 / 2 + 2 / 3) / 4)
+    assert summary["mAP_hit"] == pytest.approx((1 / 2 + 2 / 3) / 2)
+    assert summary["samples"] == 2

@@ -22,10 +22,13 @@ Conventions where CONTRACT.md is silent (also in docs/RESULTS.md):
   precision-recall curve as scikit-learn's ``average_precision_score`` computes it), so it does
   not depend on the order of tied candidates; 0 when no candidate hits. Without ties it is the
   usual mean over relevant candidates of the precision at their rank.
+- mAP_hit (v1.1): the per-sample AP of the samples where some candidate hits (NaN for the
+  others, so the average runs over the samples with a hit); NaN for a row where none hits.
 - Overlap: all real agents take part (also those without ground truth: they are predicted and
-  physically there) at every predicted step. Headings come from the direction of motion, the
-  first step's from the move away from the current position; under ``min_heading_step_m``
-  (0.05 m) the last known heading is kept, starting from the current heading ``past[:, -1, 2:4]``.
+  physically there) at every predicted step, unless a ``present`` mask says otherwise (the
+  recorded futures, :func:`ground_truth_scenes`). Headings of predicted trajectories follow the
+  kinematic rule of v1.1 (:func:`pdpp_ros.geometry.kinematic_headings`, ``kappa_max`` 0.4 1/m)
+  from the current pose ``past[:, -1]``; recorded futures keep their recorded heading.
   Vehicles (every class but pedestrian) are oriented boxes of their size (``unknown_vehicle_size``
   when it is not positive); pedestrians are discs of diameter ``max(length, width)``, or
   ``pedestrian_diameter_m`` (0.5 m) when their size is 0. Touching counts as overlapping.
@@ -47,7 +50,7 @@ import numpy as np
 from pdpp_ros import geometry
 from pdpp_ros.schema import AgentClass
 
-METRICS = ("minADE", "minFDE", "minMR", "minOR", "mAP", "fADE", "fFDE", "fMR", "fOR")
+METRICS = ("minADE", "minFDE", "minMR", "minOR", "mAP", "mAP_hit", "fADE", "fFDE", "fMR", "fOR")
 EXTRA_METRICS = ("minADE_nonego", "minFDE_nonego")
 _EPS = 1e-9  # geometric tolerance: contacts within it count as touching
 
@@ -57,7 +60,9 @@ class MetricConfig:
     """Thresholds and shapes used by the metrics (CONTRACT.md values)."""
 
     miss_threshold_m: float = 2.0
-    min_heading_step_m: float = 0.05
+    kappa_max: float = geometry.KAPPA_MAX  # 1/m: headings turn at most this per metre driven
+    react_threshold_m: float = 0.5  # what-if: an agent reacts when max_t |r_t| exceeds this
+    hold_threshold_m: float = 0.1  # what-if: an agent holds when max_t |r_t| is under this
     pedestrian_diameter_m: float = 0.5
     unknown_vehicle_size: tuple[float, float] = (4.5, 1.8)  # [length, width] when not positive
 
@@ -128,18 +133,49 @@ def average_precision(probs: np.ndarray, relevant: np.ndarray) -> np.ndarray:
 # Overlaps
 
 
-def predicted_headings(scenes: np.ndarray, current: np.ndarray, min_step: float = 0.05) -> np.ndarray:
-    """Headings (B, S, N, T) of predicted trajectories from their direction of motion.
+def predicted_headings(
+    scenes: np.ndarray, current: np.ndarray, kappa_max: float = geometry.KAPPA_MAX
+) -> np.ndarray:
+    """Headings (B, S, N, T) of predicted trajectories by the kinematic rule of CONTRACT.md v1.1
+    (:func:`pdpp_ros.geometry.kinematic_headings`), starting from the current pose.
 
-    scenes (B, S, N, T, 2); current (B, N, 4+) [x, y, cos yaw, sin yaw]. The current pose is put
-    before the first step so that step's heading comes from the move away from it; steps that
-    move less than ``min_step`` keep the last known heading (the current one to start with).
+    scenes (B, S, N, T, 2); current (B, N, 4+) [x, y, cos yaw, sin yaw].
     """
     cur = np.asarray(current, np.float64)
-    start_xy = np.broadcast_to(cur[:, None, :, None, :2], scenes.shape[:3] + (1, 2))
+    start_xy = np.broadcast_to(cur[:, None, :, :2], scenes.shape[:3] + (2,))
     start_yaw = np.broadcast_to(np.arctan2(cur[:, None, :, 3], cur[:, None, :, 2]), scenes.shape[:3])
-    path = np.concatenate([start_xy, scenes], axis=-2)
-    return geometry.heading_from_motion(path, start_yaw, min_step)[..., 1:]
+    return geometry.kinematic_headings(scenes, start_xy, start_yaw, kappa_max)
+
+
+def ground_truth_scenes(
+    future: np.ndarray,
+    future_mask: np.ndarray,
+    agent_mask: np.ndarray,
+    current: np.ndarray,
+    kappa_max: float = geometry.KAPPA_MAX,
+    recorded_yaw: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The recorded futures as one scene of probability 1 (the ``ground_truth`` row).
+
+    future (B, N, T, 2+) [x, y, yaw, ...], future_mask (B, N, T), agent_mask (B, N), current
+    (B, N, 4+). Returns scenes (B, 1, N, T, 2), probs (B, 1), headings (B, 1, N, T) and present
+    (B, 1, N, T) for :func:`score_batch`. Headings are the recorded ones (``future[..., 2]``)
+    where the step is known and ``recorded_yaw`` (the data has them), else the kinematic rule;
+    a step without ground truth holds the last known position and takes no part in overlaps.
+    """
+    future = np.asarray(future, np.float64)
+    present = np.asarray(future_mask, bool) & np.asarray(agent_mask, bool)[..., None]
+    cur = np.asarray(current, np.float64)
+    xy = future[..., :2].copy()
+    last = cur[..., :2].copy()  # (B, N, 2)
+    for t in range(xy.shape[2]):  # hold the last known position over missing steps
+        last = np.where(present[:, :, t, None], xy[:, :, t], last)
+        xy[:, :, t] = last
+    scenes = xy[:, None]
+    headings = predicted_headings(scenes, cur, kappa_max)
+    if recorded_yaw and future.shape[-1] > 2:
+        headings = np.where(present[:, None], future[:, None, :, :, 2], headings)
+    return scenes, np.ones((xy.shape[0], 1)), headings, present[:, None]
 
 
 def _agent_shapes(
@@ -234,11 +270,13 @@ def scene_overlaps(
     map_hard: np.ndarray,
     map_hard_mask: np.ndarray,
     config: MetricConfig | None = None,
+    present: np.ndarray | None = None,
 ) -> np.ndarray:
     """overlap_k (B, S) bool: at some step two agents overlap or a vehicle touches a hard segment.
 
     scenes (B, S, N, T, 2), headings (B, S, N, T), agent_class / agent_mask (B, N), agent_size
-    (B, N, 2), map_hard (B, P, L, 2), map_hard_mask (B, P, L). Candidates are pruned twice by
+    (B, N, 2), map_hard (B, P, L, 2), map_hard_mask (B, P, L); ``present`` (B, S, N, T) (None: all
+    there) marks the steps an agent takes part in (recorded futures with gaps). Candidates are pruned twice by
     bounding boxes (a whole predicted trajectory, then one step) before the exact tests, so the
     cost follows the number of near pairs, not N^2 * P.
     """
@@ -266,6 +304,8 @@ def scene_overlaps(
             continue
         # Per step: centres within the sum of bounding radii.
         gap = np.linalg.norm(scenes[b, s, i] - scenes[b, s, j], axis=-1)  # (C, T)
+        if present is not None:
+            gap = np.where(present[b, s, i] & present[b, s, j], gap, np.inf)
         c, t = np.nonzero(gap <= (bound[b, i] + bound[b, j])[:, None] + _EPS)
         if not len(c):
             continue
@@ -300,6 +340,8 @@ def scene_overlaps(
             step_near = (
                 (centre - r <= seg_hi[b, q][:, None] + _EPS) & (seg_lo[b, q][:, None] <= centre + r + _EPS)
             ).all(-1)
+            if present is not None:
+                step_near &= present[b, s, i]
             c, t = np.nonzero(step_near)
             b, s, i, q = b[c], s[c], i[c], q[c]
             touching = segment_hits_box(
@@ -333,6 +375,8 @@ def score_batch(
     map_hard_mask: np.ndarray,
     config: MetricConfig | None = None,
     scene_mask: np.ndarray | None = None,
+    headings: np.ndarray | None = None,
+    present: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Every metric of every sample of a batch.
 
@@ -342,6 +386,9 @@ def score_batch(
     :data:`METRICS` and :data:`EXTRA_METRICS` plus ``scored`` (B,) bool (samples with ground truth);
     values of unscored samples are NaN. ``scene_mask`` (B, S) drops candidates that do not exist
     (e.g. probability 0 padding of a beam with too few combinations); at least one must remain.
+    ``headings`` (B, S, N, T) replace the kinematic headings of the scenes and ``present``
+    (B, S, N, T) limits the overlap test to the steps an agent is there: both for the recorded
+    futures (:func:`ground_truth_scenes`).
     """
     config = config or MetricConfig()
     scenes = np.asarray(scenes, np.float64)
@@ -379,9 +426,15 @@ def score_batch(
     ade_k = mean_over_agents(ade, evaluated)
     fde_k = mean_over_agents(fde, evaluated)
     hit = scene_hits(fde, evaluated, config.miss_threshold_m)
-    headings = predicted_headings(scenes, current, config.min_heading_step_m)
+    if headings is None:
+        headings = predicted_headings(scenes, current, config.kappa_max)
+    headings = np.asarray(headings, np.float64)
+    _check("headings", headings, scenes.shape[:4])
+    if present is not None:
+        present = np.asarray(present, bool)
+        _check("present", present, scenes.shape[:4])
     overlap = scene_overlaps(
-        scenes, headings, agent_class, agent_size, agent_mask, map_hard, map_hard_mask, config
+        scenes, headings, agent_class, agent_size, agent_mask, map_hard, map_hard_mask, config, present
     )
     # Absent candidates: never the best, never relevant, never the top scene.
     ade_k = np.where(scene_mask, ade_k, np.inf)
@@ -390,6 +443,7 @@ def score_batch(
     overlap = np.where(scene_mask, overlap, True)
     probs = np.where(scene_mask, probs, -np.inf)
     top = top_scene(probs)[:, None]
+    ap = average_precision(probs, hit)
 
     def at_top(x: np.ndarray) -> np.ndarray:
         return np.take_along_axis(x, top, -1)[:, 0].astype(np.float64)
@@ -402,7 +456,8 @@ def score_batch(
             "minFDE": fde_k.min(-1),
             "minMR": 1.0 - hit.any(-1),
             "minOR": overlap.all(-1).astype(np.float64),
-            "mAP": average_precision(probs, hit),
+            "mAP": ap,
+            "mAP_hit": np.where(hit.any(-1), ap, np.nan),
             "fADE": at_top(ade_k),
             "fFDE": at_top(fde_k),
             "fMR": 1.0 - at_top(hit),

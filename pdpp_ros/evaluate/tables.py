@@ -3,7 +3,12 @@ ablation ladders of Tables III-V (sections of settings, oracle metrics), as Mark
 aligned terminal text.
 
 Rows are ``(label, {metric: value})``; a metric a row lacks prints as ``-``. The best value of
-each column is bold in Markdown (lower is better except mAP), as in the paper.
+each column is bold in Markdown (lower is better except mAP and mAP_hit), as in the paper;
+reference rows (the recorded futures, ``ground_truth``) are not in the running.
+
+``mAP_hit`` (CONTRACT.md v1.1) sits beside ``mAP``: the mean AP over the samples where some
+candidate hits, the reading under which the paper's mAP (0.97 with minMR 0.23) is consistent, so
+it is the column to compare with the paper's mAP.
 """
 
 from __future__ import annotations
@@ -11,12 +16,25 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-ORACLE = ("minADE", "minFDE", "minMR", "minOR", "mAP")
+ORACLE = ("minADE", "minFDE", "minMR", "minOR", "mAP", "mAP_hit")
 FINAL = ("fADE", "fFDE", "fMR", "fOR")
 TABLE_I_GROUPS = (("oracle (min over K_scene)", ORACLE), ("final (top scene)", FINAL))
-LADDER_COLUMNS = ORACLE  # Tables III-V: minADE minFDE MR OR mAP
-CF_COLUMNS = ("minADE", "minFDE", "minADE_nonego", "minFDE_nonego", "minMR", "minOR", "mAP", "fFDE", "fOR")
-HIGHER_IS_BETTER = frozenset({"mAP"})
+LADDER_COLUMNS = ("minADE", "minFDE", "minMR", "minOR", "mAP")  # Tables III-V as in the paper
+CF_COLUMNS = (
+    "minADE",
+    "minFDE",
+    "minADE_nonego",
+    "minFDE_nonego",
+    "minMR",
+    "minOR",
+    "mAP",
+    "mAP_hit",
+    "fFDE",
+    "fOR",
+)
+HIGHER_IS_BETTER = frozenset({"mAP", "mAP_hit", "cos"})
+# Columns that describe the data or a baseline, not the predictor: never bold.
+NOT_RANKED = frozenset({"samples", "pairs", "reacting_pair_share", "reacting_agent_share", "RE0"})
 
 HEADERS = {
     "minADE": "minADE [m]",
@@ -24,6 +42,7 @@ HEADERS = {
     "minMR": "minMR",
     "minOR": "minOR",
     "mAP": "mAP",
+    "mAP_hit": "mAP_hit",
     "fADE": "f-ADE [m]",
     "fFDE": "f-FDE [m]",
     "fMR": "f-MR",
@@ -31,16 +50,31 @@ HEADERS = {
     "minADE_nonego": "others minADE [m]",
     "minFDE_nonego": "others minFDE [m]",
     "samples": "samples",
+    # what-if block (whatif_table)
+    "pairs": "pairs",
+    "reacting_pair_share": "reacting pairs",
+    "reacting_agent_share": "reacting agents",
+    "RE": "RE [m]",
+    "RE0": "RE0 [m]",
+    "RE_ratio": "RE/RE0",
+    "SS": "SS [m]",
+    "cos": "cos",
+    "cf_minADE_kcf": "cf minADE k_cf [m]",
+    "cf_minADE_kfac": "cf minADE k_fac [m]",
+    "cf_minADE_kcf_reacting": "reacting: k_cf [m]",
+    "cf_minADE_kfac_reacting": "reacting: k_fac [m]",
 }
 ROW_NAMES = {
     "cv": "Constant velocity",
     "parkdiffusion_dagger": "ParkDiffusion†",
     "pdpp": "ParkDiffusion++",
+    "ground_truth": "Ground truth (recorded futures)",
     "pdpp_cf_token": "ParkDiffusion++ (token nearest the alternative goal)",
     "pdpp_factual_token": "ParkDiffusion++ (factual token)",
     "pdpp_cf_query": "ParkDiffusion++ (alternative goal as query)",
 }
-TABLE_I_ORDER = ("cv", "parkdiffusion_dagger", "pdpp")
+TABLE_I_ORDER = ("cv", "parkdiffusion_dagger", "pdpp", "ground_truth")
+REFERENCE_ROWS = ("ground_truth",)  # shown for reading, never bold
 CF_ORDER = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
 
 Row = tuple[str, Mapping[str, float]]
@@ -54,10 +88,12 @@ def _cell(value: float | int | None, digits: int) -> str:
     return f"{value:.{digits}f}"
 
 
-def _best(rows: Sequence[Row], column: str, digits: int) -> str | None:
-    values = [r[1].get(column) for r in rows]
+def _best(
+    rows: Sequence[Row], column: str, digits: int, reference: frozenset[str] = frozenset()
+) -> str | None:
+    values = [r[1].get(column) for r in rows if r[0] not in reference]
     values = [round(float(v), digits) for v in values if v is not None and not math.isnan(float(v))]
-    if len(values) < 2 or column == "samples":
+    if len(values) < 2 or column in NOT_RANKED:
         return None
     best = max(values) if column in HIGHER_IS_BETTER else min(values)
     return f"{best:.{digits}f}"
@@ -72,25 +108,28 @@ def format_table(
     digits: int = 3,
     highlight: bool = True,
     sections: Mapping[int, str] | None = None,
+    reference: Sequence[str] = (),
 ) -> str:
     """A table of ``rows`` over ``columns`` (metric names; :data:`HEADERS` labels them).
 
     style: ``markdown`` (GitHub table, best values bold) or ``text`` (aligned, ``|`` between the
     column ``groups``, each group named on a line above). ``sections`` ``{row index: title}`` puts
-    a section line before that row (the ladders' "Capacity K_intent" blocks).
+    a section line before that row (the ladders' "Capacity K_intent" blocks). Rows labelled
+    in ``reference`` are never bold and do not set the best value.
     """
     if style not in ("markdown", "text"):
         raise ValueError(f"style must be 'markdown' or 'text', got {style!r}")
     columns = list(columns)
     sections = dict(sections or {})
     heads = [first_header] + [HEADERS.get(c, c) for c in columns]
-    best = {c: _best(rows, c, digits) for c in columns} if highlight else {}
+    ref = frozenset(reference)
+    best = {c: _best(rows, c, digits, ref) for c in columns} if highlight else {}
     body: list[list[str]] = []
     for label, values in rows:
         cells = [label]
         for c in columns:
             text = _cell(values.get(c), digits)
-            if style == "markdown" and best.get(c) is not None and text == best[c]:
+            if style == "markdown" and label not in ref and best.get(c) is not None and text == best[c]:
                 text = f"**{text}**"
             cells.append(text)
         body.append(cells)
@@ -155,12 +194,19 @@ def table_one(
     samples: bool = True,
     digits: int = 3,
 ) -> str:
-    """Table I: constant velocity, ParkDiffusion†, ParkDiffusion++ over oracle | final metrics."""
+    """Table I: constant velocity, ParkDiffusion†, ParkDiffusion++ (and the recorded futures,
+    ``ground_truth``, as a reference row) over oracle | final metrics."""
     columns = list(ORACLE + FINAL) + (["samples"] if samples else [])
     groups = list(TABLE_I_GROUPS) + ([("", ("samples",))] if samples else [])
+    labelled = named_rows(rows, TABLE_I_ORDER, names)
     return format_table(
-        named_rows(rows, TABLE_I_ORDER, names), columns, style=style, groups=groups, digits=digits
+        labelled, columns, style=style, groups=groups, digits=digits, reference=_reference(rows, names)
     )
+
+
+def _reference(rows: Mapping[str, object], names: Mapping[str, str] | None) -> list[str]:
+    labels = {**ROW_NAMES, **(names or {})}
+    return [labels.get(k, k) for k in REFERENCE_ROWS if k in rows]
 
 
 def counterfactual_table(
@@ -174,7 +220,7 @@ def counterfactual_table(
     groups = [
         ("all agents", ("minADE", "minFDE")),
         ("others", ("minADE_nonego", "minFDE_nonego")),
-        ("oracle", ("minMR", "minOR", "mAP")),
+        ("oracle", ("minMR", "minOR", "mAP", "mAP_hit")),
         ("final", ("fFDE", "fOR")),
         ("", ("samples",)),
     ]
@@ -203,3 +249,47 @@ def ladder_table(
             titles[len(rows)] = title
         rows.extend(block)
     return format_table(rows, columns, style=style, first_header=first_header, digits=digits, sections=titles)
+
+
+WHATIF_COLUMNS = (
+    "pairs",
+    "reacting_pair_share",
+    "reacting_agent_share",
+    "RE",
+    "RE0",
+    "RE_ratio",
+    "SS",
+    "cos",
+    "cf_minADE_kcf",
+    "cf_minADE_kfac",
+    "cf_minADE_kcf_reacting",
+    "cf_minADE_kfac_reacting",
+)
+
+
+def whatif_table(
+    rows: Mapping[str, Mapping[str, float]],
+    style: str = "markdown",
+    names: Mapping[str, str] | None = None,
+    digits: int = 3,
+) -> str:
+    """The what-if metrics (CONTRACT.md v1.1, :mod:`pdpp_ros.evaluate.whatif`), one row per
+    predictor ``{row: whatif block}``: the data's figures (pairs, shares of reacting pairs and
+    agents), the reaction error against predicting no reaction (RE, RE0, RE/RE0, lower is
+    better), the spurious shift of holding agents (SS), the direction (cos, higher is better) and
+    the non-ego minADE against the counterfactual future under k_cf and k_fac (all pairs, then
+    pairs with a reacting agent)."""
+    groups = [
+        ("data", WHATIF_COLUMNS[:3]),
+        ("reaction", WHATIF_COLUMNS[3:8]),
+        ("cf minADE, all pairs", WHATIF_COLUMNS[8:10]),
+        ("cf minADE, reacting pairs", WHATIF_COLUMNS[10:]),
+    ]
+    return format_table(
+        named_rows(rows, ("pdpp",), names),
+        WHATIF_COLUMNS,
+        style=style,
+        groups=groups,
+        digits=digits,
+        first_header="Method",
+    )

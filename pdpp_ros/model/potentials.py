@@ -5,8 +5,9 @@ Scenes are ego-frame joint futures ``Y (B, S, N, T, 2)`` (``S`` scenes per sampl
 geometry they are scored against (agent sizes, classes, current poses, ``hard`` map pieces)
 comes from a :class:`~pdpp_ros.schema.SceneBatch` through :class:`PotentialScene`.
 
-Headings of the predicted boxes follow the direction of motion (the last known heading when a
-step moves less than ``min_step_m``), as CONTRACT.md's overlap metric does; they are treated as
+Headings of the predicted boxes follow CONTRACT.md v1.1's kinematic rule (the motion direction
+modulo pi, turning at most ``kappa_max`` per metre driven), as the overlap metric does
+(``geometry.kinematic_headings``; :func:`motion_headings` is its torch twin); they are treated as
 constants (no gradient), so the gradients move positions only, which keeps guidance stable.
 """
 
@@ -48,7 +49,8 @@ class PotentialConfig:
     v_max: float = 8.0  # speeds above this (m/s) are penalised; parking-lot speeds are lower
     w_acc: float = 1.0  # acceleration term inside C_sm (relative to the speed hinge)
     default_size_m: float = 0.5  # boxes of agents with unknown size (pedestrian discs, CONTRACT)
-    min_step_m: float = 0.05
+    kappa_max: float = 0.4  # 1/m, the heading rule of CONTRACT.md v1.1 (as the metrics)
+    min_step_m: float = 0.05  # v1 heading rule, unused since v1.1; kept so v1 checkpoints load
 
     def enabled(self) -> dict[str, float]:
         """The switched-on terms and their weights."""
@@ -111,19 +113,29 @@ class PotentialScene:
         return PotentialScene(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
 
 
-def motion_headings(y: torch.Tensor, start_xy: torch.Tensor, start_yaw: torch.Tensor, min_step: float):
-    """Headings (..., T) from the direction of motion of ``y (..., T, 2)`` starting at
-    ``start_xy (..., 2)`` with heading ``start_yaw (...)``; no gradient (see the module doc)."""
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(angle + torch.pi, 2 * torch.pi) - torch.pi
+
+
+def motion_headings(y: torch.Tensor, start_xy: torch.Tensor, start_yaw: torch.Tensor, kappa_max: float):
+    """Headings (..., T) of ``y (..., T, 2)`` starting at ``start_xy (..., 2)`` with heading
+    ``start_yaw (...)`` by the kinematic rule of ``geometry.kinematic_headings`` (motion direction
+    modulo pi, at most ``kappa_max * |ds|`` of turn per step); no gradient (see the module doc)."""
     y = y.detach()
     prev = torch.cat([start_xy.detach()[..., None, :].expand_as(y[..., :1, :]), y[..., :-1, :]], dim=-2)
     step = y - prev
-    moving = step.norm(dim=-1) >= min_step
-    yaw_step = torch.atan2(step[..., 1], step[..., 0])
-    last = start_yaw.detach().expand(y.shape[:-2]).clone()
+    limit = kappa_max * step.norm(dim=-1)
+    theta = torch.atan2(step[..., 1], step[..., 0])
+    psi = start_yaw.detach().expand(y.shape[:-2]).clone()
+    half = torch.pi / 2
     out = []
     for t in range(y.shape[-2]):
-        last = torch.where(moving[..., t], yaw_step[..., t], last)
-        out.append(last)
+        delta = _wrap(theta[..., t] - psi)
+        delta = torch.where(
+            delta > half, delta - torch.pi, torch.where(delta < -half, delta + torch.pi, delta)
+        )
+        psi = _wrap(psi + torch.maximum(torch.minimum(delta, limit[..., t]), -limit[..., t]))
+        out.append(psi)
     return torch.stack(out, dim=-1)
 
 
@@ -137,7 +149,7 @@ def overlap_cost(y: torch.Tensor, scene: PotentialScene, cfg: PotentialConfig, m
     and agent pairs. Each box is covered by ``discs_per_agent`` discs along its heading."""
     b, s, n, t, _ = y.shape
     margin = cfg.ov_margin_m if margin is None else margin
-    yaw = motion_headings(y, _expand(scene.current_xy, s), _expand(scene.current_yaw, s), cfg.min_step_m)
+    yaw = motion_headings(y, _expand(scene.current_xy, s), _expand(scene.current_yaw, s), cfg.kappa_max)
     nd = cfg.discs_per_agent
     length, width = scene.agent_size[..., 0], scene.agent_size[..., 1]  # (B, N)
     seg = length / nd
@@ -201,7 +213,7 @@ def obstacle_cost(y: torch.Tensor, scene: PotentialScene, cfg: PotentialConfig, 
         if bi.numel() == 0:
             return y.new_zeros(b, s)
         near = dist[bi, qi].topk(k, dim=-1, largest=False).indices  # (C, k)
-    yaw = motion_headings(y, _expand(scene.current_xy, s), _expand(scene.current_yaw, s), cfg.min_step_m)
+    yaw = motion_headings(y, _expand(scene.current_xy, s), _expand(scene.current_yaw, s), cfg.kappa_max)
     yaw = yaw.reshape(b, -1)[bi, qi]  # (C,)
     sel = near  # (C, k)
     ok = segm[bi[:, None], sel]
