@@ -71,26 +71,18 @@ def straight_stream(
 def sim_stream(seconds: float, rate_hz: float, seed: int):
     """The simulator's parking lot (``pdpp_ros.sim.simulate_stream``): ``(MapPolylines, [WorldFrame])``.
 
-    The node tests are about the node: when the simulator (developed alongside in the same
-    tree) cannot produce a stream, they fall back to :func:`straight_stream` with a warning.
+    Some seeds give the ego no feasible plan (``RuntimeError``); the next seeds are as good a
+    parking lot. Any other simulator error propagates: a broken simulator fails the tests.
     """
-    import warnings
+    from pdpp_ros.sim import simulate_stream
 
-    try:
-        from pdpp_ros.sim import simulate_stream
-
-        # Some seeds give the ego no feasible plan; the next ones are as good a parking lot.
-        for attempt in range(5):
-            try:
-                return simulate_stream(seconds, seed + attempt, rate_hz=rate_hz)
-            except RuntimeError:
-                if attempt == 4:
-                    raise
-    except Exception as exc:
-        warnings.warn(
-            f"simulate_stream failed ({type(exc).__name__}: {exc}); using straight lines", stacklevel=2
-        )
-    return straight_stream(seconds=seconds, rate_hz=rate_hz, agents=8, seed=seed)
+    for attempt in range(5):
+        try:
+            return simulate_stream(seconds, seed + attempt, rate_hz=rate_hz)
+        except RuntimeError as exc:
+            if "no feasible plan" not in str(exc) or attempt == 4:
+                raise
+    raise AssertionError("unreachable")
 
 
 def save_tiny_model(path: Path, seed: int = 0, denoiser: bool = False) -> Path:
