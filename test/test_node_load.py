@@ -1,7 +1,11 @@
 """Inference never blocks the inputs: with a model slower than the trigger rate, every input is
 still taken at once, pending triggers are replaced (counted) instead of queueing, and the last
 prediction is for the newest trigger; a burst of planner queries queues up to the backlog and
-every query, answered or refused, gets a result with its own stamp."""
+every query, answered or refused, gets a result with its own stamp.
+
+No assertion depends on the machine's speed: the input rates are derived from the model time
+the node itself reports (``model_ms`` in diagnostics, measured in a warm-up), and every wait is
+event-driven with a generous timeout."""
 
 from __future__ import annotations
 
@@ -15,11 +19,13 @@ from pdpp_ros.ros import bags, convert
 from pdpp_ros.ros.history import EgoState
 
 N_FRAMES = 60
+HISTORY = 10  # odometry messages before the ego has 0.4 s of history (25 Hz): no trigger yet
+WARMUP = 3  # triggered predictions waited for one by one, to read the node's model time
 
 
 def slow_model(path):
     torch.manual_seed(0)
-    # Wide enough that one prediction (~50 ms on one idle core) outlasts several triggers.
+    # Wide (~50 ms a prediction on one idle core); the tests' rates follow its measured time.
     cfg = ModelConfig(
         encoder=EncoderConfig(hidden=256, agent_layers=4),
         predictor=PredictorConfig(hidden=512, interaction_layers=3, token_dim=128, selector_hidden=512),
@@ -36,6 +42,19 @@ def publish_frame(g: Graph, f):
     return odo
 
 
+def model_seconds(g: Graph) -> float:
+    """The node's own last model time (s), from diagnostics (NaN before a prediction)."""
+    status = g.last_status()
+    return float(status[1].get("model_ms", "nan")) / 1e3 if status else float("nan")
+
+
+def fresh_status(g: Graph, timeout: float = 30.0) -> dict[str, str]:
+    """The values of a diagnostics message sent after this call."""
+    seen = len(g.received["diag"])
+    assert g.spin_until(lambda: len(g.received["diag"]) > seen and g.last_status() is not None, timeout)
+    return g.last_status()[1]
+
+
 def test_slow_model_does_not_block_inputs(tmp_path) -> None:
     model = slow_model(tmp_path / "slow.pt")
     _, frames = straight_stream(seconds=N_FRAMES / 25.0, rate_hz=25.0, agents=12, seed=4)
@@ -46,34 +65,40 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
         try:
             assert g.wait_for_node(60.0), node.log()
             stamps = []
-            for f in frames:
-                odo = publish_frame(g, f)
-                stamps.append(convert.to_nsec(odo.header.stamp))
-                g.spin_for(0.04)  # 25 Hz wall clock, the stamps' rate: faster than the model
-            # All inputs are taken promptly although predictions are still running.
+            for k, f in enumerate(frames[: HISTORY + WARMUP]):
+                # Warm-up: one frame at a time, each trigger's prediction waited for.
+                stamps.append(convert.to_nsec(publish_frame(g, f).header.stamp))
+                want = k + 1 - HISTORY
+                assert g.spin_until(lambda w=want: len(g.received["whatif"]) >= w, 60.0), node.log()
+            assert g.spin_until(lambda: np.isfinite(model_seconds(g)), 30.0), g.last_status()
+            # Three triggers per prediction at the node's own model time: it cannot keep up on
+            # any machine (the period has a floor well inside what DDS and the executor carry).
+            period = max(model_seconds(g) / 3.0, 0.003)
+            for f in frames[HISTORY + WARMUP :]:
+                stamps.append(convert.to_nsec(publish_frame(g, f).header.stamp))
+                g.spin_for(period)
+            # Every input is taken although predictions are still running (keep-last 10: an
+            # executor blocked by inference would lose inputs, and these counts would stall).
             assert g.spin_until(
                 lambda: (
                     int(g.last_status()[1].get("received_ego", 0)) == len(frames)
                     and int(g.last_status()[1].get("received_tracks", 0)) == len(frames)
                 ),
-                3.0,
+                60.0,
             ), {k: v for k, v in g.last_status()[1].items() if k.startswith(("received", "pred", "trig"))}
-            _, values = g.last_status()
-            assert int(values["predictions"]) < len(frames) - 10, values  # they did not keep up
             # Settle: the newest trigger is the one predicted last; nothing queued behind it.
-            g.spin_until(
+            assert g.spin_until(
                 lambda: (
                     g.received["whatif"]
                     and convert.to_nsec(g.received["whatif"][-1].header.stamp) == stamps[-1]
                 ),
-                20.0,
-            )
-            g.spin_for(0.5)
-            _, values = g.last_status()
+                60.0,
+            ), node.log()
+            values = fresh_status(g)
             assert convert.to_nsec(g.received["whatif"][-1].header.stamp) == stamps[-1]
-            triggered = len(frames) - 10  # every odometry once the ego has 0.4 s of history
+            triggered = len(frames) - HISTORY  # every odometry once the ego has 0.4 s of history
             replaced, predicted = int(values["triggers_replaced"]), int(values["predictions"])
-            assert replaced > 0 and predicted == len(g.received["whatif"])
+            assert replaced > 0 and predicted == len(g.received["whatif"])  # it did not keep up
             assert replaced + predicted == triggered, values
             got = [convert.to_nsec(m.header.stamp) for m in g.received["whatif"]]
             assert (np.diff(got) > 0).all() and set(got) <= set(stamps)
@@ -91,16 +116,20 @@ def test_query_burst_queues_up_to_the_backlog_and_answers_every_query(tmp_path) 
         g = Graph(dom)
         try:
             assert g.wait_for_node(60.0), node.log()
-            for f in frames:  # history for the queries; at most one triggered prediction
+            for f in frames:  # history for the queries; one triggered prediction (max_rate_hz)
                 publish_frame(g, f)
                 g.spin_for(0.01)
-            g.spin_for(0.5)
+            # That prediction gives the node's own model time.
+            assert g.spin_until(lambda: np.isfinite(model_seconds(g)), 60.0), node.log()
             ego = frames[-1].xy[frames[-1].ego_row]
-            burst = 25  # far more than QUERY_BACKLOG, far faster than the model answers
+            burst = 25  # far more than QUERY_BACKLOG
+            # The whole burst within about half a prediction, so the model answers at most one
+            # or two while it arrives; a floor on the spacing keeps DDS (keep-last 10) dropping none.
+            spacing = max(min(0.005, model_seconds(g) / (2 * burst)), 0.0005)
             for k in range(burst):
                 q = convert.endpoints_to_poses(float(1000 + k), "map", ego + np.array([[5.0 + k, 0.0]]))
                 g.pub_query.publish(q)
-                g.spin_for(0.005)  # within the topic's keep-last-10 QoS: DDS drops none
+                g.spin_for(spacing)
 
             def settled() -> bool:  # a result for every query the node took (a starved CPU may
                 # let DDS overwrite a few in the node's keep-last-10 reader: those never arrive)
@@ -108,10 +137,9 @@ def test_query_burst_queues_up_to_the_backlog_and_answers_every_query(tmp_path) 
                 taken = int(status[1].get("received_queries", -1)) if status else -1
                 return taken == len(g.received["query_result"]) > 0
 
-            g.spin_for(0.5)
-            assert g.spin_until(settled, 30.0), (len(g.received["query_result"]), g.last_status())
-            g.spin_for(0.3)
-            _, values = g.last_status()
+            assert g.spin_until(settled, 60.0), (len(g.received["query_result"]), g.last_status())
+            values = fresh_status(g)
+            assert settled(), values  # nothing arrived after the count settled
             results = {m.header.stamp.sec: m.width for m in g.received["query_result"]}
             assert len(results) == len(g.received["query_result"]) >= burst - 5, values
             assert set(results) <= set(range(1000, 1000 + burst))  # each with its own query's stamp
