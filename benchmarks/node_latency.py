@@ -139,8 +139,7 @@ def run_node_benchmark(
     from sensor_msgs.msg import PointCloud2
     from visualization_msgs.msg import MarkerArray
 
-    from pdpp_ros.ros import bags, convert
-    from pdpp_ros.ros.history import EgoState
+    from pdpp_ros.ros import convert
     from pdpp_ros.ros.node import LATCHED_1, RELIABLE_10
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
@@ -205,9 +204,8 @@ def run_node_benchmark(
             now = time.time()
             f = frame_at(now - t_start)
             stamp = convert.time_msg(now)
-            e = f.ego_row
-            rows = bags._frame_rows(f)
-            ego = EgoState(*f.xy[e], f.yaw[e], *f.velocity[e])
+            rows = f.others()
+            ego = f.ego_state()
             pub_tracks.publish(convert.tracks_to_cloud(stamp, "map", rows))
             pub_ego.publish(convert.ego_to_odometry(stamp, "map", "base_link", ego))
             fed.append((convert.to_sec(stamp), rows, ego))

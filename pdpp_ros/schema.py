@@ -24,6 +24,7 @@ import torch
 
 from pdpp_ros import geometry
 from pdpp_ros.config import from_dict, to_dict
+from pdpp_ros.frames import WorldFrame  # noqa: F401 (re-exported: frames are world data too)
 
 SCHEMA_VERSION = 1
 STATE_DIM = 8  # x, y, cos(yaw), sin(yaw), vx, vy, ax, ay
@@ -133,26 +134,6 @@ class AgentTracks:
                 raise ValueError(f"AgentTracks.{name} has shape {getattr(self, name).shape}, want {shape}")
         if not 0 <= self.current < t:
             raise ValueError(f"AgentTracks.current={self.current} outside 0..{t - 1}")
-
-
-@dataclass
-class WorldFrame:
-    """Everything observed at one instant, in the world frame (one row per agent, ego included).
-
-    Produced by the simulator's continuous runs and the DLP/inD readers at the data's own rate
-    (25 Hz); written to bags (tracks + ego odometry) and rebuilt from them.
-    stamp: seconds; ids (N,) int64; classes (N,) int64; xy (N, 2); yaw (N,); velocity (N, 2)
-    world-frame; sizes (N, 2) [length, width]; ego_row: the ego's row.
-    """
-
-    stamp: float
-    ids: np.ndarray
-    classes: np.ndarray
-    xy: np.ndarray
-    yaw: np.ndarray
-    velocity: np.ndarray
-    sizes: np.ndarray
-    ego_row: int
 
 
 @dataclass

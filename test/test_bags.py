@@ -147,7 +147,8 @@ def test_read_input_bag_roundtrip(bag: Path) -> None:
     assert data.ego_id == 0 and data.ego_size == (4.7, 1.95) and data.world_frame == "map"
     assert data.frame_ids == {"map"}
     _assert_frames_equal(data.frames(), make_frames())
-    assert [k for k, _, _ in data.events[:3]] == ["map", "tracks", "ego"]
+    assert [type(e) for e in data.events[:3]] == [bags.MapEvent, bags.TracksEvent, bags.EgoEvent]
+    assert data.events[1].rows.ids.tolist() == data.tracks[0][1].ids.tolist()
     assert len(data.world_map.soft) == 2 and len(data.world_map.hard) == 1
     np.testing.assert_allclose(data.world_map.hard[0], WORLD_MAP.hard[0])
 

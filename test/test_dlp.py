@@ -301,15 +301,15 @@ def test_bag_inputs_give_the_node_the_training_sample(dlp_root: Path, tmp_path: 
     )
     t_bag = inp.ego[frame][0]  # the bag's stamp of that frame
     pipeline = Pipeline(None, PipelineConfig(ego_length=inp.ego_size[0], ego_width=inp.ego_size[1]))
-    for kind, stamp, payload in inp.events:
-        if stamp > t_bag + 1e-6:
+    for event in inp.events:
+        if event.stamp > t_bag + 1e-6:
             break
-        if kind == "tracks":
-            pipeline.update_tracks(stamp, payload)
-        elif kind == "map":
-            pipeline.set_map(payload)
+        if isinstance(event, bags.TracksEvent):
+            pipeline.update_tracks(event.stamp, event.rows)
+        elif isinstance(event, bags.MapEvent):
+            pipeline.set_map(event.world_map)
         else:
-            pipeline.update_ego(stamp, payload)
+            pipeline.update_ego(event.stamp, event.ego)
     live = pipeline.sample(pipeline.snapshot(t_bag))
     assert live.agent_id[0] == 0 and np.array_equal(live.agent_id[1:], train.agent_id[1:])
     assert np.array_equal(live.agent_class, train.agent_class)

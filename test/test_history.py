@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from pdpp_ros.frames import WorldFrame
 from pdpp_ros.ros.history import (
     REASON_BAD_CLASS,
     REASON_DUPLICATE,
@@ -179,3 +180,18 @@ def test_max_tracked_keeps_nearest_to_ego() -> None:
     h.add_ego(0.4, EgoState(0, 0, 0, 0, 0))
     tr = h.tracks_at(0.4, radius_m=5.0, max_agents=4)
     assert list(tr.ids) == [0, 1000, 999, 998]
+
+
+def test_world_frame_splits_into_the_two_inputs_and_joins_back() -> None:
+    """One set of columns: a frame is its ego state (odometry) plus the other rows (tracks)."""
+    others = rows([7, 9], [[1.0, 2.0], [3.0, -4.0]], yaw=[0.1, -2.0], vel=[[1.0, 0.0], [0.0, -1.0]])
+    ego = EgoState(5.0, 6.0, 0.5, 1.5, -0.5)
+    frame = WorldFrame.join(3.0, ego, others, ego_id=0, ego_class=1, ego_size=(4.6, 1.9))
+    assert frame.ids.tolist() == [0, 7, 9] and frame.ego_row == 0 and frame.stamp == 3.0
+    assert frame.ego_state() == ego and frame.sizes[0].tolist() == [4.6, 1.9]
+    back = frame.others()
+    assert type(back) is TrackRows
+    for name in ("ids", "classes", "xy", "yaw", "velocity", "sizes"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(others, name))
+    alone = WorldFrame.join(1.0, ego, TrackRows.empty(), 0, 1, (4.6, 1.9))
+    assert len(alone.others()) == 0 and bool(alone)  # a frame is truthy even with no other agents

@@ -11,7 +11,7 @@ import pytest
 import torch
 from node_support import REPO, Graph, NodeProcess, domain_id, save_tiny_model, sim_stream
 
-from pdpp_ros.ros import bags, convert
+from pdpp_ros.ros import convert
 from pdpp_ros.ros.history import EgoState, TrackRows
 from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
 
@@ -50,9 +50,8 @@ def with_ego_row(rows: TrackRows, ego: EgoState) -> TrackRows:
 
 
 def frame_inputs(frame):
-    e = frame.ego_row
-    ego = EgoState(*frame.xy[e], frame.yaw[e], *frame.velocity[e])
-    return with_ego_row(bags._frame_rows(frame), ego), ego
+    ego = frame.ego_state()
+    return with_ego_row(frame.others(), ego), ego
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ from geometry_msgs.msg import Point
 from node_support import Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
 from visualization_msgs.msg import Marker, MarkerArray
 
-from pdpp_ros.ros import bags, convert
-from pdpp_ros.ros.history import EgoState, TrackRows
+from pdpp_ros.ros import convert
+from pdpp_ros.ros.history import TrackRows
 
 
 class Feeder:
@@ -20,10 +20,7 @@ class Feeder:
         self.g, self.frames, self.i = graph, frames, 0
 
     def ego(self, frame, frame_id: str = "map"):
-        e = frame.ego_row
-        return convert.ego_to_odometry(
-            frame.stamp, frame_id, "base_link", EgoState(*frame.xy[e], frame.yaw[e], *frame.velocity[e])
-        )
+        return convert.ego_to_odometry(frame.stamp, frame_id, "base_link", frame.ego_state())
 
     def next_frame(self):
         f = self.frames[self.i]
@@ -34,7 +31,7 @@ class Feeder:
         for _ in range(n):
             f = self.next_frame()
             if tracks:
-                self.g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", bags._frame_rows(f)))
+                self.g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", f.others()))
                 self.g.spin_for(0.02)
             self.g.pub_ego.publish(self.ego(f))
             self.g.spin_for(0.04)

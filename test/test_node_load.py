@@ -15,8 +15,7 @@ from node_support import Graph, NodeProcess, domain_id, straight_stream
 
 from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig
 from pdpp_ros.model.pdpp import PDPP
-from pdpp_ros.ros import bags, convert
-from pdpp_ros.ros.history import EgoState
+from pdpp_ros.ros import convert
 
 N_FRAMES = 60
 HISTORY = 10  # odometry messages before the ego has 0.4 s of history (25 Hz): no trigger yet
@@ -35,9 +34,8 @@ def slow_model(path):
 
 def publish_frame(g: Graph, f):
     """The frame's tracks, then its ego odometry (returned), as a tracker and odometry would."""
-    e = f.ego_row
-    g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", bags._frame_rows(f)))
-    odo = convert.ego_to_odometry(f.stamp, "map", "base_link", EgoState(*f.xy[e], f.yaw[e], *f.velocity[e]))
+    g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", f.others()))
+    odo = convert.ego_to_odometry(f.stamp, "map", "base_link", f.ego_state())
     g.pub_ego.publish(odo)
     return odo
 

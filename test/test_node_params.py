@@ -11,8 +11,7 @@ import pytest
 import yaml
 from node_support import PREDICTOR, REPO, Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
 
-from pdpp_ros.ros import bags, convert
-from pdpp_ros.ros.history import EgoState
+from pdpp_ros.ros import convert
 from pdpp_ros.ros.node import main
 from pdpp_ros.ros.params import SPEC_BY_NAME, SPECS, NodeParams, validate
 from pdpp_ros.ros.pipeline import PipelineConfig
@@ -117,10 +116,9 @@ def get_params(graph: Graph, names: list[str]) -> list:
 
 def feed(graph: Graph, frames) -> None:
     for f in frames:
-        graph.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", bags._frame_rows(f)))
+        graph.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", f.others()))
         graph.spin_for(0.02)
-        e = f.ego_row
-        ego = EgoState(*f.xy[e], f.yaw[e], *f.velocity[e])
+        ego = f.ego_state()
         graph.pub_ego.publish(convert.ego_to_odometry(f.stamp, "map", "base_link", ego))
         graph.spin_for(0.04)
 

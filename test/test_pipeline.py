@@ -20,8 +20,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def split(frame: WorldFrame) -> tuple[TrackRows, EgoState]:
-    e = frame.ego_row
-    return bags._frame_rows(frame), EgoState(*frame.xy[e], frame.yaw[e], *frame.velocity[e])
+    return frame.others(), frame.ego_state()
 
 
 def feed(pipe: Pipeline, frames: list[WorldFrame]) -> list:
@@ -159,12 +158,12 @@ def test_bag_replay_equals_direct_feed(tiny_model_path: Path, tmp_path: Path) ->
     data = bags.read_input_bag(bags.write_input_bag(tmp_path / "in", frames, wm))
     pipe = Pipeline.load(tiny_model_path)
     got = []
-    for kind, stamp, payload in data.events:
-        if kind == "map":
-            pipe.set_map(payload)
-        elif kind == "tracks":
-            pipe.update_tracks(stamp, payload)
-        elif (snap := pipe.on_ego(stamp, payload)) is not None:
+    for event in data.events:
+        if isinstance(event, bags.MapEvent):
+            pipe.set_map(event.world_map)
+        elif isinstance(event, bags.TracksEvent):
+            pipe.update_tracks(event.stamp, event.rows)
+        elif (snap := pipe.on_ego(event.stamp, event.ego)) is not None:
             got.append(pipe.predict_snapshot(snap))
     ref = Pipeline.load(tiny_model_path)
     ref.set_map(wm)

@@ -20,7 +20,6 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -129,18 +128,6 @@ def write_bag(
     return path
 
 
-def _frame_rows(frame: WorldFrame) -> TrackRows:
-    others = np.arange(len(frame.ids)) != frame.ego_row
-    return TrackRows(
-        ids=np.asarray(frame.ids)[others],
-        classes=np.asarray(frame.classes)[others],
-        xy=np.asarray(frame.xy, np.float64)[others],
-        yaw=np.asarray(frame.yaw, np.float64)[others],
-        velocity=np.asarray(frame.velocity, np.float64)[others],
-        sizes=np.asarray(frame.sizes, np.float64)[others],
-    )
-
-
 def write_input_bag(
     path: str | Path,
     frames: Iterable[WorldFrame],
@@ -173,13 +160,7 @@ def write_input_bag(
         prev: WorldFrame | None = None
         for frame in _chain(first, frames):
             e = frame.ego_row
-            state = EgoState(
-                float(frame.xy[e][0]),
-                float(frame.xy[e][1]),
-                float(frame.yaw[e]),
-                float(frame.velocity[e][0]),
-                float(frame.velocity[e][1]),
-            )
+            state = frame.ego_state()
             rate = 0.0
             if prev is not None and frame.stamp > prev.stamp:
                 dyaw = math.remainder(float(frame.yaw[e]) - float(prev.yaw[prev.ego_row]), 2 * math.pi)
@@ -187,7 +168,7 @@ def write_input_bag(
             yield (
                 TRACKS_TOPIC,
                 frame.stamp,
-                convert.tracks_to_cloud(frame.stamp, world_frame, _frame_rows(frame)),
+                convert.tracks_to_cloud(frame.stamp, world_frame, frame.others()),
             )
             yield (
                 EGO_TOPIC,
@@ -281,19 +262,47 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[
         reader.close()
 
 
+@dataclass(frozen=True)
+class TracksEvent:
+    """A tracks message: the other agents' rows at ``stamp`` (header stamp, seconds)."""
+
+    stamp: float
+    rows: TrackRows
+
+
+@dataclass(frozen=True)
+class EgoEvent:
+    """An ego odometry message at ``stamp``."""
+
+    stamp: float
+    ego: EgoState
+
+
+@dataclass(frozen=True)
+class MapEvent:
+    """A map message (log time: MarkerArray has no header)."""
+
+    stamp: float
+    world_map: MapPolylines
+
+
+InputEvent = TracksEvent | EgoEvent | MapEvent
+
+
 @dataclass
 class InputBag:
     """The inputs of a bag as arrays, in log-time order per stream.
 
     tracks: [(stamp s, TrackRows)]; ego: [(stamp s, EgoState)]; maps: [(stamp s, MapPolylines)]
-    (the last one is ``world_map``); ``events`` interleaves all three as ``(kind, stamp,
-    payload)`` with kind ``tracks`` / ``ego`` / ``map`` in bag order (what a live node sees).
+    (the last one is ``world_map``); ``events`` interleaves all three as :data:`InputEvent` s
+    (:class:`TracksEvent`, :class:`EgoEvent`, :class:`MapEvent`) in bag order (what a live
+    node sees).
     """
 
     tracks: list[tuple[float, TrackRows]] = field(default_factory=list)
     ego: list[tuple[float, EgoState]] = field(default_factory=list)
     maps: list[tuple[float, MapPolylines]] = field(default_factory=list)
-    events: list[tuple[str, float, Any]] = field(default_factory=list)
+    events: list[InputEvent] = field(default_factory=list)
     frame_ids: set[str] = field(default_factory=set)
     ego_id: int = 0
     ego_class: int = int(AgentClass.CAR)
@@ -307,24 +316,11 @@ class InputBag:
     def frames(self) -> list[WorldFrame]:
         """:class:`WorldFrame` s (ego first) where a tracks message and an ego odometry share a stamp."""
         ego_at = {round(t * 1e9): e for t, e in self.ego}
-        out = []
-        for t, rows in self.tracks:
-            e = ego_at.get(round(t * 1e9))
-            if e is None:
-                continue
-            out.append(
-                WorldFrame(
-                    stamp=t,
-                    ids=np.concatenate([[self.ego_id], rows.ids]).astype(np.int64),
-                    classes=np.concatenate([[self.ego_class], rows.classes]).astype(np.int64),
-                    xy=np.vstack([[e.x, e.y], rows.xy]),
-                    yaw=np.concatenate([[e.yaw], rows.yaw]),
-                    velocity=np.vstack([[e.vx, e.vy], rows.velocity]),
-                    sizes=np.vstack([list(self.ego_size), rows.sizes]),
-                    ego_row=0,
-                )
-            )
-        return out
+        return [
+            WorldFrame.join(t, ego_at[key], rows, self.ego_id, self.ego_class, self.ego_size)
+            for t, rows in self.tracks
+            if (key := round(t * 1e9)) in ego_at
+        ]
 
 
 def read_input_bag(path: str | Path, ego_id: int | None = None, require_map: bool = False) -> InputBag:
@@ -363,15 +359,15 @@ def read_input_bag(path: str | Path, ego_id: int | None = None, require_map: boo
             if m.topic == TRACKS_TOPIC:
                 rows = convert.cloud_to_tracks(m.msg)
                 out.tracks.append((t, rows))
-                out.events.append(("tracks", t, rows))
+                out.events.append(TracksEvent(t, rows))
             elif m.topic == EGO_TOPIC:
                 e = convert.odometry_to_ego(m.msg)
                 out.ego.append((t, e))
-                out.events.append(("ego", t, e))
+                out.events.append(EgoEvent(t, e))
             else:
                 wm = convert.markers_to_map(m.msg, out.world_frame).world_map
                 out.maps.append((t, wm))
-                out.events.append(("map", t, wm))
+                out.events.append(MapEvent(t, wm))
         except convert.ConvertError as exc:
             raise BagError(f"{path}: {m.topic} at {t:.3f} s: {exc}") from exc
     return out

@@ -1,7 +1,8 @@
 """Live track buffers: raw inputs at any rate -> :class:`schema.AgentTracks` on the model's grid.
 
 Plain Python (no ROS): the node and ``pdpp-replay`` feed it the rows that ``convert.py`` pulls
-out of messages. Per agent it keeps the recent raw states; :meth:`TrackHistory.tracks_at`
+out of messages (:class:`~pdpp_ros.frames.TrackRows`, :class:`~pdpp_ros.frames.EgoState`,
+importable from here too). Per agent it keeps the recent raw states; :meth:`TrackHistory.tracks_at`
 resamples them to the 0.4 s grid ending at a stamp (linear interpolation, yaw along the short
 arc), masks the steps an agent was not observed, drops agents unseen for ``stale_timeout_s``,
 and a backwards jump of the stamps (bag loop, sim reset) clears every buffer.
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pdpp_ros import geometry
+from pdpp_ros.frames import EgoState, TrackRows
 from pdpp_ros.schema import AgentClass, AgentTracks
 
 # Reasons counted by :func:`sanitize_tracks` and :class:`TrackHistory` (diagnostics keys).
@@ -30,55 +32,6 @@ REASON_EGO_NONFINITE = "ego_nonfinite"
 # The ego's footprint when nobody says otherwise (odometry does not carry it; CONTRACT.md).
 EGO_LENGTH_M = 4.6
 EGO_WIDTH_M = 1.9
-
-
-@dataclass
-class TrackRows:
-    """One tracks message as arrays (``N`` rows, world frame).
-
-    ids (N,) int64; classes (N,) int64; xy (N, 2); yaw (N,); velocity (N, 2); sizes (N, 2)
-    [length, width]; all float arrays float64.
-    """
-
-    ids: np.ndarray
-    classes: np.ndarray
-    xy: np.ndarray
-    yaw: np.ndarray
-    velocity: np.ndarray
-    sizes: np.ndarray
-
-    def __len__(self) -> int:
-        return int(len(self.ids))
-
-    def take(self, rows: np.ndarray) -> TrackRows:
-        """The rows selected by an index or boolean array."""
-        return TrackRows(
-            self.ids[rows],
-            self.classes[rows],
-            self.xy[rows],
-            self.yaw[rows],
-            self.velocity[rows],
-            self.sizes[rows],
-        )
-
-    @staticmethod
-    def empty() -> TrackRows:
-        z = np.zeros
-        return TrackRows(z(0, np.int64), z(0, np.int64), z((0, 2)), z(0), z((0, 2)), z((0, 2)))
-
-
-@dataclass
-class EgoState:
-    """The ego at one instant, world frame: position, heading and world-frame velocity."""
-
-    x: float
-    y: float
-    yaw: float
-    vx: float
-    vy: float
-
-    def is_finite(self) -> bool:
-        return bool(np.isfinite([self.x, self.y, self.yaw, self.vx, self.vy]).all())
 
 
 def sanitize_tracks(rows: TrackRows, ego_id: int) -> tuple[TrackRows, Counter]:

@@ -268,14 +268,14 @@ def run_offline(
     run = OfflineRun()
     t0 = time.perf_counter()
     bar = tqdm(inp.events, desc="replay", unit="msg", disable=not progress, dynamic_ncols=True)
-    for kind, stamp, payload in bar:
+    for event in bar:
         run.events += 1
-        if kind == "tracks":
-            pipeline.update_tracks(stamp, payload)
-        elif kind == "map":
-            pipeline.set_map(payload)
+        if isinstance(event, bags.TracksEvent):
+            pipeline.update_tracks(event.stamp, event.rows)
+        elif isinstance(event, bags.MapEvent):
+            pipeline.set_map(event.world_map)
         else:
-            snap = pipeline.on_ego(stamp, payload)
+            snap = pipeline.on_ego(event.stamp, event.ego)
             if snap is not None:
                 pred = pipeline.predict_snapshot(snap)
                 run.model_s += pred.model_ms * 1e-3
@@ -302,16 +302,16 @@ def snapshots_at(
     wanted = {round(s * 1e9) for s in stamps}
     pipeline = Pipeline(None, config)
     out: dict[int, Snapshot] = {}
-    for kind, stamp, payload in inp.events:
-        if kind == "tracks":
-            pipeline.update_tracks(stamp, payload)
-        elif kind == "map":
-            pipeline.set_map(payload)
+    for event in inp.events:
+        if isinstance(event, bags.TracksEvent):
+            pipeline.update_tracks(event.stamp, event.rows)
+        elif isinstance(event, bags.MapEvent):
+            pipeline.set_map(event.world_map)
         else:
-            pipeline.update_ego(stamp, payload)
-            key = round(stamp * 1e9)
+            pipeline.update_ego(event.stamp, event.ego)
+            key = round(event.stamp * 1e9)
             if key in wanted:
-                snap = pipeline.snapshot(stamp)
+                snap = pipeline.snapshot(event.stamp)
                 if snap is not None:
                     out[key] = snap
     return out, pipeline
