@@ -76,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     from pdpp_ros.model.config import ModelConfig
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.paths import default_model_path
-    from pdpp_ros.ros import bags, replay
+    from pdpp_ros.ros import bags, replay, replay_score
+    from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
 
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="pdpp_replay_bench_"))
@@ -98,20 +99,19 @@ def main(argv: list[str] | None = None) -> int:
         else:
             label = str(model_path)
         inp = bags.read_input_bag(bag)
-        config = replay.PipelineConfig(ego_length=inp.ego_size[0], ego_width=inp.ego_size[1])
-        pipeline = replay.Pipeline.load(model_path, config)
+        config = PipelineConfig(ego_length=inp.ego_size[0], ego_width=inp.ego_size[1])
+        pipeline = Pipeline.load(model_path, config)
         replay.run_offline(inp, pipeline, progress=False)  # warm-up (allocator, lazy inits)
         # Without output messages: the node's own cost when nobody subscribes to the markers.
-        pipeline = replay.Pipeline.load(model_path, config)
+        pipeline = Pipeline.load(model_path, config)
         bare = replay.run_offline(inp, pipeline, progress=False)
-        pipeline = replay.Pipeline.load(model_path, config)
+        pipeline = Pipeline.load(model_path, config)
         run = replay.run_offline(inp, pipeline, progress=True, world_frame="map")  # outputs built too
         agents = [p.num_agents for _, p in run.pairs]
-        gt = replay.GroundTruth.from_input_bag(inp)
+        gt = replay_score.GroundTruth.from_input_bag(inp)
         t0 = time.perf_counter()
-        scored = [
-            replay.score_prediction(p, s, gt, pipeline.data_config, pipeline.sample) for s, p in run.pairs
-        ]
+        scored = replay_score.scorable(run.pairs, gt, pipeline.data_config, pipeline.sample)
+        replay_score.summarise(scored, pipeline.data_config)
         score_s = time.perf_counter() - t0
         n = len(run.pairs)
         rate = n / run.wall_s
@@ -131,10 +131,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  without building output messages: {nb / bare.wall_s:.1f} predictions/s, "
             f"{100 * (1 - bare.model_s / bare.wall_s):.1f}% of the time outside the model"
         )
-        print(
-            f"scoring (gt, top1, cv): {1e3 * score_s / n:.1f} ms per prediction, "
-            f"{sum(s is not None for s in scored)} scored"
-        )
+        print(f"scoring (gt, top1, cv): {1e3 * score_s / n:.1f} ms per prediction, {len(scored)} scored")
         print(f"goal >= 20 predictions/s with 16 agents: {'met' if rate >= 20 else 'NOT met'}")
         return 0
     finally:

@@ -1,5 +1,6 @@
 """pdpp-replay on a real bag written from a DLP scene in the exact JSON layout, with a real
-(tiny, randomly initialised) checkpoint: outputs, scores, determinism, bad bags, live = offline."""
+(tiny, randomly initialised) checkpoint: outputs, scores (= pdpp-eval on the same samples),
+determinism, bad bags, live = offline."""
 
 from __future__ import annotations
 
@@ -10,9 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pdpp_ros import geometry
 from pdpp_ros.datasets import cli as data_cli
 from pdpp_ros.datasets.fixtures import FixtureAgent, write_dlp_scene
-from pdpp_ros.ros import bags, convert, replay
+from pdpp_ros.evaluate.evaluation import EvalConfig, evaluate
+from pdpp_ros.evaluate.scoring import intention_index
+from pdpp_ros.model.pdpp import load_model
+from pdpp_ros.ros import bags, convert, outputs, replay, replay_score
+from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
+from pdpp_ros.schema import build_sample
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from node_support import NodeProcess, domain_id, save_tiny_model  # noqa: E402
@@ -76,7 +83,7 @@ def test_offline_replay_outputs_and_scores(setup: dict[str, Path], capsys: pytes
     assert rc == 0
     assert "Constant velocity" in printed and "predictions/s" in printed
     topics = bags.bag_topics(out)
-    assert topics == replay.OUTPUT_TOPICS
+    assert topics == outputs.OUTPUT_TOPICS
     # A prediction per 0.4 s (max_rate_hz 2.5) once the ego has 2 grid steps: at 0.4, 0.8, ... 5.6 s.
     whatif = _whatif(out)
     assert len(whatif) == 14
@@ -90,7 +97,7 @@ def test_offline_replay_outputs_and_scores(setup: dict[str, Path], capsys: pytes
     report = json.loads((report_dir / "report.json").read_text())
     assert set(report) == {"gt", "top1", "cv", "meta"}
     for block in ("gt", "top1", "cv"):
-        assert set(report[block]) == set(replay.REPORT_KEYS)
+        assert set(report[block]) == set(replay_score.REPORT_KEYS)
         # Scored: predictions whose ego has its full 4 s future in the bag (0.4 .. 1.6 s, and 1.96 s
         # is the last frame): 4 of 14.
         assert report[block]["samples"] == 4
@@ -109,26 +116,82 @@ def test_offline_replay_outputs_and_scores(setup: dict[str, Path], capsys: pytes
 
 def test_scoring_uses_the_gt_token_and_the_recorded_future(setup: dict[str, Path]) -> None:
     inp = bags.read_input_bag(setup["bag"])
-    pipeline = replay.Pipeline.load(setup["model"], replay.PipelineConfig(ego_length=4.7, ego_width=2.0))
+    pipeline = Pipeline.load(setup["model"], PipelineConfig(ego_length=4.7, ego_width=2.0))
     run = replay.run_offline(inp, pipeline, progress=False)
-    gt = replay.GroundTruth.from_input_bag(inp)
-    snap, pred = run.pairs[0]
-    scored = replay.score_prediction(pred, snap, gt, pipeline.data_config)
-    assert scored is not None
+    gt = replay_score.GroundTruth.from_input_bag(inp)
+    scored = replay_score.scorable(run.pairs, gt, pipeline.data_config, pipeline.sample)
+    first = scored[0]
+    assert first.pred is run.pairs[0][1]
     # The ego's recorded future: 2 m/s along +x from its current pose, in the ego frame.
-    assert np.allclose(scored.sample.future[0, :, 0], 0.8 * np.arange(1, 11), atol=1e-3)
-    assert np.allclose(scored.sample.future[0, :, 1], 0.0, atol=1e-3)
-    end = scored.sample.to_world(scored.sample.future[0, -1, :2])
-    assert scored.gt_intention == int(np.linalg.norm(pred.intent_xy - end, axis=-1).argmin())
+    assert np.allclose(first.sample.future[0, :, 0], 0.8 * np.arange(1, 11), atol=1e-3)
+    assert np.allclose(first.sample.future[0, :, 1], 0.0, atol=1e-3)
+    # The gt token is the one nearest the recorded ego endpoint (picked in one place).
+    end = first.sample.to_world(first.sample.future[0, -1, :2])
+    local = replay_score.local_whatif(first.pred, first.sample.origin)
+    k = intention_index(local["intent_xy"], first.sample.future[None, 0, -1, :2], "gt")[0]
+    assert k == int(np.linalg.norm(first.pred.intent_xy - end, axis=-1).argmin())
     # The last predictions have no complete ego future: not scored.
-    assert replay.score_prediction(run.pairs[-1][1], run.pairs[-1][0], gt, pipeline.data_config) is None
+    assert len(scored) == 4 and scored[-1].pred is run.pairs[3][1]
+
+
+def _independent_samples(inp: bags.InputBag, stamps: list[float], data) -> list:
+    """The samples the model saw at ``stamps``, cut by ``build_sample`` from a model-free
+    pipeline's snapshots, with the recorded future looked up in the bag's frames (25 Hz: every
+    0.4 s step is a frame; no interpolation), keeping those whose ego future is complete."""
+    at = {round(f.stamp * 1e4): f for f in inp.frames()}  # 0.1 ms keys
+    pipe = Pipeline(None, PipelineConfig(ego_length=4.7, ego_width=2.0))
+    want, snaps = {round(t * 1e9) for t in stamps}, {}
+    for event in inp.events:
+        if isinstance(event, bags.TracksEvent):
+            pipe.update_tracks(event.stamp, event.rows)
+        elif isinstance(event, bags.MapEvent):
+            pipe.set_map(event.world_map)
+        else:
+            pipe.update_ego(event.stamp, event.ego)
+            if round(event.stamp * 1e9) in want:
+                snaps[round(event.stamp * 1e9)] = pipe.snapshot(event.stamp)
+    samples = []
+    for key in sorted(snaps):
+        snap = snaps[key]
+        s = build_sample(snap.tracks, 0, snap.world_map, data, source="test", time=snap.stamp)
+        for step in range(data.future_steps):
+            frame = at.get(round((snap.stamp + (step + 1) * data.dt) * 1e4))
+            rows = {} if frame is None else {int(a): r for r, a in enumerate(frame.ids)}
+            for n, agent in enumerate(s.agent_id.tolist()):
+                if agent in rows:
+                    s.future[n, step, :2] = geometry.to_local(frame.xy[rows[agent]], s.origin)
+                    s.future_mask[n, step] = True
+        if s.future_mask[0].all():
+            samples.append(s)
+    return samples
+
+
+def test_replay_scores_equal_pdpp_eval_on_the_same_samples(setup: dict[str, Path]) -> None:
+    """The report's gt / top1 / cv blocks are what pdpp-eval's scorer gives on the same samples
+    (built here independently of the replay), the model run by the eval loop itself."""
+    rc, out, report_dir = _run(setup, "vs_eval", "--figures", "0")
+    assert rc == 0
+    report = json.loads((report_dir / "report.json").read_text())
+    inp = bags.read_input_bag(setup["bag"])
+    model = load_model(setup["model"])
+    whatif = bags.read_bag(out, topics=["/pdpp/output/whatif"])
+    stamps = sorted(convert.to_sec(m.msg.header.stamp) for m in whatif)  # as the inputs' stamps
+    samples = _independent_samples(inp, stamps, Pipeline(model, PipelineConfig()).data_config)
+    assert len(samples) == report["meta"]["scored"] == 4
+    cfg = EvalConfig(intention="gt", extra_intentions=("top1",), batch_size=1, counterfactual=False)
+    result = evaluate(model, samples, cfg, progress=False)
+    expected = {"gt": result.rows["pdpp"], "top1": result.also["top1"]["pdpp"], "cv": result.rows["cv"]}
+    for block, row in expected.items():
+        for name in replay_score.REPORT_KEYS:
+            assert report[block][name] == pytest.approx(row[name], abs=1e-6, nan_ok=True), (block, name)
+    assert report["gt"] != report["top1"]  # the two intentions are told apart
 
 
 def test_offline_replay_is_deterministic(setup: dict[str, Path]) -> None:
     rc1, out1, _ = _run(setup, "det1", "--figures", "0")
     rc2, out2, _ = _run(setup, "det2", "--figures", "0", "--no-markers")
     assert rc1 == rc2 == 0
-    assert set(bags.bag_topics(out2)) == set(replay.OUTPUT_TOPICS) - {"/pdpp/output/markers"}
+    assert set(bags.bag_topics(out2)) == set(outputs.OUTPUT_TOPICS) - {"/pdpp/output/markers"}
     a, b = _whatif(out1), _whatif(out2)
     assert a.keys() == b.keys()
     for k in a:
@@ -216,4 +279,4 @@ def test_realtime_replay_matches_offline(setup: dict[str, Path], monkeypatch: py
         assert np.allclose(rows["scene_prob"], ref["scene_prob"], atol=1e-5)
     report = json.loads((live_report / "report.json").read_text())
     assert report["meta"]["mode"] == "realtime" and report["cv"]["minADE"] == pytest.approx(0.0, abs=1e-3)
-    assert set(bags.bag_topics(live_bag)) == set(replay.OUTPUT_TOPICS)
+    assert set(bags.bag_topics(live_bag)) == set(outputs.OUTPUT_TOPICS)

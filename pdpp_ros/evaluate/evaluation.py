@@ -1,7 +1,8 @@
-"""Batch-level evaluation loops shared by ``pdpp-eval``, the ablations and the replay.
+"""Batch-level evaluation loops of ``pdpp-eval`` and the ablations.
 
 One pass over a dataset runs :meth:`PDPP.predict` once per batch (all Stage 1 tokens, with
-marginals) and scores, per sample, the model and the two baselines under the chosen intention:
+marginals) and scores, per sample, the model and the two baselines under the chosen intention
+with :class:`pdpp_ros.evaluate.scoring.FactualScorer` (the scorer ``pdpp-replay`` uses too):
 
 - ``gt``: the Stage 1 token nearest the true ego endpoint (``SceneBatch.ego_endpoint()``);
 - ``top1``: the most likely token (index 0).
@@ -35,19 +36,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from pdpp_ros.evaluate.baselines import constant_velocity_scenes, parkdiffusion_dagger
-from pdpp_ros.evaluate.metrics import (  # noqa: F401  (score_scenes/score_sample re-exported for the replay)
-    METRICS,
-    MetricAccumulator,
-    MetricConfig,
-    score_batch,
-    score_sample,
-    score_scenes,
+from pdpp_ros.evaluate.baselines import parkdiffusion_dagger
+from pdpp_ros.evaluate.metrics import MetricAccumulator, MetricConfig
+from pdpp_ros.evaluate.scoring import (
+    INTENTIONS,
+    FactualScorer,
+    intention_index,
+    nearest_intention,
+    score_rows,
 )
 from pdpp_ros.schema import Sample, SceneBatch, collate
 
-INTENTIONS = ("gt", "top1")
-FACTUAL_ROWS = ("cv", "parkdiffusion_dagger", "pdpp")
 CF_ROWS = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
 
 
@@ -113,8 +112,10 @@ def _clean(rows: dict[str, dict[str, float]]) -> dict[str, dict[str, float | int
 
 
 def batch_arrays(batch: SceneBatch) -> dict[str, np.ndarray]:
-    """The ground-truth arrays :func:`score_batch` takes, from a batch (numpy, CPU)."""
+    """The ground-truth arrays the scorer takes, from a batch (numpy, CPU): what
+    :func:`score_batch` takes, and ``past`` (the constant-velocity baseline's input)."""
     return {
+        "past": batch.past.cpu().numpy(),
         "future": batch.future.cpu().numpy(),
         "future_mask": batch.future_mask.cpu().numpy(),
         "agent_mask": batch.agent_mask.cpu().numpy(),
@@ -129,21 +130,6 @@ def batch_arrays(batch: SceneBatch) -> dict[str, np.ndarray]:
 def take(arrays: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
     """The same arrays for the given batch rows (e.g. one row per counterfactual pair)."""
     return {k: v[rows] for k, v in arrays.items()}
-
-
-def nearest_intention(intent_xy: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Index of the intention nearest each point: intent_xy (B, I, 2), points (B, K, 2) -> (B, K)."""
-    d = np.linalg.norm(np.asarray(intent_xy)[:, None] - np.asarray(points)[:, :, None], axis=-1)
-    return d.argmin(-1)
-
-
-def intention_index(intent_xy: np.ndarray, ego_endpoint: np.ndarray, intention: str) -> np.ndarray:
-    """(B,) the evaluated intention: ``gt`` nearest the true ego endpoint (B, 2), ``top1`` = 0."""
-    if intention == "gt":
-        return nearest_intention(intent_xy, np.asarray(ego_endpoint)[:, None])[:, 0]
-    if intention == "top1":
-        return np.zeros(len(intent_xy), np.int64)
-    raise ValueError(f"intention must be one of {INTENTIONS}, got {intention!r}")
 
 
 def reacting_pairs(
@@ -209,7 +195,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
     dt = _data_dt(model, dataset)
     steps = int(model.config.data.future_steps)
     mcfg = config.metrics
-    accs = {intent: {name: MetricAccumulator() for name in FACTUAL_ROWS} for intent in intentions}
+    factual = FactualScorer(intentions, steps, dt, mcfg, seed=config.seed)
     cf_names = [name for name in CF_ROWS if name != "pdpp_cf_query" or config.cf_query]
     cf_acc = {name: MetricAccumulator() for name in cf_names}
     react_acc = {name: MetricAccumulator() for name in cf_names}
@@ -223,32 +209,13 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
     for idx, batch in bar:
         arrays = batch_arrays(batch)
         wi = model.predict(batch, refine=config.refine, return_marginals=True).numpy()
-        rows = np.arange(len(idx))
         n_scene = wi["scenes"].shape[2]
         ego_end = batch.ego_endpoint().cpu().numpy()
 
         def score(scenes: np.ndarray, probs: np.ndarray, arr: dict[str, np.ndarray], **over: np.ndarray):
-            mask = probs > 0  # absent beam candidates carry probability 0
-            return score_batch(scenes, probs, **{**arr, **over}, config=mcfg, scene_mask=mask)
+            return score_rows(scenes, probs, arr, mcfg, **over)
 
-        cv_scenes, cv_probs = constant_velocity_scenes(
-            batch.past.cpu().numpy(), arrays["agent_mask"], steps, dt
-        )
-        cv_scores = score(cv_scenes, cv_probs, arrays)
-        for intent in intentions:
-            acc = accs[intent]
-            chosen = intention_index(wi["intent_xy"], ego_end, intent)
-            acc["pdpp"].add(score(wi["scenes"][rows, chosen], wi["scene_prob"][rows, chosen], arrays))
-            acc["cv"].add(cv_scores)  # blind to the intention
-            pd_scenes, pd_probs = parkdiffusion_dagger(
-                wi["marginals"][rows, chosen],
-                wi["marginal_prob"][rows, chosen],
-                arrays["agent_mask"],
-                n_scene,
-                seed=config.seed,
-                sample_ids=idx,
-            )
-            acc["parkdiffusion_dagger"].add(score(pd_scenes, pd_probs, arrays))
+        cv_scenes, cv_probs = factual.add(wi, arrays, ego_end, sample_ids=idx)
         complete = np.flatnonzero((arrays["future_mask"] | ~arrays["agent_mask"][..., None]).all((1, 2)))
         if complete.size:
             part = take(arrays, complete)
@@ -269,7 +236,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             "future": batch.cf_future.cpu().numpy()[b, k],
             "future_mask": batch.cf_future_mask.cpu().numpy()[b, k],
         }
-        factual = intention_index(wi["intent_xy"], ego_end, "gt")
+        factual_tok = intention_index(wi["intent_xy"], ego_end, "gt")
         cf_tok = nearest_intention(wi["intent_xy"], goals)[b, k]
         reacting = reacting_pairs(
             arrays["future"][b],
@@ -287,7 +254,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
         add("pdpp_cf_token", score(wi["scenes"][b, cf_tok], wi["scene_prob"][b, cf_tok], pair, **cf_over))
         add(
             "pdpp_factual_token",
-            score(wi["scenes"][b, factual[b]], wi["scene_prob"][b, factual[b]], pair, **cf_over),
+            score(wi["scenes"][b, factual_tok[b]], wi["scene_prob"][b, factual_tok[b]], pair, **cf_over),
         )
         add("cv", score(cv_scenes[b], cv_probs[b], pair, **cf_over))
         # One stream per goal so the draws for different goals of a sample are independent.
@@ -305,7 +272,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             query = torch.from_numpy(np.where(valid[..., None], goals, 0.0).astype(np.float32))
             wq = model.predict(batch, intents=query, refine=config.refine).numpy()
             add("pdpp_cf_query", score(wq["scenes"][b, k], wq["scene_prob"][b, k], pair, **cf_over))
-    summaries = {intent: {name: a.summary() for name, a in accs[intent].items()} for intent in intentions}
+    summaries = factual.rows()
     rows_out = summaries[config.intention]
     cf_out = {name: a.summary() for name, a in cf_acc.items()} if seen_cf else None
     any_reacting = any(a.samples for a in react_acc.values())

@@ -3,18 +3,20 @@
 Offline (default): the bag's inputs go, in bag order, through the node's prediction core
 (:class:`pdpp_ros.ros.pipeline.Pipeline`: history -> ``build_sample`` -> ``PDPP.predict`` ->
 world frame), as fast as the model allows: no DDS, deterministic. Every prediction is written
-to the output bag as the node would publish it (``/pdpp/output/{intentions,whatif,markers,
-diagnostics}``, built by :mod:`pdpp_ros.ros.convert`).
+to the output bag as the node would publish it: the recorded rows of the output table
+(:mod:`pdpp_ros.ros.outputs`, ``/pdpp/output/<key>``), built by the node's own
+:func:`outputs.prediction_messages`.
 
-``--realtime``: the bag's input messages are published on the live topics of a running
-``pdpp-predictor`` (``/pdpp_predictor/input/...``) with their original timing, and what the node
-publishes is recorded into the output bag and scored the same way.
+``--realtime`` (:mod:`pdpp_ros.ros.live`): the bag's input messages are published on the live
+topics of a running ``pdpp-predictor`` (``/pdpp_predictor/input/...``) with their original
+timing, and what the node publishes is recorded into the output bag and scored the same way.
 
-Scoring (both modes): each prediction's agents are looked up in the bag's recorded future
-(the ego in its odometry, the others in the tracks, linearly interpolated at the 0.4 s steps)
-and scored with :mod:`pdpp_ros.evaluate.metrics` under the ``gt`` intention (the token nearest
-the true ego endpoint) and the ``top1`` intention; a constant-velocity baseline (``cv``) is
-scored on the same samples. Only predictions whose ego has all ``T_f`` future steps in the bag
+Scoring (both modes, :mod:`pdpp_ros.ros.replay_score`): each prediction's sample (what the
+model saw) gets the bag's recorded future as ground truth (the ego in its odometry, the others
+in the tracks, linearly interpolated at the 0.4 s steps) and goes, with the prediction in the
+ego frame, to the scorer ``pdpp-eval`` uses (:class:`pdpp_ros.evaluate.scoring.FactualScorer`):
+blocks ``gt`` (the token nearest the true ego endpoint), ``top1`` (the most likely token) and
+``cv`` (constant velocity). Only predictions whose ego has all ``T_f`` future steps in the bag
 are scored (the last 4 s of a bag have no complete future).
 
 Outputs are written under temporary names and renamed at the end, so a failed run never
@@ -24,224 +26,37 @@ leaves an output bag or report behind that looks complete.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import shutil
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
-from pdpp_ros import geometry
-from pdpp_ros.evaluate.baselines import constant_velocity_scenes
-from pdpp_ros.evaluate.metrics import METRICS, MetricAccumulator, score_scenes
-from pdpp_ros.ros import bags, convert
+from pdpp_ros.ros import bags, convert, outputs
+from pdpp_ros.ros.live import ReplayError, live_predictions, run_live
 from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig, Prediction, Snapshot
-from pdpp_ros.schema import DataConfig, MapPolylines, Sample, build_sample
+from pdpp_ros.ros.replay_score import (
+    BLOCKS,
+    GroundTruth,
+    draw_figures,
+    format_report,
+    scorable,
+    summarise,
+)
+from pdpp_ros.schema import DataConfig
 
-OUT = bags.OUTPUT_PREFIX
-OUTPUT_TOPICS = {
-    f"{OUT}/intentions": "sensor_msgs/msg/PointCloud2",
-    f"{OUT}/whatif": "sensor_msgs/msg/PointCloud2",
-    f"{OUT}/markers": "visualization_msgs/msg/MarkerArray",
-    f"{OUT}/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
-BLOCKS = ("gt", "top1", "cv")
-REPORT_KEYS = (*METRICS, "samples")
+OUTPUT_TOPICS = outputs.OUTPUT_TOPICS  # bag topic -> message type of the output bag
 NODE_NAME = "pdpp_predictor"
 
 
-class ReplayError(RuntimeError):
-    """A replay that cannot run: bad bag, missing model, no live node, unusable outputs."""
-
-
 # ----------------------------------------------------------------------------------------------
-# Ground truth: the bag's recorded future
-
-
-@dataclass
-class GroundTruth:
-    """Every agent's recorded states, per id: times (M,), xy (M, 2), sorted by time."""
-
-    times: dict[int, np.ndarray]
-    xy: dict[int, np.ndarray]
-    max_gap_s: float = 0.5  # no interpolation across a longer gap between two records
-
-    @classmethod
-    def from_input_bag(cls, inp: bags.InputBag) -> GroundTruth:
-        t_lists: dict[int, list[float]] = {}
-        xy_lists: dict[int, list[np.ndarray]] = {}
-        for t, rows in inp.tracks:
-            for i, agent_id in enumerate(rows.ids.tolist()):
-                if agent_id == inp.ego_id:
-                    continue  # an ego row in the tracks is ignored, as by the node
-                t_lists.setdefault(agent_id, []).append(t)
-                xy_lists.setdefault(agent_id, []).append(rows.xy[i])
-        t_lists[inp.ego_id] = [t for t, _ in inp.ego]
-        xy_lists[inp.ego_id] = [np.array([e.x, e.y]) for _, e in inp.ego]
-        times, xy = {}, {}
-        for agent_id, ts in t_lists.items():
-            tt = np.asarray(ts, np.float64)
-            pts = np.asarray(xy_lists[agent_id], np.float64).reshape(-1, 2)
-            order = np.argsort(tt, kind="stable")
-            times[agent_id], xy[agent_id] = tt[order], pts[order]
-        return cls(times, xy)
-
-    def at(self, agent_ids: Sequence[int], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World positions (N, T, 2) of the agents at ``times`` (T,) and their mask (N, T)."""
-        out = np.zeros((len(agent_ids), len(times), 2))
-        mask = np.zeros((len(agent_ids), len(times)), bool)
-        for r, agent_id in enumerate(agent_ids):
-            t = self.times.get(int(agent_id))
-            if t is None or len(t) == 0:
-                continue
-            pts = self.xy[int(agent_id)]
-            j = np.searchsorted(t, times, side="left")
-            for k, tk in enumerate(times):
-                jj = j[k]
-                if jj < len(t) and abs(t[jj] - tk) < 1e-6:
-                    out[r, k], mask[r, k] = pts[jj], True
-                elif 0 < jj < len(t) and t[jj] - t[jj - 1] <= self.max_gap_s:
-                    w = (tk - t[jj - 1]) / (t[jj] - t[jj - 1])
-                    out[r, k], mask[r, k] = (1 - w) * pts[jj - 1] + w * pts[jj], True
-        return out, mask
-
-
-# ----------------------------------------------------------------------------------------------
-# Scoring
-
-
-@dataclass
-class Scored:
-    """One prediction with its sample (ego frame, ground truth filled in) and its scores."""
-
-    pred: Prediction
-    sample: Sample
-    gt_intention: int
-    scores: dict[str, dict[str, float]]  # block -> metric -> value
-    snap: Snapshot | None = None
-    data: DataConfig = field(default_factory=DataConfig)
-
-
-def sample_with_future(
-    snap: Snapshot,
-    gt: GroundTruth,
-    data: DataConfig,
-    sampler: Callable[[Snapshot], Sample] | None = None,
-    soft_map: bool = True,
-) -> Sample:
-    """The snapshot's sample (what the model saw) with the bag's recorded future as ground truth.
-
-    ``sampler``: the pipeline's own ``Pipeline.sample`` (the model's exact sample, map pieces
-    precut); without it ``build_sample`` cuts the sample, and ``soft_map=False`` leaves the soft
-    map out (the metrics use only the hard one; cheaper)."""
-    if sampler is not None:
-        sample = sampler(snap)
-    else:
-        world = snap.world_map if soft_map else MapPolylines(soft=[], hard=snap.world_map.hard)
-        sample = build_sample(snap.tracks, 0, world, data, source="bag", time=snap.stamp)
-    times = snap.stamp + data.dt * np.arange(1, data.future_steps + 1)
-    world, mask = gt.at(sample.agent_id.tolist(), times)
-    local = geometry.to_local(world, sample.origin)
-    sample.future = np.zeros((sample.num_agents, data.future_steps, 3), np.float32)
-    sample.future[..., :2] = np.where(mask[..., None], local, 0.0)
-    sample.future_mask = mask
-    return sample
-
-
-def score_prediction(
-    pred: Prediction,
-    snap: Snapshot,
-    gt: GroundTruth,
-    data: DataConfig,
-    sampler: Callable[[Snapshot], Sample] | None = None,
-) -> Scored | None:
-    """Score one prediction (``None`` when the ego's recorded future is incomplete); ``sampler``
-    as in :func:`sample_with_future`."""
-    sample = sample_with_future(snap, gt, data, sampler, soft_map=False)
-    if not sample.future_mask[0].all():
-        return None
-    if not np.array_equal(sample.agent_id, pred.agent_ids):
-        raise ReplayError(
-            f"prediction at {pred.stamp:.3f} s: agents {pred.agent_ids.tolist()} do not match the "
-            f"bag's inputs at that stamp {sample.agent_id.tolist()}"
-        )
-    origin = sample.origin
-    ego_end_world = geometry.to_world(sample.future[0, -1, :2].astype(np.float64), origin)
-    k_gt = int(np.linalg.norm(pred.intent_xy - ego_end_world, axis=-1).argmin())
-
-    def score(scenes_world: np.ndarray, probs: np.ndarray) -> dict[str, float]:
-        local = geometry.to_local(scenes_world, origin)
-        return score_scenes(
-            local,
-            probs,
-            sample.future,
-            sample.future_mask,
-            sample.agent_class,
-            sample.agent_size,
-            sample.past[:, -1],
-            sample.map_hard,
-            sample.map_hard_mask,
-            scene_mask=np.asarray(probs) > 0,
-        )
-
-    cv_local, cv_prob = constant_velocity_scenes(
-        sample.past[None], np.ones((1, sample.num_agents), bool), data.future_steps, data.dt
-    )
-    scores = {
-        "gt": score(pred.scenes[k_gt], pred.scene_prob[k_gt]),
-        "top1": score(pred.scenes[0], pred.scene_prob[0]),
-        "cv": score(geometry.to_world(cv_local[0], origin), cv_prob[0]),
-    }
-    # Without the soft map in the sample, figures rebuild it from the snapshot.
-    return Scored(pred, sample, k_gt, scores, None if sampler is not None else snap, data)
-
-
-def summarise(scored: Iterable[Scored]) -> dict[str, dict[str, float]]:
-    """``{block: {metric: mean, samples: n}}`` over scored predictions."""
-    acc = {b: MetricAccumulator() for b in BLOCKS}
-    for s in scored:
-        for b in BLOCKS:
-            acc[b].add(s.scores[b])
-    out = {}
-    for b in BLOCKS:
-        summary = acc[b].summary()
-        out[b] = {k: summary.get(k, float("nan")) for k in REPORT_KEYS}
-        out[b]["samples"] = int(summary["samples"])
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Predictions: offline through the pipeline, or parsed back from a live node's messages
-
-
-def output_messages(
-    pred: Prediction, world_frame: str, values: dict[str, Any], markers: bool = True
-) -> list[tuple[str, float, Any]]:
-    """What the node publishes for one prediction, under ``/pdpp/output/...`` (``markers=False``
-    leaves out the RViz markers, by far the costliest message to build)."""
-    stamp = pred.stamp
-    out = [
-        (
-            f"{OUT}/intentions",
-            stamp,
-            convert.intentions_to_cloud(stamp, world_frame, pred.intent_xy, pred.intent_prob),
-        ),
-        (f"{OUT}/whatif", stamp, convert.scenes_to_cloud(stamp, world_frame, pred.rows())),
-        (f"{OUT}/diagnostics", stamp, convert.diagnostics(stamp, NODE_NAME, "OK", "replay", values)),
-    ]
-    if markers:
-        msg = convert.prediction_markers(
-            stamp, world_frame, pred.intent_xy, pred.intent_prob, pred.scenes[:, 0]
-        )
-        out.append((f"{OUT}/markers", stamp, msg))
-    return out
+# Offline predictions through the pipeline
 
 
 @dataclass
@@ -251,6 +66,18 @@ class OfflineRun:
     model_s: float = 0.0  # inside PDPP.predict
     events: int = 0
     messages: list[tuple[str, float, Any]] = field(default_factory=list)  # output-bag messages
+
+
+def output_messages(
+    pred: Prediction, world_frame: str, values: dict[str, Any], markers: bool = True
+) -> list[tuple[str, float, Any]]:
+    """What the node publishes for one prediction, as output-bag messages (``markers=False``
+    leaves out the RViz markers, by far the costliest message to build)."""
+    keys = [t.key for t in outputs.RECORDED if markers or t.key != "markers"]
+    msgs = outputs.prediction_messages(pred, pred.stamp, world_frame, keys=keys)
+    out = [(t.bag_topic, pred.stamp, m) for t, m in msgs]
+    diag = convert.diagnostics(pred.stamp, NODE_NAME, "OK", "replay", values)
+    return out + [(outputs.BY_KEY["diagnostics"].bag_topic, pred.stamp, diag)]
 
 
 def run_offline(
@@ -315,284 +142,6 @@ def snapshots_at(
                 if snap is not None:
                     out[key] = snap
     return out, pipeline
-
-
-def prediction_from_messages(intentions, whatif, dt: float) -> Prediction:
-    """A :class:`Prediction` rebuilt from a node's ``intentions`` and ``whatif`` clouds."""
-    ic = convert.cloud_fields(intentions)
-    wc = convert.cloud_fields(whatif)
-    if len(wc.get("x", ())) == 0:
-        raise ReplayError("a whatif message without rows")
-    ii, ss, step = (np.asarray(wc[k], np.int64) for k in ("intention", "scene", "step"))
-    ids = np.asarray(wc["id"], np.int64)
-    n_i, n_s, n_t = ii.max() + 1, ss.max() + 1, step.max()
-    agent_ids = list(dict.fromkeys(ids.tolist()))  # order of first appearance: ego first
-    col = {a: k for k, a in enumerate(agent_ids)}
-    nn = np.array([col[a] for a in ids.tolist()])
-    scenes = np.zeros((n_i, n_s, len(agent_ids), n_t, 2))
-    yaw = np.zeros((n_i, n_s, len(agent_ids), n_t))
-    scenes[ii, ss, nn, step - 1, 0] = wc["x"]
-    scenes[ii, ss, nn, step - 1, 1] = wc["y"]
-    yaw[ii, ss, nn, step - 1] = wc["yaw"]
-    scene_prob = np.zeros((n_i, n_s))
-    scene_prob[ii, ss] = wc["scene_prob"]
-    order = np.argsort(np.asarray(ic["intention"], np.int64))
-    intent_xy = np.stack([ic["x"], ic["y"]], -1).astype(np.float64)[order]
-    return Prediction(
-        stamp=convert.to_sec(whatif.header.stamp),
-        intent_xy=intent_xy,
-        intent_prob=np.asarray(ic["prob"], np.float64)[order],
-        scenes=scenes,
-        yaw=yaw,
-        scene_prob=scene_prob,
-        agent_ids=np.asarray(agent_ids, np.int64),
-        origin=np.zeros(3),
-        dt=dt,
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-# Live: publish with the original timing, record the node's outputs
-
-
-@dataclass
-class LiveRun:
-    """What a live node published: ``received[key]`` = [(monotonic receive time, msg)] for
-    ``intentions``, ``whatif``, ``markers``, ``diagnostics``; the clock that maps receive times
-    back onto the bag's time line (``bag_time = bag_t0 + (t - start) * rate``)."""
-
-    received: dict[str, list[tuple[float, Any]]]
-    start: float
-    bag_t0: float
-    rate: float
-
-    def bag_time(self, t: float) -> float:
-        return self.bag_t0 + (t - self.start) * self.rate
-
-    def messages(self) -> list[tuple[str, float, Any]]:
-        """Everything received as output-bag messages, logged at their bag time of arrival."""
-        return [(f"{OUT}/{key}", self.bag_time(t), m) for key, got in self.received.items() for t, m in got]
-
-
-def run_live(
-    bag: Path, node_name: str, rate: float, wait_s: float, drain_s: float, progress: bool
-) -> LiveRun:
-    """Publish the bag's input messages to ``/<node_name>/input/...`` with their original timing
-    (scaled by ``rate``) and record what the node publishes."""
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from nav_msgs.msg import Odometry
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
-    from sensor_msgs.msg import PointCloud2
-    from visualization_msgs.msg import MarkerArray
-
-    from pdpp_ros.ros.node import LATCHED_1, RELIABLE_1, RELIABLE_10
-
-    ns = "/" + node_name.strip("/")
-    context = rclpy.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    received: dict[str, list[tuple[float, Any]]] = {
-        k: [] for k in ("intentions", "whatif", "markers", "diagnostics")
-    }
-    try:
-        node = rclpy.create_node("pdpp_replay", context=context)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        pubs = {
-            bags.TRACKS_TOPIC: node.create_publisher(PointCloud2, f"{ns}/input/tracks", RELIABLE_10),
-            bags.EGO_TOPIC: node.create_publisher(Odometry, f"{ns}/input/ego_odometry", RELIABLE_10),
-            bags.MAP_TOPIC: node.create_publisher(MarkerArray, f"{ns}/input/map", LATCHED_1),
-        }
-
-        def keep(key: str):
-            return lambda msg: received[key].append((time.monotonic(), msg))
-
-        for key, mtype, qos in (
-            ("intentions", PointCloud2, RELIABLE_10),
-            ("whatif", PointCloud2, RELIABLE_10),
-            ("markers", MarkerArray, RELIABLE_1),
-        ):
-            node.create_subscription(mtype, f"{ns}/output/{key}", keep(key), qos)
-        node.create_subscription(DiagnosticArray, "/diagnostics", keep("diagnostics"), 10)
-
-        def spin_until(cond, timeout: float) -> bool:
-            end = time.monotonic() + timeout
-            while time.monotonic() < end:
-                if cond():
-                    return True
-                executor.spin_once(timeout_sec=0.01)
-            return cond()
-
-        matched = spin_until(
-            lambda: (
-                all(p.get_subscription_count() > 0 for p in pubs.values())
-                and node.count_publishers(f"{ns}/output/whatif") > 0
-            ),
-            wait_s,
-        )
-        if not matched:
-            raise ReplayError(
-                f"no running {node_name} found within {wait_s:.0f} s (start `pdpp-predictor` in the same "
-                f"ROS_DOMAIN_ID; its inputs are {ns}/input/...)"
-            )
-        messages = list(bags.read_bag(bag, topics=list(bags.INPUT_TYPES)))
-        if not messages:
-            raise ReplayError(f"{bag}: no input messages")
-        t_bag0 = messages[0].stamp_ns
-        start = time.monotonic() + 0.2
-        for m in tqdm(messages, desc="realtime replay", unit="msg", disable=not progress, dynamic_ncols=True):
-            due = start + (m.stamp_ns - t_bag0) * 1e-9 / rate
-            while True:
-                left = due - time.monotonic()
-                if left <= 0:
-                    break
-                executor.spin_once(timeout_sec=min(left, 0.01))
-            pubs[m.topic].publish(m.msg)
-        # Let the node finish its last predictions: until no output arrives for drain_s.
-        count = len(received["whatif"])
-        end = time.monotonic() + drain_s
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.02)
-            if len(received["whatif"]) != count:
-                count = len(received["whatif"])
-                end = time.monotonic() + drain_s
-        node.destroy_node()
-    finally:
-        rclpy.shutdown(context=context)
-    return LiveRun(received, start, t_bag0 * 1e-9, rate)
-
-
-def live_predictions(live: LiveRun, dt: float) -> list[Prediction]:
-    """Pair the node's intentions and whatif clouds by stamp and rebuild the predictions."""
-    intents = {convert.to_nsec(m.header.stamp): m for _, m in live.received["intentions"]}
-    preds = []
-    for _, w in live.received["whatif"]:
-        key = convert.to_nsec(w.header.stamp)
-        if key in intents and w.width > 0:
-            preds.append(prediction_from_messages(intents[key], w, dt))
-    preds.sort(key=lambda p: p.stamp)
-    return preds
-
-
-# ----------------------------------------------------------------------------------------------
-# Reports and figures
-
-
-def format_report(summary: dict[str, dict[str, float]], meta: dict[str, Any], style: str = "markdown") -> str:
-    """The metric table (gt, top1 and constant velocity) with a short header."""
-    from pdpp_ros.evaluate.tables import format_table
-
-    labels = {
-        "gt": "ParkDiffusion++ (gt intention)",
-        "top1": "ParkDiffusion++ (top-1 intention)",
-        "cv": "Constant velocity",
-    }
-    rows = [(labels[b], summary[b]) for b in ("cv", "gt", "top1")]
-    table = format_table(rows, list(REPORT_KEYS), style=style, first_header="Predictor")
-    head = (
-        f"Replay of `{meta['bag']}` ({meta['mode']}), model `{meta['model']}`: "
-        f"{meta['predictions']} predictions, {meta['scored']} scored against the bag's recorded future."
-    )
-    if style == "markdown":
-        return f"# pdpp-replay report\n\n{head}\n\n{table}\n"
-    return f"{head}\n{table}\n"
-
-
-def figure_sample(s: Scored) -> Sample:
-    """The scored sample with the whole map (scoring leaves the soft map out)."""
-    if s.snap is None:
-        return s.sample
-    full = build_sample(s.snap.tracks, 0, s.snap.world_map, s.data, source="bag", time=s.snap.stamp)
-    return dataclasses.replace(full, future=s.sample.future, future_mask=s.sample.future_mask)
-
-
-def draw_whatif_panels(s: Scored, panels: int = 4, t0: float = 0.0):
-    """The paper's Fig. 3 for one prediction: the most likely intention, then the next
-    ``panels - 1`` intentions, each with every agent's top scene under it (ego frame, metres).
-
-    Ego solid black, others grey; past blue, recorded future red, predicted green; the
-    panel's intention is a star (red for the most likely, green for the others).
-    """
-    import matplotlib.pyplot as plt
-
-    from pdpp_ros.schema import AgentClass
-
-    sample = figure_sample(s)
-    local = geometry.to_local(s.pred.scenes, sample.origin)  # (I, S, N, T, 2)
-    intents = geometry.to_local(s.pred.intent_xy, sample.origin)
-    n_i = min(panels, local.shape[0])
-    fig, axes = plt.subplots(1, n_i, figsize=(4.2 * n_i, 4.2), squeeze=False)
-    past, pmask = sample.past[..., :2], sample.past_mask
-    fut, fmask = sample.future[..., :2], sample.future_mask
-    span = np.concatenate([past[pmask], fut[fmask], local[:n_i, 0].reshape(-1, 2), intents[:n_i]])
-    lo, hi = span.min(0) - 4.0, span.max(0) + 4.0
-    for k, ax in enumerate(axes[0]):
-        for piece, m in zip(sample.map_soft, sample.map_soft_mask, strict=True):
-            if m.sum() > 1:
-                ax.plot(*piece[m].T, color="0.85", lw=0.6, zorder=0)
-        for piece, m in zip(sample.map_hard, sample.map_hard_mask, strict=True):
-            if m.sum() > 1:
-                ax.plot(*piece[m].T, color="0.45", lw=1.0, zorder=0)
-        for a in range(sample.num_agents):
-            cur = sample.past[a, -1]
-            yaw = float(np.arctan2(cur[3], cur[2]))
-            length, width = (float(v) for v in sample.agent_size[a])
-            if sample.agent_class[a] == AgentClass.PEDESTRIAN and length <= 0:
-                length = width = 0.5
-            box = geometry.box_corners(cur[:2].astype(np.float64), yaw, length, width)
-            ax.fill(*box.T, color="black" if a == 0 else "0.6", zorder=3, alpha=1.0 if a == 0 else 0.8)
-            ax.plot(*past[a][pmask[a]].T, color="tab:blue", lw=1.2, zorder=2)
-            if fmask[a].any():
-                ax.plot(*fut[a][fmask[a]].T, color="tab:red", lw=1.2, zorder=2)
-            track = np.concatenate([cur[None, :2], local[k, 0, a]])
-            ax.plot(*track.T, color="darkgreen", lw=1.4, ls="--", zorder=4)
-        ax.plot(*intents[k], marker="*", ms=16, color="red" if k == 0 else "green", mec="black", zorder=5)
-        prob = s.pred.intent_prob[k]
-        title = "most likely intention" if k == 0 else f"intention {k + 1}"
-        ax.set_title(f"{title} (p={prob:.2f})" if np.isfinite(prob) else title, fontsize=9)
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect("equal")
-        ax.tick_params(labelsize=7)
-    fig.suptitle(f"t = {s.pred.stamp - t0:.1f} s into the bag, {sample.num_agents} agents", fontsize=10)
-    fig.tight_layout()
-    return fig
-
-
-def draw_figures(scored: Sequence[Scored], out_dir: Path, count: int, t0: float = 0.0) -> list[Path]:
-    """What-if figures for ``count`` scored predictions spread evenly over the bag."""
-    if not scored or count <= 0:
-        return []
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    try:  # the project's figure style (pdpp-eval uses it too), when available
-        from pdpp_ros.evaluate.figures import draw_whatif
-    except ImportError:
-        draw_whatif = None
-    picks = np.unique(np.linspace(0, len(scored) - 1, min(count, len(scored))).round().astype(int))
-    paths = []
-    for k in picks:
-        s = scored[int(k)]
-        path = out_dir / f"whatif_{int(k):03d}.png"
-        if draw_whatif is not None:
-            sample = figure_sample(s)
-            whatif = {
-                "intent_xy": geometry.to_local(s.pred.intent_xy, sample.origin)[None],
-                "intent_prob": s.pred.intent_prob[None],
-                "scenes": geometry.to_local(s.pred.scenes, sample.origin)[None],
-                "scene_prob": s.pred.scene_prob[None],
-            }
-            draw_whatif(sample, whatif, 0, path, intentions=tuple(range(min(4, len(s.pred.intent_xy)))))
-        else:
-            fig = draw_whatif_panels(s, t0=t0)
-            fig.savefig(path, dpi=100)
-            plt.close(fig)
-        paths.append(path)
-    return paths
 
 
 # ----------------------------------------------------------------------------------------------
@@ -686,10 +235,9 @@ def replay(
         raise ReplayError(f"{bag}: no prediction was made (is the ego history long enough?)")
 
     t_score = time.perf_counter()
-    sampler = getattr(sampler_pipeline, "sample", None)
-    scored = [s for s in (score_prediction(p, snap, gt, data, sampler) for snap, p in pairs) if s is not None]
+    scored = scorable(pairs, gt, data, sampler_pipeline.sample)
+    summary = summarise(scored, data)
     score_s = time.perf_counter() - t_score
-    summary = summarise(scored)
     n = len(pairs)
     meta = {
         "bag": str(bag),
@@ -719,9 +267,9 @@ def replay(
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     try:
         out_bag.parent.mkdir(parents=True, exist_ok=True)
-        bags.write_bag(tmp_bag, sorted(messages, key=lambda m: m[1]))
+        bags.write_bag(tmp_bag, sorted(messages, key=lambda m: m[1]), qos=outputs.OUTPUT_QOS)
         stage.mkdir(parents=True)
-        figs = draw_figures(scored, stage, figures, t0=inp.ego[0][0])
+        figs = draw_figures(scored, stage, figures)
         (stage / "report.md").write_text(format_report(summary, meta), encoding="utf-8")
         report = {b: summary[b] for b in BLOCKS}
         report["meta"] = dict(meta, figures=[f.name for f in figs])

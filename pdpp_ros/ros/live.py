@@ -1,0 +1,175 @@
+"""The live harness of ``pdpp-replay --realtime``: publish a bag's inputs to a running
+``pdpp-predictor`` with their original timing, record what it publishes, and rebuild its
+predictions from the recorded messages.
+
+The inputs go to ``/<node>/input/...`` with the contract's input QoS; the outputs are recorded
+from one subscription per recorded row of the output table (:data:`outputs.RECORDED`: topics,
+types and QoS from :mod:`pdpp_ros.ros.outputs`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from pdpp_ros.ros import bags, convert, outputs
+from pdpp_ros.ros.pipeline import Prediction
+
+
+class ReplayError(RuntimeError):
+    """A replay that cannot run: bad bag, missing model, no live node, unusable outputs."""
+
+
+@dataclass
+class LiveRun:
+    """What a live node published: ``received[key]`` = [(monotonic receive time, msg)] per
+    recorded output key (``intentions``, ``whatif``, ...); the clock that maps receive times
+    back onto the bag's time line (``bag_time = bag_t0 + (t - start) * rate``)."""
+
+    received: dict[str, list[tuple[float, Any]]]
+    start: float
+    bag_t0: float
+    rate: float
+
+    def bag_time(self, t: float) -> float:
+        return self.bag_t0 + (t - self.start) * self.rate
+
+    def messages(self) -> list[tuple[str, float, Any]]:
+        """Everything received as output-bag messages, logged at their bag time of arrival."""
+        return [
+            (outputs.BY_KEY[key].bag_topic, self.bag_time(t), m)
+            for key, got in self.received.items()
+            for t, m in got
+        ]
+
+
+def run_live(
+    bag: Path, node_name: str, rate: float, wait_s: float, drain_s: float, progress: bool
+) -> LiveRun:
+    """Publish the bag's input messages to ``/<node_name>/input/...`` with their original timing
+    (scaled by ``rate``) and record what the node publishes."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    ns = "/" + node_name.strip("/")
+    context = rclpy.Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    received: dict[str, list[tuple[float, Any]]] = {t.key: [] for t in outputs.RECORDED}
+    try:
+        node = rclpy.create_node("pdpp_replay", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        inputs = {bags.TRACKS_TOPIC: "tracks", bags.EGO_TOPIC: "ego_odometry", bags.MAP_TOPIC: "map"}
+        pubs = {
+            topic: node.create_publisher(
+                outputs.msg_class(bags.INPUT_TYPES[topic]),
+                f"{ns}/input/{name}",
+                bags.INPUT_QOS[topic].rclpy(),
+            )
+            for topic, name in inputs.items()
+        }
+
+        def keep(key: str):
+            return lambda msg: received[key].append((time.monotonic(), msg))
+
+        for t in outputs.RECORDED:
+            node.create_subscription(t.msg_class, t.live_topic(ns), keep(t.key), t.qos.rclpy())
+
+        def spin_until(cond, timeout: float) -> bool:
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                if cond():
+                    return True
+                executor.spin_once(timeout_sec=0.01)
+            return cond()
+
+        whatif_topic = outputs.BY_KEY["whatif"].live_topic(ns)
+        matched = spin_until(
+            lambda: (
+                all(p.get_subscription_count() > 0 for p in pubs.values())
+                and node.count_publishers(whatif_topic) > 0
+            ),
+            wait_s,
+        )
+        if not matched:
+            raise ReplayError(
+                f"no running {node_name} found within {wait_s:.0f} s (start `pdpp-predictor` in the same "
+                f"ROS_DOMAIN_ID; its inputs are {ns}/input/...)"
+            )
+        messages = list(bags.read_bag(bag, topics=list(bags.INPUT_TYPES)))
+        if not messages:
+            raise ReplayError(f"{bag}: no input messages")
+        t_bag0 = messages[0].stamp_ns
+        start = time.monotonic() + 0.2
+        for m in tqdm(messages, desc="realtime replay", unit="msg", disable=not progress, dynamic_ncols=True):
+            due = start + (m.stamp_ns - t_bag0) * 1e-9 / rate
+            while True:
+                left = due - time.monotonic()
+                if left <= 0:
+                    break
+                executor.spin_once(timeout_sec=min(left, 0.01))
+            pubs[m.topic].publish(m.msg)
+        # Let the node finish its last predictions: until no output arrives for drain_s.
+        count = len(received["whatif"])
+        end = time.monotonic() + drain_s
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+            if len(received["whatif"]) != count:
+                count = len(received["whatif"])
+                end = time.monotonic() + drain_s
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+    return LiveRun(received, start, t_bag0 * 1e-9, rate)
+
+
+def prediction_from_messages(intentions, whatif, dt: float) -> Prediction:
+    """A :class:`Prediction` rebuilt from a node's ``intentions`` and ``whatif`` clouds."""
+    ic = convert.cloud_fields(intentions)
+    wc = convert.cloud_fields(whatif)
+    if len(wc.get("x", ())) == 0:
+        raise ReplayError("a whatif message without rows")
+    ii, ss, step = (np.asarray(wc[k], np.int64) for k in ("intention", "scene", "step"))
+    ids = np.asarray(wc["id"], np.int64)
+    n_i, n_s, n_t = ii.max() + 1, ss.max() + 1, step.max()
+    agent_ids = list(dict.fromkeys(ids.tolist()))  # order of first appearance: ego first
+    col = {a: k for k, a in enumerate(agent_ids)}
+    nn = np.array([col[a] for a in ids.tolist()])
+    scenes = np.zeros((n_i, n_s, len(agent_ids), n_t, 2))
+    yaw = np.zeros((n_i, n_s, len(agent_ids), n_t))
+    scenes[ii, ss, nn, step - 1, 0] = wc["x"]
+    scenes[ii, ss, nn, step - 1, 1] = wc["y"]
+    yaw[ii, ss, nn, step - 1] = wc["yaw"]
+    scene_prob = np.zeros((n_i, n_s))
+    scene_prob[ii, ss] = wc["scene_prob"]
+    order = np.argsort(np.asarray(ic["intention"], np.int64))
+    intent_xy = np.stack([ic["x"], ic["y"]], -1).astype(np.float64)[order]
+    return Prediction(
+        stamp=convert.to_sec(whatif.header.stamp),
+        intent_xy=intent_xy,
+        intent_prob=np.asarray(ic["prob"], np.float64)[order],
+        scenes=scenes,
+        yaw=yaw,
+        scene_prob=scene_prob,
+        agent_ids=np.asarray(agent_ids, np.int64),
+        origin=np.zeros(3),
+        dt=dt,
+    )
+
+
+def live_predictions(live: LiveRun, dt: float) -> list[Prediction]:
+    """Pair the node's intentions and whatif clouds by stamp and rebuild the predictions."""
+    intents = {convert.to_nsec(m.header.stamp): m for _, m in live.received["intentions"]}
+    preds = []
+    for _, w in live.received["whatif"]:
+        key = convert.to_nsec(w.header.stamp)
+        if key in intents and w.width > 0:
+            preds.append(prediction_from_messages(intents[key], w, dt))
+    preds.sort(key=lambda p: p.stamp)
+    return preds

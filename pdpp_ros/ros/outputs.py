@@ -1,0 +1,160 @@
+"""The output contract in one table: what the predictor publishes, where, as what, with which QoS.
+
+Each :class:`OutputTopic` row names one output by its ``key`` and gives, once:
+
+- ``msgtype``: the ROS message type (``sensor_msgs/msg/PointCloud2``);
+- ``qos``: a :class:`QosSpec` (the node's publishers, the live recorder's subscriptions and the
+  bags' offered QoS are all made from it: :meth:`QosSpec.rclpy`, ``bags.bag_qos``);
+- ``on``: when it is sent: ``"trigger"`` (every triggered prediction), ``"query"`` (every
+  planner query answer) or ``"timer"`` (the node's diagnostics timer);
+- ``build``: ``(prediction, stamp, frame_id, **style) -> message`` for ``trigger`` and ``query``
+  outputs (``None`` for the timer's diagnostics, built by the node and the replay);
+- ``recorded``: whether ``pdpp-replay`` writes it into its output bag (and records it live);
+- ``topic``: ``None`` for ``~/output/<key>`` under the node (``/pdpp/output/<key>`` in bags),
+  or an absolute topic (``/diagnostics``).
+
+Users of the table: the node (:mod:`pdpp_ros.ros.node`: one publisher per row, publishing
+:func:`prediction_messages`), the offline replay (the same function into its output bag), the
+live harness (:mod:`pdpp_ros.ros.live`: one subscription per recorded row) and the bag writer
+(:data:`OUTPUT_QOS`). **Adding an output topic** = one row here (with its builder function) plus
+its test in ``test/test_outputs.py``; the node, the replay and the recorder pick it up.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from functools import cache
+from typing import TYPE_CHECKING, Any
+
+from pdpp_ros.ros import convert
+
+if TYPE_CHECKING:  # the pipeline imports torch; bags (which use the QoS here) must not
+    from pdpp_ros.ros.pipeline import Prediction
+
+BAG_PREFIX = "/pdpp/output"  # output topics in bags (the node's are ~/output/<key>)
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """A QoS profile in words: keep-last ``depth``, reliable, volatile unless ``latched``
+    (transient-local). One spec makes both the rclpy profile and the bag's recorded profile."""
+
+    depth: int
+    latched: bool = False
+
+    def rclpy(self):
+        """The rclpy ``QoSProfile``."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        durability = DurabilityPolicy.TRANSIENT_LOCAL if self.latched else DurabilityPolicy.VOLATILE
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self.depth,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=durability,
+        )
+
+
+RELIABLE_10 = QosSpec(10)
+RELIABLE_1 = QosSpec(1)
+LATCHED_1 = QosSpec(1, latched=True)  # the map: a late subscriber still gets the last one
+
+
+# ----------------------------------------------------------------------------------------------
+# Builders: (prediction, stamp, frame_id, **style) -> message
+
+
+def intentions_message(pred: Prediction, stamp: Any, frame_id: str, **_: Any):
+    return convert.intentions_to_cloud(stamp, frame_id, pred.intent_xy, pred.intent_prob)
+
+
+def scenes_message(pred: Prediction, stamp: Any, frame_id: str, **_: Any):
+    return convert.scenes_to_cloud(stamp, frame_id, pred.rows())
+
+
+def markers_message(pred: Prediction, stamp: Any, frame_id: str, **style: Any):
+    """RViz view of every intention's top scene; ``style``: ``line_width``, ``point_size``,
+    ``min_alpha`` (the node's ``markers_*`` parameters; defaults in ``convert``)."""
+    return convert.prediction_markers(
+        stamp, frame_id, pred.intent_xy, pred.intent_prob, pred.scenes[:, 0], **style
+    )
+
+
+Builder = Callable[..., Any]
+
+
+@dataclass(frozen=True)
+class OutputTopic:
+    """One row of the output contract (see the module docstring)."""
+
+    key: str
+    msgtype: str
+    qos: QosSpec
+    on: str  # "trigger" | "query" | "timer"
+    build: Builder | None = None
+    recorded: bool = True
+    topic: str | None = None  # absolute topic; None: ~/output/<key>
+
+    @property
+    def node_topic(self) -> str:
+        """The topic the node creates its publisher on (relative to the node's name)."""
+        return self.topic or f"~/output/{self.key}"
+
+    def live_topic(self, namespace: str) -> str:
+        """The topic of a running node called ``namespace`` (``/pdpp_predictor``)."""
+        return self.topic or f"{namespace}/output/{self.key}"
+
+    @property
+    def bag_topic(self) -> str:
+        """The topic in ``pdpp-replay``'s output bag."""
+        return f"{BAG_PREFIX}/{self.key}"
+
+    @property
+    def msg_class(self) -> type:
+        return msg_class(self.msgtype)
+
+
+OUTPUTS: tuple[OutputTopic, ...] = (
+    OutputTopic("intentions", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "trigger", intentions_message),
+    OutputTopic("whatif", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "trigger", scenes_message),
+    OutputTopic("markers", "visualization_msgs/msg/MarkerArray", RELIABLE_1, "trigger", markers_message),
+    OutputTopic(
+        "query_result", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "query", scenes_message, recorded=False
+    ),
+    OutputTopic(
+        "diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE_10, "timer", topic="/diagnostics"
+    ),
+)
+BY_KEY = {t.key: t for t in OUTPUTS}
+RECORDED = tuple(t for t in OUTPUTS if t.recorded)
+# What a replay's output bag holds: bag topic -> message type, and the QoS to record.
+OUTPUT_TOPICS = {t.bag_topic: t.msgtype for t in RECORDED}
+OUTPUT_QOS = {t.bag_topic: t.qos for t in RECORDED}
+
+
+@cache
+def msg_class(msgtype: str) -> type:
+    """``sensor_msgs/msg/PointCloud2`` -> the rclpy message class."""
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def prediction_messages(
+    pred: Prediction,
+    stamp: Any,
+    frame_id: str,
+    on: str = "trigger",
+    keys: Iterable[str] | None = None,
+    **style: Any,
+) -> list[tuple[OutputTopic, Any]]:
+    """The messages of one prediction, in table order: every row sent ``on`` that event (or only
+    ``keys`` of them); ``stamp`` a ``builtin_interfaces/Time`` or seconds; ``style`` goes to the
+    builders (markers)."""
+    wanted = None if keys is None else set(keys)
+    return [
+        (t, t.build(pred, stamp, frame_id, **style))
+        for t in OUTPUTS
+        if t.on == on and t.build is not None and (wanted is None or t.key in wanted)
+    ]

@@ -1,0 +1,105 @@
+"""The output contract table (pdpp_ros.ros.outputs): its builders on a real prediction, the real
+node's publishers and a real bag's recorded QoS all follow the one table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from rosbags.rosbag2 import Reader
+
+from pdpp_ros.ros import bags, convert, outputs
+from pdpp_ros.ros.pipeline import Prediction
+
+
+def _prediction(i: int = 3, s: int = 2, n: int = 3, t: int = 4) -> Prediction:
+    rng = np.random.default_rng(0)
+    scene_prob = rng.random((i, s))
+    return Prediction(
+        stamp=12.5,
+        intent_xy=rng.normal(size=(i, 2)) * 10,
+        intent_prob=np.sort(rng.random(i))[::-1] / i,
+        scenes=rng.normal(size=(i, s, n, t, 2)) * 5,
+        yaw=rng.uniform(-3, 3, size=(i, s, n, t)),
+        scene_prob=scene_prob / scene_prob.sum(-1, keepdims=True),
+        agent_ids=np.array([0, 7, 9]),
+        origin=np.zeros(3),
+        dt=0.4,
+    )
+
+
+def test_table_rows_are_consistent() -> None:
+    keys = [t.key for t in outputs.OUTPUTS]
+    assert len(keys) == len(set(keys))
+    for row in outputs.OUTPUTS:
+        assert row.on in ("trigger", "query", "timer")
+        assert (row.build is None) == (row.on == "timer"), row.key
+        assert row.msg_class.__name__ == row.msgtype.split("/")[-1]
+        assert row.bag_topic == f"/pdpp/output/{row.key}"
+    assert outputs.OUTPUT_TOPICS == {t.bag_topic: t.msgtype for t in outputs.OUTPUTS if t.recorded}
+    assert outputs.BY_KEY["diagnostics"].node_topic == "/diagnostics"
+    assert outputs.BY_KEY["whatif"].live_topic("/pdpp_predictor") == "/pdpp_predictor/output/whatif"
+
+
+def test_prediction_messages_follow_the_table() -> None:
+    pred = _prediction()
+    msgs = outputs.prediction_messages(pred, pred.stamp, "map", line_width=0.3)
+    assert [t.key for t, _ in msgs] == [t.key for t in outputs.OUTPUTS if t.on == "trigger"]
+    for row, msg in msgs:
+        assert isinstance(msg, row.msg_class), row.key
+    got = dict((t.key, m) for t, m in msgs)
+    cols = convert.cloud_fields(got["whatif"])
+    rows = pred.rows()
+    assert np.array_equal(cols["id"], rows["id"]) and np.allclose(cols["x"], rows["x"], atol=1e-4)
+    assert got["whatif"].header.frame_id == "map" and convert.to_sec(got["whatif"].header.stamp) == 12.5
+    assert np.allclose(convert.cloud_fields(got["intentions"])["prob"], pred.intent_prob, atol=1e-6)
+    assert {m.scale.x for m in got["markers"].markers if m.ns == "scenes"} == {0.3}  # style passed on
+    (query,) = outputs.prediction_messages(pred, pred.stamp, "map", on="query")
+    assert query[0].key == "query_result"
+    only = outputs.prediction_messages(pred, pred.stamp, "map", keys=["intentions"])
+    assert [t.key for t, _ in only] == ["intentions"]
+
+
+def test_the_node_publishes_every_row_with_its_type_and_qos(tmp_path: Path) -> None:
+    from pdpp_ros.ros.node import PredictorNode
+
+    context = rclpy.Context()
+    args = ["--ros-args", "-p", f"model:={tmp_path / 'none.pt'}"]
+    rclpy.init(args=args, context=context, domain_id=97)
+    try:
+        node = PredictorNode(context=context)
+        try:
+            for row in outputs.OUTPUTS:
+                topic = row.live_topic("/pdpp_predictor")
+                infos = node.get_publishers_info_by_topic(topic)
+                infos = [i for i in infos if i.node_name == node.get_name()]
+                assert len(infos) == 1, topic
+                assert infos[0].topic_type == row.msgtype
+                qos = infos[0].qos_profile  # the graph carries no depth: that is checked below
+                assert qos.reliability == ReliabilityPolicy.RELIABLE, topic
+                latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                assert latched == row.qos.latched, topic
+            for key, pub in node.pubs.items():
+                assert pub.qos_profile.depth == outputs.BY_KEY[key].qos.depth, key
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+
+
+@pytest.mark.parametrize("key", [t.key for t in outputs.RECORDED])
+def test_bags_record_the_table_qos(tmp_path: Path, key: str) -> None:
+    row = outputs.BY_KEY[key]
+    pred = _prediction()
+    if row.build is not None:
+        msg = row.build(pred, pred.stamp, "map")
+    else:
+        msg = convert.diagnostics(pred.stamp, "pdpp_predictor", "OK", "replay", {})
+    path = bags.write_bag(tmp_path / "b", [(row.bag_topic, pred.stamp, msg)], qos=outputs.OUTPUT_QOS)
+    with Reader(path) as reader:
+        (conn,) = reader.connections
+        (offered,) = conn.ext.offered_qos_profiles
+    assert conn.msgtype == row.msgtype and offered.depth == row.qos.depth
