@@ -9,8 +9,10 @@ from shared_data import DLP_PARKING_MAP
 from pdpp_ros.schema import AgentClass, DataConfig
 from pdpp_ros.sim import generate_samples
 from pdpp_ros.sim.checks import MAX_ACCEL, parked_car_hits, trajectory_violations, vehicle_overlaps
-from pdpp_ros.sim.layout import LanePosition, LayoutError, generate_lot, load_dlp_lot, route
-from pdpp_ros.sim.scenario import SimConfig, build_episode, episode_samples, run_episode
+from pdpp_ros.sim.layout import LayoutError, generate_lot, load_dlp_lot
+from pdpp_ros.sim.routing import LanePosition, route
+from pdpp_ros.sim.samples import episode_samples, run_episode
+from pdpp_ros.sim.traffic import SimConfig, build_episode
 from pdpp_ros.sim.world import World
 
 DLP_MAP = str(DLP_PARKING_MAP)

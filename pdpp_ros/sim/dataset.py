@@ -13,7 +13,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from pdpp_ros.schema import DataConfig, Sample, write_shards
-from pdpp_ros.sim.scenario import SimConfig, episode_samples
+from pdpp_ros.sim.samples import episode_samples
+from pdpp_ros.sim.traffic import SimConfig
 
 
 def _episode_job(args: tuple) -> tuple[list[Sample], dict]:

@@ -2,13 +2,13 @@
 
 A lot is a set of parking areas (each a grid of perpendicular spots), straight aisles (lane
 centre lines) joined into a lane graph, and an entrance/exit. :func:`lot_map` turns a lot and
-its parked vehicles into the :class:`~pdpp_ros.schema.MapPolylines` the samples carry.
+its parked vehicles into the :class:`~pdpp_ros.schema.MapPolylines` the samples carry; routes on
+the lane graph are :mod:`pdpp_ros.sim.routing`.
 Nothing here imports ROS or torch.
 """
 
 from __future__ import annotations
 
-import heapq
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -430,133 +430,3 @@ def _cut_gap(ring: np.ndarray, center: np.ndarray, half_gap: float) -> list[np.n
     if len(pieces) > 1 and keep[0] and keep[-1]:
         pieces[0] = np.concatenate([pieces.pop(), pieces[0]])
     return [geometry.resample_polyline(p, 2.0) if len(p) > 1 else p for p in pieces if len(p) > 1]
-
-
-# ----------------------------------------------------------------------------------------------
-# Routing on the lane graph
-
-
-@dataclass
-class LanePosition:
-    """A point on an aisle's centre line: ``x`` along aisle ``aisle``, travelling ``direction`` (+-1)."""
-
-    aisle: int
-    x: float
-    direction: int
-
-
-def route(
-    lot: Lot,
-    start: LanePosition,
-    goal_aisle: int,
-    goal_x: float,
-    need_before: tuple[float, float] = (0.0, 0.0),
-    turn_room: float = 5.0,
-    corner_room: float = 0.0,
-) -> tuple[list[np.ndarray], int] | None:
-    """Shortest centre-line route from ``start`` to ``goal_x`` on ``goal_aisle`` without U-turns.
-
-    ``need_before`` = (metres of straight aisle needed before the goal when arriving in the
-    aisle's +x direction, the same arriving in -x) for the manoeuvre at the goal; crossings
-    closer than ``turn_room`` ahead of the start are driven straight through; ``corner_room`` is
-    added to the need when the goal aisle is entered at a crossing (the turn's arc). Returns the
-    waypoints (start, nodes..., goal) and the arrival direction, or None when no route exists.
-    """
-    a0 = lot.aisles[start.aisle]
-    d0 = start.direction
-
-    def arrival_ok(x_from: float, direction: int, extra: float = 0.0) -> bool:
-        need = (need_before[0] if direction > 0 else need_before[1]) + extra
-        return (goal_x - x_from) * direction >= need - 1e-6
-
-    best: tuple[float, list[np.ndarray], int] | None = None
-    if goal_aisle == start.aisle and (goal_x - start.x) * d0 > 0 and arrival_ok(start.x, d0):
-        # Direct, unless a node in between would be passed (fine: aisles are straight).
-        best = (abs(goal_x - start.x), [a0.point(start.x), a0.point(goal_x)], d0)
-    # First node ahead on the start aisle.
-    ahead = sorted(
-        (k for k in lot.aisle_nodes[start.aisle] if (a0.along(lot.nodes[k]) - start.x) * d0 > 0.5),
-        key=lambda k: abs(a0.along(lot.nodes[k]) - start.x),
-    )
-    while ahead and abs(a0.along(lot.nodes[ahead[0]]) - start.x) < turn_room:
-        ahead.pop(0)  # too close to turn: go straight through it (or not at all)
-    if ahead:
-        first = ahead[0]
-        d_first = abs(a0.along(lot.nodes[first]) - start.x)
-        came = a0.unit * d0
-        key = (first, tuple(np.round(came, 3)))
-        if key not in lot.route_cache:
-            lot.route_cache[key] = _dijkstra(lot, first, came)
-        dist, prev = lot.route_cache[key]
-        ag = lot.aisles[goal_aisle]
-        for state, (cost, _) in dist.items():
-            node, _dir_key = state
-            if node not in lot.aisle_nodes[goal_aisle]:
-                continue
-            x_n = ag.along(lot.nodes[node])
-            direction = 1 if goal_x > x_n else -1
-            arrive_dir = ag.unit * direction
-            incoming = np.array(_dir_key) if _dir_key is not None else came
-            if incoming @ arrive_dir < -0.5:
-                continue  # a U-turn at the node
-            # No node strictly between the node and the goal (else a shorter state covers it).
-            between = [
-                k
-                for k in lot.aisle_nodes[goal_aisle]
-                if (ag.along(lot.nodes[k]) - x_n) * direction > 0.5
-                and (goal_x - ag.along(lot.nodes[k])) * direction > 0.5
-            ]
-            if between or not arrival_ok(x_n, direction, corner_room):
-                continue
-            total = d_first + cost + abs(goal_x - x_n)
-            if best is None or total < best[0]:
-                chain = _unwind(prev, state)
-                points = [a0.point(start.x)] + [lot.nodes[k] for k in chain] + [ag.point(goal_x)]
-                best = (total, points, direction)
-    if best is None:
-        return None
-    return best[1], best[2]
-
-
-def _dijkstra(lot: Lot, first: int, came: np.ndarray):
-    """Shortest distances over states (node, incoming direction) from ``first``; no U-turns."""
-    neighbours: dict[int, list[tuple[int, float]]] = {}
-    for ids in lot.aisle_nodes:
-        for u, v in zip(ids[:-1], ids[1:], strict=False):
-            length = float(np.hypot(*(lot.nodes[u] - lot.nodes[v])))
-            if length < 1e-6:
-                continue
-            neighbours.setdefault(u, []).append((v, length))
-            neighbours.setdefault(v, []).append((u, length))
-    start = (first, tuple(np.round(came, 3)))
-    dist: dict = {start: (0.0, None)}
-    prev: dict = {start: None}
-    heap = [(0.0, 0, start)]
-    counter = 1
-    done = set()
-    while heap:
-        cost, _, state = heapq.heappop(heap)
-        if state in done:
-            continue
-        done.add(state)
-        node, incoming = state
-        for nxt, length in sorted(neighbours.get(node, [])):
-            step = (lot.nodes[nxt] - lot.nodes[node]) / length
-            if np.asarray(incoming) @ step < -0.5:
-                continue
-            key = (nxt, tuple(np.round(step, 3)))
-            new = cost + length
-            if key not in dist or new < dist[key][0] - 1e-9:
-                dist[key] = (new, state)
-                prev[key] = state
-                heapq.heappush(heap, (new, counter, key))
-                counter += 1
-    return dist, prev
-
-
-def _unwind(prev: dict, state) -> list[int]:
-    chain = []
-    while state is not None:
-        chain.append(state[0])
-        state = prev[state]
-    return chain[::-1]

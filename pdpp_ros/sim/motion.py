@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pdpp_ros.sim.layout import Aisle, LanePosition, Lot, route
+from pdpp_ros.sim.layout import Aisle, Lot
+from pdpp_ros.sim.routing import LanePosition, route
 
 POINT_SPACING_M = 0.25
 

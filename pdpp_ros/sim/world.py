@@ -2,12 +2,9 @@
 
 Longitudinal model (all agents): speed along the path with acceleration and braking limits,
 a lateral-acceleration limit on the path's curvature, stops at cusps (gear changes) and at the
-path's end, and gaps to whatever is in the path ahead. Other agents are seen as discs (three
-along a vehicle, one for a pedestrian) now and where they will be 1 s and 2 s ahead on their
-own paths. An agent in the path now is always respected; an agent predicted to cross it is
-yielded to unless both paths conflict and this agent is the nearer one to the conflict (ties:
-the lower id goes first). Pedestrians also step aside for approaching vehicles. Vectorised
-over agents with numpy; deterministic (no random numbers are drawn while stepping).
+path's end, and gaps to whatever is in the path ahead (what each agent sees and the speed it
+aims for: :mod:`pdpp_ros.sim.sensing`). Vectorised over agents with numpy; deterministic (no
+random numbers are drawn while stepping).
 """
 
 from __future__ import annotations
@@ -17,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pdpp_ros.sim.motion import Path
+from pdpp_ros.sim.sensing import speed_targets
 
 
 @dataclass
@@ -199,7 +197,7 @@ class World:
         self._index_paths()
         self.state.s[row] = s
 
-    def _eval(self, rows: np.ndarray, s: np.ndarray):
+    def path_pose(self, rows: np.ndarray, s: np.ndarray):
         g = self.base[rows] + np.clip(s, 0.0, self.plen[rows])
         x = np.interp(g, self.G, self.PX)
         y = np.interp(g, self.G, self.PY)
@@ -216,7 +214,7 @@ class World:
     def observe(self) -> Observation:
         st = self.state
         rows = np.arange(self.num_agents)
-        x, y, hx, hy, g = self._eval(rows, st.s)
+        x, y, hx, hy, g = self.path_pose(rows, st.s)
         gear = np.interp(g, self.G, self.GEAR)
         gear = np.where(gear >= 0, 1.0, -1.0)
         # Pedestrians: offset sideways (left of the heading) by ``lat``.
@@ -238,8 +236,8 @@ class World:
         # vehicle entering in the same step: the earlier row goes first).
         due = np.flatnonzero(self.entrance_blocking & ~present & ~st.gone & (st.t + dt + 1e-9 >= st.appear))
         if len(due):
-            x0, y0, *_ = self._eval(due, st.s[due])
-            ox, oy, *_ = self._eval(obs_rows, st.s[obs_rows])
+            x0, y0, *_ = self.path_pose(due, st.s[due])
+            ox, oy, *_ = self.path_pose(obs_rows, st.s[obs_rows])
             driving = ~self.is_ped[obs_rows] & (st.v[obs_rows] > 0.3)
             occupied = list(zip(self.branch[obs_rows], ox, oy, driving, strict=True))
             for k, row in enumerate(due):
@@ -258,7 +256,7 @@ class World:
         active = present & (st.t + 1e-9 >= self.hold) & (st.s < self.plen - 1e-6)
         act = np.flatnonzero(active)
         if len(act) and len(obs_rows):
-            v_target, hard_room, aside = self._targets(act, obs_rows)
+            v_target, hard_room, aside = speed_targets(self, act, obs_rows)
         else:
             v_target = np.zeros(len(act))
             hard_room = np.full(len(act), np.inf)
@@ -274,7 +272,7 @@ class World:
             ds = 0.5 * (v + v_new) * dt
             # Never run into something in the path now, nor past the next stop.
             s = st.s[act]
-            nxt = self._next_stop(act, s)
+            nxt = self.next_stop(act, s)
             limit = np.minimum(nxt - s, np.maximum(hard_room, 0.0))
             over = ds > limit
             ds = np.where(over, limit, ds)
@@ -306,7 +304,7 @@ class World:
         st.gone |= finished
         st.t = st.t + dt
 
-    def _stop_speed(self, room: np.ndarray, v: np.ndarray) -> np.ndarray:
+    def stop_speed(self, room: np.ndarray, v: np.ndarray) -> np.ndarray:
         """The highest speed after this step from which the agent still stops within ``room``
         braking at ``brake_comfort`` (the step moves it by the mean of the old and new speed)."""
         b, dt = self.kin.brake_comfort, self.dt
@@ -314,156 +312,10 @@ class World:
         q = 2 * b * np.maximum(room, 0.0) - b * dt * v
         return np.maximum((-b * dt + np.sqrt(np.maximum(b * b * dt * dt + 4 * q, 0.0))) / 2, 0.0)
 
-    def _next_stop(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
+    def next_stop(self, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
         stops = self.stops[rows]
         ahead = np.where(stops > s[:, None] + 1e-3, stops, np.inf)
         return np.minimum(ahead.min(1), self.plen[rows])
-
-    def _targets(self, act: np.ndarray, obs: np.ndarray):
-        """Speed targets (len(act),), the free distance to bodies in the path now, and the
-        pedestrians' sideways targets."""
-        st, kin = self.state, self.kin
-        n_obs = len(obs)
-        # Bodies of every present agent as discs: 3 now (+ 2 predicted centres for movers).
-        ox, oy, ohx, ohy, og = self._eval(obs, st.s[obs])
-        ogear = np.where(np.interp(og, self.G, self.GEAR) >= 0, 1.0, -1.0)
-        olat = st.lat[obs]
-        ox, oy = ox - ohy * olat, oy + ohx * olat
-        o_ped = self.is_ped[obs]
-        half = np.maximum(self.length[obs] - self.width[obs], 0.0) / 2
-        offs = np.stack([-half, np.zeros_like(half), half], 1)  # (O, 3)
-        rad = np.where(o_ped, kin.ped_radius, self.width[obs] / 2)
-        o_next = self._next_stop(obs, st.s[obs])
-        moving = (st.v[obs] > 0.3) & (st.s[obs] < self.plen[obs]) & (st.t[obs] >= self.hold[obs])
-        taus = np.asarray(kin.lookahead_s, float)
-        ps = np.minimum(st.s[obs][:, None] + st.v[obs][:, None] * taus[None], o_next[:, None])  # (O, 2)
-        prx, pry, phx, phy, _ = self._eval(np.repeat(obs, len(taus)), ps.ravel())
-        nan = np.where(moving, 0.0, np.nan)[:, None, None]
-        # Predicted bodies: three discs along the predicted heading, like the current ones.
-        pred_x = (prx.reshape(ps.shape)[:, :, None] + phx.reshape(ps.shape)[:, :, None] * offs[:, None]) + nan
-        pred_y = (pry.reshape(ps.shape)[:, :, None] + phy.reshape(ps.shape)[:, :, None] * offs[:, None]) + nan
-        n_pred = pred_x.shape[1] * 3
-        disc_x = np.concatenate(
-            [ox[:, None] + ohx[:, None] * offs, pred_x.reshape(n_obs, n_pred)], 1
-        )  # (O, 3 + 6)
-        disc_y = np.concatenate([oy[:, None] + ohy[:, None] * offs, pred_y.reshape(n_obs, n_pred)], 1)
-        # The active agents are a subset of the present ones.
-        ai = np.searchsorted(obs, act)
-        n_act = len(act)
-        ped = o_ped[ai]
-        s_act = st.s[act]
-        a_x, a_y, a_hx, a_hy, a_gear = (
-            ox[ai] + ohy[ai] * olat[ai],
-            oy[ai] - ohx[ai] * olat[ai],
-            ohx[ai],
-            ohy[ai],
-            ogear[ai],
-        )
-        spacing = np.where(ped, kin.ped_probe_spacing, kin.vehicle_probe_spacing)
-        dk = spacing[:, None] * np.arange(kin.probe_count)[None]  # (I, K)
-        front = np.where(ped, 0.0, self.length[act] / 2)
-        nxt = o_next[ai]
-        reach = front + dk[:, -1]
-        probe_s = s_act[:, None] + front[:, None] + dk
-        valid = probe_s <= nxt[:, None] + front[:, None] + 1e-6
-        # Candidate pairs (active i, present j), only within the same copy of the scene (rows of
-        # a copy are contiguous), not oneself, not pedestrian-pedestrian, and within reach.
-        b_obs, b_act = self.branch[obs], self.branch[act]
-        lo = np.searchsorted(b_obs, b_act, "left")
-        count = np.searchsorted(b_obs, b_act, "right") - lo
-        pi = np.repeat(np.arange(n_act), count)
-        pj = lo[pi] + np.arange(len(pi)) - np.repeat(np.cumsum(count) - count, count)
-        keep = (ai[pi] != pj) & ~(ped[pi] & o_ped[pj])
-        sep = np.hypot(a_x[pi] - ox[pj], a_y[pi] - oy[pj])
-        keep &= sep < reach[pi] + self.length[obs][pj] / 2 + st.v[obs][pj] * taus[-1] + 1.0
-        pi, pj = pi[keep], pj[keep]
-        n_pairs = len(pi)
-        cur_p = np.full(n_pairs, np.inf)  # free distance along i's path to j's body now
-        pred_p = np.full(n_pairs, np.inf)  # ... to where j will be
-        if n_pairs:
-            rows_i = np.unique(pi)
-            sel = np.zeros(n_act, np.int64)
-            sel[rows_i] = np.arange(len(rows_i))
-            px, py, *_ = self._eval(np.repeat(act[rows_i], kin.probe_count), probe_s[rows_i].ravel())
-            px = px.reshape(len(rows_i), -1)[sel[pi]]  # (P, K)
-            py = py.reshape(len(rows_i), -1)[sel[pi]]
-            margin = np.where(ped, kin.ped_margin, kin.vehicle_margin)
-            body = np.where(ped, kin.ped_radius, self.width[act] / 2) + margin
-            caution = np.where(ped[pi] & ~o_ped[pj], kin.ped_caution, 0.0)
-            thr2 = ((body[pi] + rad[pj] + caution) ** 2)[:, None, None]
-            dk_p, valid_p = dk[pi], valid[pi]
-
-            def first_hit(sel_pairs: np.ndarray, discs: slice) -> np.ndarray:
-                """Distance along the path to the first probe touching any of the discs (P',)."""
-                dx = px[sel_pairs][:, :, None] - disc_x[pj[sel_pairs], discs][:, None]
-                dy = py[sel_pairs][:, :, None] - disc_y[pj[sel_pairs], discs][:, None]
-                hit = ((dx * dx + dy * dy) < thr2[sel_pairs]).any(2) & valid_p[sel_pairs]  # (P', K)
-                return np.where(hit.any(1), dk_p[sel_pairs][np.arange(len(hit)), hit.argmax(1)], np.inf)
-
-            cur_p = first_hit(np.arange(n_pairs), slice(0, 3))
-            movers = np.flatnonzero(moving[pj])  # only moving agents have predicted bodies
-            pred_p[movers] = first_hit(movers, slice(3, None))
-        # Body contact: a body part of ours (a turning car's swinging end) about to touch another
-        # body, with our motion closing the gap, stops us as if it were in the path.
-        if n_pairs:
-            own_x = (a_x[:, None] + a_hx[:, None] * offs[ai])[pi]  # (P, 3)
-            own_y = (a_y[:, None] + a_hy[:, None] * offs[ai])[pi]
-            gx = disc_x[pj, None, :3] - own_x[:, :, None]  # (P, 3 own, 3 other)
-            gy = disc_y[pj, None, :3] - own_y[:, :, None]
-            reach2 = (rad[ai][pi] + rad[pj] + kin.contact_margin)[:, None, None] ** 2
-            closing = gx * (a_hx * a_gear)[pi, None, None] + gy * (a_hy * a_gear)[pi, None, None] > 0
-            touching = ((gx * gx + gy * gy < reach2) & closing).any((1, 2)) & ~(ped[pi] | o_ped[pj])
-            cur_p = np.where(touching, 0.0, cur_p)
-        # Conflict resolution on pairs: find each pair's reverse (j's view of i), if j is active.
-        d_any = np.minimum(cur_p, pred_p)
-        n_all = self.num_agents
-        keys = act[pi] * n_all + obs[pj]  # sorted: pairs come ordered by (i, j)
-        rev = obs[pj] * n_all + act[pi]
-        at = np.minimum(np.searchsorted(keys, rev), max(n_pairs - 1, 0))
-        found = (keys[at] == rev) if n_pairs else np.zeros(0, bool)
-        other_d = np.where(found, d_any[at] if n_pairs else d_any, np.inf)
-        mutual = np.isfinite(other_d) & np.isfinite(d_any)
-        # Who can still stop before the conflict comfortably? One who cannot goes first.
-        v_act, v_obs = st.v[act], st.v[obs]
-        self_stops = d_any >= v_act[pi] ** 2 / (2 * kin.brake_comfort) + kin.min_gap
-        other_stops = other_d >= v_obs[pj] ** 2 / (2 * kin.brake_comfort) + kin.min_gap
-        nearer = (d_any < other_d) | ((d_any == other_d) & (act[pi] < obs[pj]))
-        goes_first = ~self_stops | (other_stops & nearer)
-        pred_p = np.where(mutual & goes_first, np.inf, pred_p)
-        # Speed of what is ahead along our motion (for following a moving agent).
-        vel_o = v_obs * moving
-        v_along = np.maximum(
-            a_hx[pi] * a_gear[pi] * (ohx * ogear * vel_o)[pj]
-            + a_hy[pi] * a_gear[pi] * (ohy * ogear * vel_o)[pj],
-            0.0,
-        )
-        gap = kin.min_gap * np.where(ped, 0.5, 1.0) + kin.time_gap * v_act * ~ped
-        brake = kin.brake_comfort
-        room_cur = cur_p - gap[pi]
-        v_cur = np.where(room_cur <= 0, 0.0, v_along + self._stop_speed(room_cur, v_act[pi]))
-        v_pred = self._stop_speed(pred_p - gap[pi], v_act[pi])
-        v_obst = _group_min(np.minimum(v_cur, v_pred), pi, n_act)
-        # Path limits: speed, reversing, curvature ahead, the next stop.
-        v_lim = np.where(a_gear < 0, np.minimum(self.vmax[act], kin.reverse_speed), self.vmax[act])
-        g_probe = self.base[act][:, None] + np.minimum(probe_s, self.plen[act][:, None])
-        kappa = np.interp(g_probe, self.G, self.K)
-        v_curve = np.sqrt(kin.lat_accel_max / np.maximum(kappa, 1e-3) + 2 * brake * dk)
-        v_curve = np.where(valid & ~ped[:, None], v_curve, np.inf).min(1)
-        v_stop = self._stop_speed(nxt - s_act, v_act)
-        v_target = np.minimum(np.minimum(v_lim, v_curve), np.minimum(v_stop, v_obst))
-        hard_room = _group_min(cur_p - 0.3, pi, n_act)
-        # Pedestrians step aside (to their right) for vehicles near them now or soon.
-        aside = np.zeros(n_act)
-        veh_pairs = ped[pi] & ~o_ped[pj] & moving[pj]
-        if veh_pairs.any():
-            qi, qj = pi[veh_pairs], pj[veh_pairs]
-            d = np.hypot(a_x[qi, None] - disc_x[qj], a_y[qi, None] - disc_y[qj])
-            close = _group_min(np.nan_to_num(d, nan=np.inf).min(1), qi, n_act) < kin.step_aside_range_m
-            pk = np.flatnonzero(close)
-            # Only on straight walks: round a corner back on the path.
-            turning = (np.abs(np.interp(g_probe[pk], self.G, self.TURN)) > 0.05).any(1)
-            aside[pk] = np.where(turning, 0.0, -kin.step_aside_m)
-        return v_target, hard_room, aside
 
     # -- running ------------------------------------------------------------------------------
 
@@ -475,15 +327,6 @@ class World:
             if k % record_every == 0:
                 out.append(self.observe())
         return out
-
-
-def _group_min(values: np.ndarray, groups: np.ndarray, n: int) -> np.ndarray:
-    """Minimum of ``values`` per group (``groups`` sorted ascending, ids in 0..n-1); inf if empty."""
-    out = np.full(n, np.inf)
-    if len(values):
-        starts = np.flatnonzero(np.concatenate([[True], groups[1:] != groups[:-1]]))
-        out[groups[starts]] = np.minimum.reduceat(values, starts)
-    return out
 
 
 @dataclass

@@ -1,0 +1,203 @@
+"""Simulating an episode and cutting it into :class:`~pdpp_ros.schema.Sample` s.
+
+:func:`run_episode` steps the world of a built episode and records it on the model's time
+grid, keeping the world state wherever a sample can be cut (the ego moving on a lane);
+:func:`episode_samples` cuts the samples there and re-simulates each one's counterfactual ego
+goals (:mod:`pdpp_ros.sim.counterfactual`), several samples' branches in one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pdpp_ros.schema import AgentTracks, DataConfig, Sample, TiledMap, build_sample
+from pdpp_ros.sim.counterfactual import alternative_goals
+from pdpp_ros.sim.layout import Lot
+from pdpp_ros.sim.motion import Path
+from pdpp_ros.sim.routing import LanePosition
+from pdpp_ros.sim.traffic import Episode, SimConfig, build_episode
+from pdpp_ros.sim.world import Recording, World, WorldState
+
+
+def ego_lane(world: World, lot: Lot) -> LanePosition | None:
+    """Where the ego is on a straight lane part of its path (None during turns and manoeuvres)."""
+    path = world.paths[0]
+    s = float(world.state.s[0])
+    if s >= path.length - 1e-6:
+        return None
+    idx = int(np.clip(np.searchsorted(path.s, s, side="right") - 1, 0, len(path.s) - 1))
+    aisle = int(path.lane_aisle[idx])
+    if aisle < 0 or (idx + 1 < len(path.s) and path.lane_aisle[idx + 1] != aisle):
+        return None
+    x, y, *_ = world.path_pose(np.array([0]), np.array([s]))
+    lot_aisle = lot.aisles[aisle]
+    return LanePosition(aisle, lot_aisle.along(np.array([x[0], y[0]])), int(path.lane_dir[idx]))
+
+
+def agent_tracks(world: World, xy, yaw, vel, mask, current: int) -> AgentTracks:
+    sizes = np.stack([world.length, world.width], 1)
+    return AgentTracks(world.ids, world.cls, sizes, xy, yaw, vel, mask, current)
+
+
+@dataclass
+class EpisodeRun:
+    """A simulated episode: its world after the run, the recording on the model's time grid, and
+    the world states at the times a sample can be cut (with the ego's lane there)."""
+
+    episode: Episode
+    world: World
+    recording: Recording
+    substeps: int
+    snapshots: dict[int, WorldState]
+    lanes: dict[int, LanePosition]
+
+
+def run_episode(
+    seed: int,
+    episode: int,
+    dlp_map: str | None = None,
+    sim: SimConfig | None = None,
+    config: DataConfig | None = None,
+) -> EpisodeRun | None:
+    """Build and simulate episode ``episode`` of ``seed``, recording every ``config.dt``."""
+    sim = sim or SimConfig()
+    config = config or DataConfig()
+    ep = build_episode(seed, episode, dlp_map, sim)
+    if ep is None:
+        return None
+    substeps = max(int(round(config.dt / sim.sim_dt)), 1)
+    world = World(ep.specs, config.dt / substeps, sim.kinematics)
+    tp, tf = config.past_steps, config.future_steps
+    n_rec = int(ep.duration / config.dt) + 1
+    observations = []
+    snapshots: dict[int, WorldState] = {}
+    lanes: dict[int, LanePosition] = {}
+    for c in range(n_rec):
+        if c >= tp - 1 and (c - (tp - 1)) % sim.sample_stride == 0 and c + tf < n_rec:
+            lane = ego_lane(world, ep.lot)
+            if lane is not None and world.state.v[0] >= sim.min_ego_speed and world.present()[0]:
+                snapshots[c] = world.state.copy()
+                lanes[c] = lane
+        observations.append(world.observe())
+        for _ in range(substeps):
+            world.step()
+    return EpisodeRun(ep, world, Recording.stack(observations), substeps, snapshots, lanes)
+
+
+@dataclass
+class _Job:
+    """A sample to cut at record step ``step``: its factual tracks and alternative goals."""
+
+    step: int
+    tracks: AgentTracks
+    alternatives: list[tuple[np.ndarray, Path]]  # (goal xy, ego path from the current pose)
+
+
+def _sample_jobs(
+    run: EpisodeRun, seed: int, episode: int, counterfactuals: int, config: DataConfig, sim: SimConfig
+) -> list[_Job]:
+    """Which record steps make samples, and the alternative goals of each (with
+    ``counterfactuals > 0`` only steps that have some)."""
+    ep, world, rec = run.episode, run.world, run.recording
+    tp, tf = config.past_steps, config.future_steps
+    jobs: list[_Job] = []
+    for c, snap in run.snapshots.items():
+        sl = slice(c - tp + 1, c + tf + 1)
+        tracks = agent_tracks(
+            world, rec.xy[:, sl], rec.yaw[:, sl], rec.velocity[:, sl], rec.mask[:, sl], tp - 1
+        )
+        if not tracks.mask[0].all():
+            continue
+        alternatives: list[tuple[np.ndarray, Path]] = []
+        if counterfactuals > 0:
+            rng = np.random.default_rng(np.random.SeedSequence([seed, episode, c]))
+            alternatives = alternative_goals(
+                ep, world.paths[0], float(snap.s[0]), run.lanes[c], rec.xy[0, c], counterfactuals, sim, rng
+            )
+            if not alternatives:
+                continue  # counterfactuals were asked for: keep only samples that have some
+        jobs.append(_Job(c, tracks, alternatives))
+    return jobs
+
+
+def _branch_tracks(
+    world: World, factual: AgentTracks, branch: Recording, rows: slice, tp: int
+) -> AgentTracks:
+    """The factual past followed by the future of one re-simulated branch (its ``rows``)."""
+
+    def join(past: np.ndarray, future: np.ndarray) -> np.ndarray:
+        return np.concatenate([past[:, :tp], future[rows]], 1)
+
+    return agent_tracks(
+        world,
+        join(factual.xy, branch.xy),
+        join(factual.yaw, branch.yaw),
+        join(factual.velocity, branch.velocity),
+        join(factual.mask, branch.mask),
+        tp - 1,
+    )
+
+
+def episode_samples(
+    seed: int,
+    episode: int,
+    counterfactuals: int,
+    dlp_map: str | None,
+    config: DataConfig,
+    sim: SimConfig | None = None,
+    stats: dict | None = None,
+) -> list[Sample]:
+    """Simulate one episode and cut its samples (each with up to ``counterfactuals`` alternative
+    ego goals and every agent's future under them)."""
+    sim = sim or SimConfig()
+    run = run_episode(seed, episode, dlp_map, sim, config)
+    if run is None:
+        return []
+    world, rec, tp, tf = run.world, run.recording, config.past_steps, config.future_steps
+    tiles = TiledMap.cut(run.episode.world_map, config)
+    source = "sim-dlp" if dlp_map else "sim"
+    n = world.num_agents
+    jobs = _sample_jobs(run, seed, episode, counterfactuals, config, sim)
+    # Re-simulate every alternative of several samples at once, as independent copies of the
+    # scene (each from its own state and time), then cut the samples.
+    samples = []
+    for chunk_start in range(0, len(jobs), sim.cf_batch):
+        chunk = jobs[chunk_start : chunk_start + sim.cf_batch]
+        items = [
+            (run.snapshots[j.step], [path for _, path in j.alternatives]) for j in chunk if j.alternatives
+        ]
+        cf = Recording.stack(world.batch(items).run(tf * run.substeps, run.substeps)[1:]) if items else None
+        block = 0
+        for job in chunk:
+            goals = [goal_xy for goal_xy, _ in job.alternatives]
+            rows = [slice((block + k) * n, (block + k + 1) * n) for k in range(len(goals))]
+            block += len(goals)
+            cf_tracks = [_branch_tracks(world, job.tracks, cf, r, tp) for r in rows]
+            sample = build_sample(
+                job.tracks,
+                0,
+                tiles,
+                config,
+                source=source,
+                scene_id=f"{source}-{seed}-{episode}",
+                time=float(rec.t[job.step]),
+                cf_goals_world=np.array(goals) if goals else None,
+                cf_tracks=cf_tracks or None,
+            )
+            samples.append(sample)
+            if stats is not None and len(goals):
+                stats["reacting"] = stats.get("reacting", 0) + int(reacts(sample))
+    return samples
+
+
+def reacts(sample: Sample, threshold: float = 0.2) -> bool:
+    """Whether some other agent's future differs by more than ``threshold`` m between the factual
+    and a counterfactual ego goal."""
+    if sample.cf_goals.shape[0] == 0 or sample.num_agents < 2:
+        return False
+    both = sample.cf_future_mask[:, 1:] & sample.future_mask[None, 1:]
+    delta = sample.cf_future[:, 1:, :, :2] - sample.future[None, 1:, :, :2]  # (K, N-1, T_f, 2)
+    diff = np.hypot(delta[..., 0], delta[..., 1])
+    return bool((np.where(both, diff, 0.0) > threshold).any())
