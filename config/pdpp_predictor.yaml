@@ -19,6 +19,7 @@
     max_query_poses: 32       # larger planner queries are refused (counted)
     publish_scenes: 6         # scenes per intention
     refine: false             # safety-guided denoiser at inference, when the model has one
+    max_map_pieces: 50000     # a map cutting into more pieces is refused whole (counted)
     model_retry_s: 5.0
     diagnostics_period_s: 1.0
     markers:
@@ -26,3 +27,8 @@
       line_width: 0.15
       point_size: 0.6
       min_alpha: 0.15
+    limits:                   # physical input ranges; outside them an input is rejected (counted)
+      max_abs_position_m: 1000000.0   # |x|, |y| of tracks, ego, map points, query endpoints
+      max_speed_mps: 100.0            # tracks and ego odometry
+      max_size_m: 50.0                # track length / width (negative sizes rejected too)
+      max_map_segment_m: 2000.0       # longest segment of a map marker

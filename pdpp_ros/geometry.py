@@ -218,6 +218,25 @@ def resample_polyline(points: Array, spacing: float) -> Array:
     return np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], axis=-1)
 
 
+def piece_count(polylines: list[Array], points_per_piece: int, spacing: float) -> int:
+    """How many pieces :class:`MapTiles` would cut from ``polylines``, without resampling them
+    (from the arc lengths alone), so a map too large to cut can be refused before it is cut."""
+    step = points_per_piece - 1
+    total = 0
+    for line in polylines:
+        line = np.asarray(line, dtype=np.float64)
+        if line.ndim != 2 or line.shape[-1] != 2 or len(line) == 0 or not np.isfinite(line).all():
+            continue
+        with np.errstate(over="ignore", invalid="ignore"):
+            arc = float(np.hypot(*np.diff(line, axis=0).T).sum()) if len(line) >= 2 else 0.0
+        if not np.isfinite(arc) or arc / spacing > 2.0**62:
+            return 2**62  # beyond any cap
+        # resample_polyline keeps 1 point of a line without length, else ceil(arc / spacing) + 1
+        gaps = max(int(np.ceil(arc / spacing)), 1) if arc > 0 else 0
+        total += max(-(-gaps // step), 1)
+    return total
+
+
 class MapTiles:
     """One stream of a static map (soft or hard polylines) cut once into fixed-size pieces.
 

@@ -11,13 +11,15 @@ from pdpp_ros.evaluate import tables
 from pdpp_ros.evaluate.cli import eval_main
 from pdpp_ros.evaluate.evaluation import (
     CF_ROWS,
+    FACTUAL_ROWS,
     EvalConfig,
     evaluate,
     evaluate_counterfactual,
     evaluate_model,
+    intention_index,
+    nearest_intention,
 )
 from pdpp_ros.evaluate.metrics import METRICS, score_sample
-from pdpp_ros.evaluate.scoring import FACTUAL_ROWS, intention_index, nearest_intention
 from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig, TokenizerConfig
 from pdpp_ros.model.pdpp import PDPP
 from pdpp_ros.schema import (
@@ -242,14 +244,14 @@ def test_cli_prints_tables_and_writes_json(files, capsys):
 
 def test_cli_errors_are_clear(files, tmp_path, capsys):
     data = ["--data", str(files / "data")]
-    assert eval_main(["--model", str(tmp_path / "none.pt")] + data) == 1
+    assert eval_main(["--model", str(tmp_path / "none.pt")] + data) == 2
     assert "no model checkpoint" in capsys.readouterr().err
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    assert eval_main(["--model", str(bad)] + data) == 1
+    assert eval_main(["--model", str(bad)] + data) == 2
     err = capsys.readouterr().err
     assert "cannot load the model" in err and "bad.pt" in err
-    assert eval_main(["--model", str(files / "tiny.pt"), "--data", str(tmp_path / "nodata")]) == 1
+    assert eval_main(["--model", str(files / "tiny.pt"), "--data", str(tmp_path / "nodata")]) == 2
     assert "manifest" in capsys.readouterr().err
     assert eval_main(["--model", str(files / "tiny.pt")] + data + ["--batch-size", "0"]) == 2
     with pytest.raises(SystemExit):

@@ -61,12 +61,12 @@ def eval_main(argv: list[str]) -> int:
         print(f"pdpp-eval: --max-samples must be >= 1, got {args.max_samples}", file=sys.stderr)
         return 2
     model_path = args.model or default_model_path()
-    if not model_path.is_file():
+    if not model_path.exists():
         print(
             f"pdpp-eval: no model checkpoint at {model_path} (train one with pdpp-train or pass --model)",
             file=sys.stderr,
         )
-        return 1
+        return 2
 
     # Heavy imports only once the arguments are known to be sane.
     from pdpp_ros.model.checkpoint import CheckpointError
@@ -77,15 +77,15 @@ def eval_main(argv: list[str]) -> int:
         dataset = ShardDataset(args.data)
     except ShardError as exc:
         print(f"pdpp-eval: cannot read the data: {exc}", file=sys.stderr)
-        return 1
+        return 2
     if len(dataset) == 0:
         print(f"pdpp-eval: {args.data} holds no samples", file=sys.stderr)
-        return 1
+        return 2
     try:
         model = load_model(model_path, device=args.device)
     except CheckpointError as exc:
         print(f"pdpp-eval: cannot load the model: {exc}", file=sys.stderr)
-        return 1
+        return 2
 
     both = args.intention == "both"
     config = EvalConfig(
@@ -102,7 +102,7 @@ def eval_main(argv: list[str]) -> int:
         result = evaluate(model, dataset, config, progress=not args.quiet)
     except ValueError as exc:  # data that does not fit the model, or a refine without denoiser
         print(f"pdpp-eval: {exc}", file=sys.stderr)
-        return 1
+        return 2
     seconds = time.perf_counter() - start
 
     style = "markdown" if args.markdown else "text"

@@ -86,18 +86,40 @@ def save_checkpoint(
     return path
 
 
+def _load_cause(exc: Exception) -> str:
+    """torch's reason a file did not load, without its advice to retry with ``weights_only=False``
+    (every pdpp_ros checkpoint loads with ``weights_only=True``: a file that does not is corrupt
+    or foreign, and unpickling it unrestricted would be unsafe as well as useless)."""
+    text = str(exc)
+    if "weights_only" in text:
+        # "Weights only load failed. ... WeightsUnpickler error: \n\n<cause>\n\nCheck the documentation ..."
+        parts = [p.strip() for p in text.split("\n\n")]
+        causes = [p for p in parts[1:] if p and "weights_only" not in p and "torch.load" not in p]
+        text = causes[0] if causes else "not a PyTorch checkpoint"
+    else:
+        text = text.split(". ")[0]  # torch's first sentence; the rest is advice
+    text = " ".join(text.split())[:200]
+    return f"{type(exc).__name__}: {text}"
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read and check a checkpoint; returns its dict with ``config`` rebuilt as a :class:`ModelConfig`."""
     path = Path(path)
-    if not path.is_file():
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a directory, not a checkpoint file")
+    if not path.exists():
         raise CheckpointError(f"{path}: checkpoint not found")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a regular file, not a checkpoint")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path}: checkpoint is empty (0 bytes)")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
+    except OSError as exc:  # unreadable (permissions, I/O)
+        raise CheckpointError(f"{path}: cannot read the checkpoint ({exc.strerror or exc})") from exc
     except Exception as exc:  # zip/pickle/EOF errors come in many types
         raise CheckpointError(
-            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}: {str(exc)[:200]})"
+            f"{path}: corrupt or truncated checkpoint, or not a pdpp_ros checkpoint ({_load_cause(exc)})"
         ) from exc
     if not isinstance(payload, dict):
         raise CheckpointError(f"{path}: not a pdpp_ros checkpoint (top level is {type(payload).__name__})")

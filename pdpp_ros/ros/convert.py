@@ -23,6 +23,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from pdpp_ros.ros import limits as _limits
 from pdpp_ros.ros.history import EgoState, TrackRows
 from pdpp_ros.schema import MapPolylines
 
@@ -169,8 +170,8 @@ def cloud_to_tracks(msg: PointCloud2) -> TrackRows:
         raise ConvertError("cloud_missing_field", f"tracks cloud lacks required fields {missing}")
     f64 = {k: cols[k].astype(np.float64) for k in TRACK_FIELDS}
     return TrackRows(
-        ids=cols["id"].astype(np.int64),
-        classes=cols["class"].astype(np.int64),
+        ids=_limits.int_column(cols["id"]),  # float ids/classes: NaN or 2.5 -> -1, then rejected
+        classes=_limits.int_column(cols["class"]),
         xy=np.column_stack([f64["x"], f64["y"]]),
         yaw=f64["yaw"],
         velocity=np.column_stack([f64["vx"], f64["vy"]]),
@@ -240,12 +241,16 @@ class MapUpdate:
     ignored: Counter
 
 
-def markers_to_map(msg: MarkerArray, world_frame: str) -> MapUpdate:
+def markers_to_map(
+    msg: MarkerArray, world_frame: str, limits: _limits.InputLimits | None = None
+) -> MapUpdate:
     """``LINE_STRIP``/``LINE_LIST`` markers in namespaces ``soft``/``hard`` -> polylines.
 
     Each message replaces the whole map; a ``DELETEALL`` clears what came before it in the same
     message. Other namespaces and types, markers in another frame (an empty frame counts as the
-    world frame), and markers with fewer than two finite points are ignored and counted.
+    world frame), and markers with fewer than two finite points are ignored and counted; so are,
+    with ``limits``, markers with a point beyond ``max_abs_position_m`` or a segment longer than
+    ``max_map_segment_m``.
     """
     soft: list[np.ndarray] = []
     hard: list[np.ndarray] = []
@@ -269,6 +274,10 @@ def markers_to_map(msg: MarkerArray, world_frame: str) -> MapUpdate:
         pts = np.array([(p.x, p.y) for p in m.points], dtype=np.float64).reshape(-1, 2)
         if len(pts) < 2 or not np.isfinite(pts).all():
             ignored["map_marker_points"] += 1
+            continue
+        reason = _limits.check_polyline(pts, limits) if limits is not None else None
+        if reason is not None:
+            ignored[reason] += 1
             continue
         target = soft if m.ns == "soft" else hard
         if m.type == Marker.LINE_STRIP:
@@ -303,8 +312,11 @@ def map_to_markers(
 # Queries
 
 
-def poses_to_endpoints(msg: PoseArray, world_frame: str) -> np.ndarray:
-    """Query poses -> (Q, 2) world-frame endpoints (orientation ignored)."""
+def poses_to_endpoints(
+    msg: PoseArray, world_frame: str, limits: _limits.InputLimits | None = None
+) -> np.ndarray:
+    """Query poses -> (Q, 2) world-frame endpoints (orientation ignored); with ``limits``,
+    endpoints beyond ``max_abs_position_m`` refuse the query."""
     if msg.header.frame_id not in ("", world_frame):
         raise ConvertError(
             "query_wrong_frame", f"query in frame {msg.header.frame_id!r}, want {world_frame!r}"
@@ -314,6 +326,11 @@ def poses_to_endpoints(msg: PoseArray, world_frame: str) -> np.ndarray:
     xy = np.array([(p.position.x, p.position.y) for p in msg.poses], dtype=np.float64)
     if not np.isfinite(xy).all():
         raise ConvertError("query_nonfinite", "query has NaN or infinite poses")
+    if limits is not None and not _limits.check_points(xy, limits):
+        raise ConvertError(
+            _limits.QUERY_POSITION,
+            f"query endpoint beyond max_abs_position_m={limits.max_abs_position_m:g} m of the origin",
+        )
     return xy
 
 
@@ -340,8 +357,37 @@ def intentions_to_cloud(
     return make_cloud(stamp, frame_id, INTENTION_FIELDS, cols)
 
 
+def scene_rows(
+    intent_prob: np.ndarray,
+    scenes: np.ndarray,
+    yaw: np.ndarray,
+    scene_prob: np.ndarray,
+    agent_ids: np.ndarray,
+    dt: float,
+) -> dict[str, np.ndarray]:
+    """Flatten scenes into contract rows, ordered intention, scene, agent, step.
+
+    intent_prob (I,); scenes (I, S, N, T, 2) world; yaw (I, S, N, T); scene_prob (I, S);
+    agent_ids (N,). Returns columns of length I * S * N * T.
+    """
+    i, s, n, t = yaw.shape
+    grid = np.indices((i, s, n, t)).reshape(4, -1)
+    ii, ss, nn, tt = grid
+    return {
+        "intention": ii,
+        "intention_prob": np.asarray(intent_prob, np.float64)[ii],
+        "scene": ss,
+        "scene_prob": np.asarray(scene_prob, np.float64)[ii, ss],
+        "id": np.asarray(agent_ids)[nn],
+        "step": tt + 1,
+        "t": (tt + 1) * dt,
+        "x": scenes[..., 0].reshape(-1),
+        "y": scenes[..., 1].reshape(-1),
+        "yaw": yaw.reshape(-1),
+    }
+
+
 def scenes_to_cloud(stamp: Time | float, frame_id: str, rows: Mapping[str, np.ndarray]) -> PointCloud2:
-    """Scene rows (``Prediction.rows()``: columns of :data:`SCENE_FIELDS`) -> a scenes cloud."""
     return make_cloud(stamp, frame_id, SCENE_FIELDS, rows)
 
 

@@ -15,6 +15,7 @@ inference 5-10x slower on a 2-core machine (``benchmarks/node_latency.py``, issu
 
 from __future__ import annotations
 
+import functools
 import signal
 import sys
 import threading
@@ -22,7 +23,9 @@ import time
 from collections import Counter, deque
 from typing import Any
 
+import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -30,13 +33,15 @@ from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from pdpp_ros.paths import default_model_path
-from pdpp_ros.ros import convert, outputs
+from pdpp_ros.ros import convert
+from pdpp_ros.ros import limits as lim
 from pdpp_ros.ros.params import SPECS, NodeParams, validate
-from pdpp_ros.ros.pipeline import Pipeline, Prediction
+from pdpp_ros.ros.pipeline import MapTooLarge, Pipeline, Prediction
 
 NODE_NAME = "pdpp_predictor"
 # Counted events that are not rejected inputs (normal operation, or decisions of the node).
@@ -55,14 +60,41 @@ INFO_EVENTS = frozenset(
     }
 )
 QUERY_BACKLOG = 10  # queries waiting for the inference thread (the query topic's QoS depth)
-# rclpy profiles of the contract's QoS (outputs: the table in pdpp_ros.ros.outputs).
-RELIABLE_10 = outputs.RELIABLE_10.rclpy()
-RELIABLE_1 = outputs.RELIABLE_1.rclpy()
-LATCHED_1 = outputs.LATCHED_1.rclpy()
+RELIABLE_10 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+RELIABLE_1 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED_1 = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 
 
 class ParameterError(ValueError):
     """Start-up parameters that cannot be used."""
+
+
+def _guarded(name: str, refuse: bool = False):
+    """Every callback through this: an exception is caught, counted as ``<name>_callback_error``
+    and logged (throttled), so no input can take the node down; numpy's floating-point warnings
+    are silenced inside (absurd values are counted by the range and output checks instead)."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def guarded(self, *args):
+            try:
+                with np.errstate(all="ignore"):
+                    return fn(self, *args)
+            except Exception as exc:
+                if self.context.ok():
+                    self._count(f"{name}_callback_error", f"{type(exc).__name__}: {str(exc)[:300]}")
+                if refuse:
+                    return SetParametersResult(successful=False, reason=f"{type(exc).__name__}: {exc}")
+                return None
+
+        return guarded
+
+    return wrap
 
 
 def _descriptor(spec) -> ParameterDescriptor:
@@ -129,16 +161,17 @@ class PredictorNode(Node):
         self._last_stamp = ""  # stamp of the last published prediction
         self._agents = 0
         self._rejected_at_last_diag = 0
+        self._duplicates = 0  # other nodes in the graph with this node's name and namespace
 
         # No default QoS-event handlers on the outputs: each is a waitable the executor polls on
         # every wake-up, and a subscriber with incompatible QoS is warned on its own side; the
         # inputs keep theirs (a mismatched publisher upstream is the failure users must see).
         quiet = {"event_callbacks": PublisherEventCallbacks(use_default_callbacks=False)}
-        # One publisher per row of the output contract (pdpp_ros.ros.outputs.OUTPUTS).
-        self.pubs = {
-            t.key: self.create_publisher(t.msg_class, t.node_topic, t.qos.rclpy(), **quiet)
-            for t in outputs.OUTPUTS
-        }
+        self.pub_intentions = self.create_publisher(PointCloud2, "~/output/intentions", RELIABLE_10, **quiet)
+        self.pub_whatif = self.create_publisher(PointCloud2, "~/output/whatif", RELIABLE_10, **quiet)
+        self.pub_query = self.create_publisher(PointCloud2, "~/output/query_result", RELIABLE_10, **quiet)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/output/markers", RELIABLE_1, **quiet)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
         self.create_subscription(PointCloud2, "~/input/tracks", self._on_tracks, RELIABLE_10)
         self.create_subscription(Odometry, "~/input/ego_odometry", self._on_ego, RELIABLE_10)
         self.create_subscription(MarkerArray, "~/input/map", self._on_map, LATCHED_1)
@@ -191,6 +224,7 @@ class PredictorNode(Node):
         self.get_logger().info(f"model {path} loaded on {params.device}")
         return True
 
+    @_guarded("model_retry")
     def _retry_model(self) -> None:
         if self.pipeline.model is None:
             self._load(self.params)
@@ -204,10 +238,36 @@ class PredictorNode(Node):
             self._inference.join(timeout=10.0)
         super().destroy_node()
 
+    def _stamp_ok(self, stamp, what: str) -> bool:
+        if lim.stamp_ok(stamp.sec, stamp.nanosec):
+            return True
+        self._count(lim.STAMP_INVALID, f"{what} stamp sec={stamp.sec} nanosec={stamp.nanosec} is malformed")
+        return False
+
+    def _check_duplicates(self) -> None:
+        """Graph query: other nodes with this name and namespace (both would answer on the
+        same topics); a change is logged, the count goes into the diagnostics (WARN)."""
+        name, ns = self.get_name(), self.get_namespace()
+        same = sum(1 for n, s in self.get_node_names_and_namespaces() if n == name and s == ns)
+        others = max(same - 1, 0)
+        if others != self._duplicates:
+            fqn = ns.rstrip("/") + "/" + name
+            if others:
+                self.get_logger().warning(
+                    f"duplicate_node_name: {others} other node(s) named {fqn} in the graph; "
+                    "their outputs interleave with ours (rename one: --ros-args -r __node:=NAME)"
+                )
+            else:
+                self.get_logger().info(f"no other node named {fqn} in the graph any more")
+        self._duplicates = others
+
     # -- inputs ----------------------------------------------------------------------------
+    @_guarded("tracks")
     def _on_tracks(self, msg: PointCloud2) -> None:
         self._bump("received_tracks")
         if not self._frame_ok(msg.header.frame_id, "tracks"):
+            return
+        if not self._stamp_ok(msg.header.stamp, "tracks"):
             return
         try:
             rows = convert.cloud_to_tracks(msg)
@@ -216,21 +276,30 @@ class PredictorNode(Node):
             return
         if len(rows) == 0:
             self._count("tracks_empty", "empty cloud")
+        rows, out_of_range = lim.check_rows(rows, self.params.limits)
+        for reason, n in out_of_range.items():
+            self._count(reason, f"{n} tracks rows outside the physical range (limits.*)", n)
         dropped = self.pipeline.update_tracks(convert.to_sec(msg.header.stamp), rows)
         for reason, n in dropped.items():
             if reason not in INFO_EVENTS:
                 self._warn(reason, f"{n} tracks rows dropped")
 
+    @_guarded("ego")
     def _on_ego(self, msg: Odometry) -> None:
         received = time.perf_counter()
         age_ms = (self.get_clock().now().nanoseconds - convert.to_nsec(msg.header.stamp)) * 1e-6
         self._bump("received_ego")
-        if not self._frame_ok(msg.header.frame_id, "ego"):
+        if not self._frame_ok(msg.header.frame_id, "ego") or not self._stamp_ok(msg.header.stamp, "ego"):
             return
         if not self.pipeline.seen_tracks:
             self._count("odometry_before_tracks", "odometry before any tracks")
         stamp = convert.to_sec(msg.header.stamp)
-        if not self.pipeline.due(stamp, convert.odometry_to_ego(msg)) or self.pipeline.model is None:
+        ego = convert.odometry_to_ego(msg)
+        reason = lim.check_ego(ego, self.params.limits)
+        if reason is not None:
+            self._count(reason, "ego odometry outside the physical range (limits.*)")
+            return
+        if not self.pipeline.due(stamp, ego) or self.pipeline.model is None:
             return
         with self._wake:
             if self._pending is not None:
@@ -238,16 +307,20 @@ class PredictorNode(Node):
             self._pending = (stamp, msg.header.stamp, received, age_ms)
             self._wake.notify()
 
+    @_guarded("map")
     def _on_map(self, msg: MarkerArray) -> None:
         self._bump("received_map")
-        update = convert.markers_to_map(msg, self.params.world_frame)
+        update = convert.markers_to_map(msg, self.params.world_frame, self.params.limits)
         for reason, n in update.ignored.items():
             self._count(reason, f"{n} map markers ignored", n)
         cleared = any(m.action == m.DELETEALL for m in msg.markers)
         if update.world_map.is_empty() and msg.markers and not cleared:
             self._count("map_unusable", "a map message without one usable polyline; the previous map is kept")
             return
-        self.pipeline.set_map(update.world_map)
+        try:
+            self.pipeline.set_map(update.world_map)
+        except MapTooLarge as exc:
+            self._count("map_too_many_pieces", str(exc))
 
     # -- inference -------------------------------------------------------------------------
     def _inference_loop(self) -> None:
@@ -263,10 +336,11 @@ class PredictorNode(Node):
                 if query is None:
                     trigger, self._pending = self._pending, None
             try:
-                if query is not None:
-                    self._answer_query(*query)
-                elif trigger is not None:
-                    self._predict_trigger(trigger)
+                with np.errstate(all="ignore"):  # absurd values: counted by the output check
+                    if query is not None:
+                        self._answer_query(*query)
+                    elif trigger is not None:
+                        self._predict_trigger(trigger)
             except Exception as exc:  # publishing after shutdown, or a bug: never kill the thread
                 if not self.context.ok():
                     return
@@ -284,11 +358,15 @@ class PredictorNode(Node):
         except Exception as exc:  # a model failure must not take the node down
             self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
             return
+        if not lim.finite_output(pred.intent_xy, pred.intent_prob, pred.scenes, pred.yaw, pred.scene_prob):
+            self._count(lim.OUTPUT_NONFINITE, "a prediction with non-finite values was not published")
+            return
         predicted = time.perf_counter()
         frame = self.params.world_frame
-        essential = [t.key for t in outputs.OUTPUTS if t.key != "markers"]  # markers: below
-        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=essential):
-            self.pubs[topic.key].publish(msg)
+        self.pub_intentions.publish(
+            convert.intentions_to_cloud(stamp, frame, pred.intent_xy, pred.intent_prob)
+        )
+        self.pub_whatif.publish(convert.scenes_to_cloud(stamp, frame, pred.rows()))
         done = time.perf_counter()
         # Where the time went, for the diagnostics: waiting for the inference thread, the
         # prediction (model inside it), building and publishing the clouds.
@@ -308,28 +386,33 @@ class PredictorNode(Node):
     def _publish_markers(self, pred: Prediction, stamp) -> None:
         # Markers are for people watching: not built (a few ms of Python) when nobody is.
         p = self.params
-        pub = self.pubs["markers"]
-        if not p.markers.enabled or pub.get_subscription_count() == 0:
+        if not p.markers.enabled or self.pub_markers.get_subscription_count() == 0:
             return
-        style = {
-            "line_width": p.markers.line_width,
-            "point_size": p.markers.point_size,
-            "min_alpha": p.markers.min_alpha,
-        }
-        for _, msg in outputs.prediction_messages(pred, stamp, p.world_frame, keys=["markers"], **style):
-            pub.publish(msg)
+        self.pub_markers.publish(
+            convert.prediction_markers(
+                stamp,
+                p.world_frame,
+                pred.intent_xy,
+                pred.intent_prob,
+                pred.scenes[:, 0],
+                line_width=p.markers.line_width,
+                point_size=p.markers.point_size,
+                min_alpha=p.markers.min_alpha,
+            )
+        )
 
     def _refuse_query(self, stamp, reason: str, message: str) -> None:
         """Count the reason; an empty result with the query's stamp tells the planner."""
         self._count(reason, message)
         empty = {name: [] for name, _ in convert.SCENE_FIELDS}
-        self.pubs["query_result"].publish(convert.scenes_to_cloud(stamp, self.params.world_frame, empty))
+        self.pub_query.publish(convert.scenes_to_cloud(stamp, self.params.world_frame, empty))
 
+    @_guarded("query")
     def _on_query(self, msg: PoseArray) -> None:
         """Check and convert the query here; the prediction runs in the inference thread."""
         self._bump("received_queries")
         try:
-            endpoints = convert.poses_to_endpoints(msg, self.params.world_frame)
+            endpoints = convert.poses_to_endpoints(msg, self.params.world_frame, self.params.limits)
             if len(endpoints) > self.params.max_query_poses:
                 raise convert.ConvertError(
                     "query_too_large",
@@ -363,8 +446,10 @@ class PredictorNode(Node):
         except Exception as exc:  # a model failure (or a model unloaded meanwhile)
             self._refuse_query(stamp, "prediction_errors", f"{type(exc).__name__}: {exc}")
             return
-        for topic, msg in outputs.prediction_messages(pred, stamp, frame, on="query"):
-            self.pubs[topic.key].publish(msg)
+        if not lim.finite_output(pred.intent_xy, pred.scenes, pred.yaw, pred.scene_prob):  # prob: NaN
+            self._refuse_query(stamp, lim.OUTPUT_NONFINITE, "a query result with non-finite values")
+            return
+        self.pub_query.publish(convert.scenes_to_cloud(stamp, frame, pred.rows()))
         self._bump("queries")
 
     # -- diagnostics -----------------------------------------------------------------------
@@ -373,13 +458,17 @@ class PredictorNode(Node):
             events = Counter(self.events)
         return events + self.pipeline.counters
 
+    @_guarded("diagnostics")
     def _publish_diagnostics(self) -> None:
+        self._check_duplicates()
         counters = self.counters()
         rejected = sum(
             n for k, n in counters.items() if k not in INFO_EVENTS and k not in ("predictions", "queries")
         )
         if self.pipeline.model is None:
             level, message = "ERROR", f"no model ({self._model_error})"
+        elif self._duplicates:
+            level, message = "WARN", f"{self._duplicates} other node(s) with this name in the graph"
         elif not self.pipeline.has_map:
             level, message = "WARN", "no map received yet; predicting without one"
         elif rejected > self._rejected_at_last_diag:
@@ -402,14 +491,16 @@ class PredictorNode(Node):
             "map": "received" if self.pipeline.has_map else "missing",
             "predictions": counters.get("predictions", 0),
             "queries": counters.get("queries", 0),
+            "duplicate_nodes": self._duplicates,
         }
         for key in sorted(counters):
             values.setdefault(key, counters[key])
-        self.pubs["diagnostics"].publish(
+        self.pub_diag.publish(
             convert.diagnostics(self.get_clock().now().to_msg(), NODE_NAME, level, message, values)
         )
 
     # -- parameters ------------------------------------------------------------------------
+    @_guarded("parameters", refuse=True)
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole change first; apply it only when every value is usable."""
         values = {s.name: self.get_parameter(s.name).value for s in SPECS}

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from pdpp_ros.config import setting
+from pdpp_ros.ros.limits import InputLimits
 from pdpp_ros.ros.pipeline import PipelineConfig
 
 
@@ -68,6 +69,7 @@ class NodeParams:
     diagnostics_period_s: float = setting(1.0, "Seconds between /diagnostics messages.", 0.05, 60.0)
     pipeline: PipelineConfig = setting(PipelineConfig(), "The prediction core.")
     markers: MarkerParams = setting(MarkerParams(), "The RViz markers.")
+    limits: InputLimits = setting(InputLimits(), "Physical ranges of the inputs (README: Input limits).")
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> NodeParams:

@@ -67,6 +67,17 @@ class PipelineConfig:
     min_ego_steps: int = 2  # valid ego grid steps before the first prediction (not a parameter)
     publish_scenes: int = setting(6, "Scenes published per intention (at most the model's K_scene).", 1, 64)
     refine: bool = setting(False, "Apply the safety-guided denoiser at inference when the model has one.")
+    max_map_pieces: int = setting(
+        50_000,
+        "A map that would cut into more pieces than this (soft and hard together) is refused whole "
+        "and the previous one kept (counted as map_too_many_pieces).",
+        1,
+        10_000_000,
+    )
+
+
+class MapTooLarge(ValueError):
+    """A map that would cut into more than ``max_map_pieces`` pieces (nothing was cut)."""
 
 
 @dataclass
@@ -186,7 +197,11 @@ class Pipeline:
             if model is not None:
                 self.history.config = self._history_config(self.data_config)
         if self._has_map:
-            self.set_map(self._map)  # recut: the new model may use other piece settings
+            try:
+                self.set_map(self._map)  # recut: the new model may use other piece settings
+            except MapTooLarge:  # too many pieces at the new model's spacing: no map, not a slow one
+                with self._lock:
+                    self._map, self._tiles, self._has_map = MapPolylines(), None, False
 
     # -- inputs ----------------------------------------------------------------------------
     def update_tracks(self, stamp: float, rows: TrackRows) -> Counter:
@@ -203,8 +218,21 @@ class Pipeline:
             return self.history.add_ego(stamp, ego)
 
     def set_map(self, world_map: MapPolylines) -> None:
-        """Replace the whole map (it is cut into pieces here, once, not at every prediction)."""
+        """Replace the whole map (it is cut into pieces here, once, not at every prediction).
+
+        Raises :class:`MapTooLarge` (the previous map stays) when it would cut into more than
+        ``max_map_pieces`` pieces: counted from the arc lengths before anything is cut.
+        """
         data = self.data_config
+        pieces = sum(
+            geometry.piece_count(lines, data.piece_points, data.piece_spacing_m)
+            for lines in (world_map.soft, world_map.hard)
+        )
+        if pieces > self.config.max_map_pieces:
+            raise MapTooLarge(
+                f"the map would cut into {pieces} pieces, at most max_map_pieces="
+                f"{self.config.max_map_pieces}; the previous map is kept"
+            )
         tiles = TiledMap.cut(world_map, data)
         with self._lock:
             self._map = world_map
