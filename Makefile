@@ -1,12 +1,24 @@
 # Two commands do all the set-up: `make demo` and `make test`.
-# The virtual environment is rebuilt only when a pinned requirement changes.
+# The virtual environment is rebuilt only when a pinned requirement or the ROS distribution
+# changes. ROS 2 Jazzy is the default; `make test ROS_DISTRO=kilted` uses the Kilted wheels
+# (one distribution per environment: switching rebuilds .venv).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-REQS := requirements/base.txt requirements/ros.txt requirements/dev.txt
-STAMP := $(VENV)/.pins-$(shell cat $(REQS) setup.py | sha1sum | cut -c1-12)
+# A sourced ROS 2 setup exports ROS_DISTRO too; only the distributions with wheels here are valid.
+ROS_DISTRO ?= jazzy
+ROS_REQS_jazzy := requirements/ros.txt
+ROS_REQS_kilted := requirements/ros-kilted.txt
+ROS_REQS := $(ROS_REQS_$(ROS_DISTRO))
+ifeq ($(ROS_REQS),)
+$(error ROS_DISTRO=$(ROS_DISTRO): the pip environment has wheels for jazzy (default) and kilted only)
+endif
+REQS := requirements/base.txt $(ROS_REQS) requirements/dev.txt
+STAMP := $(VENV)/.pins-$(ROS_DISTRO)-$(shell cat $(REQS) setup.py | sha1sum | cut -c1-12)
+# colcon (PyPI) for `make colcon-check`, in its own environment (it needs setuptools<80).
+TOOLS := .venv-tools
 
-.PHONY: venv test lint demo model bench clean
+.PHONY: venv test lint demo model bench colcon-check clean
 
 venv: $(STAMP)
 
@@ -21,8 +33,14 @@ lint: venv
 	$(BIN)/ruff check pdpp_ros test benchmarks launch setup.py
 	$(BIN)/ruff format --check pdpp_ros test benchmarks launch setup.py
 
+# The suite includes test/test_colcon.py, which runs the same check as `make colcon-check`.
 test: lint
 	$(BIN)/python -m pytest -q test
+
+# colcon build (plain and --symlink-install) in a scratch workspace, then the installed
+# lib/pdpp_ros/predictor answers on a topic (test/colcon_check.py).
+colcon-check: venv
+	$(BIN)/python test/colcon_check.py --tools $(TOOLS)
 
 demo: venv
 	$(BIN)/python -m pdpp_ros.demo
@@ -34,4 +52,4 @@ bench: venv
 	for b in benchmarks/*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) build install log *.egg-info
+	rm -rf $(VENV) $(TOOLS) build install log *.egg-info

@@ -16,15 +16,15 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-torch</exec_depend>
-  <!-- rosbags (pure Python bag I/O) has no rosdep key on every platform:
-       `pip install -r requirements/base.txt` brings it, see README. -->
+  <!-- torch, rosbags and mcap come from pip (requirements/jazzy-apt.txt, see README):
+       python3-torch has no rosdep rule on Ubuntu 24.04 (Jazzy), rosbags and mcap none at all. -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

@@ -1,15 +1,31 @@
-"""ament_python package that also installs with plain ``pip install -e .``."""
+"""ament_python package that also installs with plain ``pip install -e .``.
+
+Every path is taken relative to this file, never to the working directory: colcon runs
+``setup.py`` from the source folder for a plain build and from ``build/pdpp_ros`` (with
+symlinks to the sources) for ``--symlink-install``.
+"""
 
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = "pdpp_ros"
+HERE = Path(__file__).resolve().parent  # through colcon's build-folder symlink to the sources
 
-with open("requirements/base.txt", encoding="utf-8") as f:
-    INSTALL_REQUIRES = [line.strip() for line in f if line.strip() and not line.startswith("#")]
-with open("requirements/ros.txt", encoding="utf-8") as f:
-    ROS_WHEELS = [line.strip() for line in f if line.strip() and not line.startswith("#")]
+
+def _pins(name: str) -> list[str]:
+    text = (HERE / "requirements" / name).read_text(encoding="utf-8")
+    return [line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")]
+
+
+def _files(pattern: str) -> list[str]:
+    """Files matching ``pattern`` under the package root, as relative paths (data_files wants them)."""
+    return sorted(p for p in glob(pattern, root_dir=HERE) if (HERE / p).is_file())
+
+
+INSTALL_REQUIRES = _pins("base.txt")
+ROS_WHEELS = _pins("ros.txt")  # Jazzy, the default distribution
 
 CONSOLE_SCRIPTS = [
     "pdpp-data = pdpp_ros.cli:data_main",
@@ -22,19 +38,21 @@ CONSOLE_SCRIPTS = [
     "predictor = pdpp_ros.cli:predictor_main",
 ]
 
+# rosbag2 folders (metadata.yaml + .mcap), one data_files entry per bag
+BAG_FOLDERS = sorted(p.rstrip("/") for p in glob("bags/*/", root_dir=HERE))
+
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(exclude=["test", "test.*"]),
+    packages=find_packages(where=str(HERE), exclude=["test", "test.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
-        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
-        (f"share/{PACKAGE}/models", glob("models/*.pt") + glob("models/*.md")),
-        (f"share/{PACKAGE}/bags", glob("bags/*.mcap") + glob("bags/*.md")),
-        # rosbag2 folders (metadata.yaml + .mcap), one data_files entry per bag
-        *[(f"share/{PACKAGE}/{d}", glob(f"{d}/*")) for d in sorted(p.rstrip("/") for p in glob("bags/*/"))],
+        (f"share/{PACKAGE}/config", _files("config/*")),
+        (f"share/{PACKAGE}/launch", _files("launch/*.launch.py")),
+        (f"share/{PACKAGE}/models", _files("models/*.pt") + _files("models/*.md")),
+        (f"share/{PACKAGE}/bags", _files("bags/*.mcap") + _files("bags/*.md")),
+        *[(f"share/{PACKAGE}/{d}", _files(f"{d}/*")) for d in BAG_FOLDERS],
     ],
     python_requires=">=3.10",
     install_requires=INSTALL_REQUIRES,
