@@ -357,37 +357,8 @@ def intentions_to_cloud(
     return make_cloud(stamp, frame_id, INTENTION_FIELDS, cols)
 
 
-def scene_rows(
-    intent_prob: np.ndarray,
-    scenes: np.ndarray,
-    yaw: np.ndarray,
-    scene_prob: np.ndarray,
-    agent_ids: np.ndarray,
-    dt: float,
-) -> dict[str, np.ndarray]:
-    """Flatten scenes into contract rows, ordered intention, scene, agent, step.
-
-    intent_prob (I,); scenes (I, S, N, T, 2) world; yaw (I, S, N, T); scene_prob (I, S);
-    agent_ids (N,). Returns columns of length I * S * N * T.
-    """
-    i, s, n, t = yaw.shape
-    grid = np.indices((i, s, n, t)).reshape(4, -1)
-    ii, ss, nn, tt = grid
-    return {
-        "intention": ii,
-        "intention_prob": np.asarray(intent_prob, np.float64)[ii],
-        "scene": ss,
-        "scene_prob": np.asarray(scene_prob, np.float64)[ii, ss],
-        "id": np.asarray(agent_ids)[nn],
-        "step": tt + 1,
-        "t": (tt + 1) * dt,
-        "x": scenes[..., 0].reshape(-1),
-        "y": scenes[..., 1].reshape(-1),
-        "yaw": yaw.reshape(-1),
-    }
-
-
 def scenes_to_cloud(stamp: Time | float, frame_id: str, rows: Mapping[str, np.ndarray]) -> PointCloud2:
+    """Scene rows (``Prediction.rows()``: columns of :data:`SCENE_FIELDS`) -> a scenes cloud."""
     return make_cloud(stamp, frame_id, SCENE_FIELDS, rows)
 
 

@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -33,12 +32,11 @@ from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from pdpp_ros.paths import default_model_path
-from pdpp_ros.ros import convert
+from pdpp_ros.ros import convert, outputs
 from pdpp_ros.ros import limits as lim
 from pdpp_ros.ros.params import SPECS, NodeParams, validate
 from pdpp_ros.ros.pipeline import MapTooLarge, Pipeline, Prediction
@@ -60,14 +58,10 @@ INFO_EVENTS = frozenset(
     }
 )
 QUERY_BACKLOG = 10  # queries waiting for the inference thread (the query topic's QoS depth)
-RELIABLE_10 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
-RELIABLE_1 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
-LATCHED_1 = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)
+# rclpy profiles of the contract's QoS (outputs: the table in pdpp_ros.ros.outputs).
+RELIABLE_10 = outputs.RELIABLE_10.rclpy()
+RELIABLE_1 = outputs.RELIABLE_1.rclpy()
+LATCHED_1 = outputs.LATCHED_1.rclpy()
 
 
 class ParameterError(ValueError):
@@ -167,11 +161,11 @@ class PredictorNode(Node):
         # every wake-up, and a subscriber with incompatible QoS is warned on its own side; the
         # inputs keep theirs (a mismatched publisher upstream is the failure users must see).
         quiet = {"event_callbacks": PublisherEventCallbacks(use_default_callbacks=False)}
-        self.pub_intentions = self.create_publisher(PointCloud2, "~/output/intentions", RELIABLE_10, **quiet)
-        self.pub_whatif = self.create_publisher(PointCloud2, "~/output/whatif", RELIABLE_10, **quiet)
-        self.pub_query = self.create_publisher(PointCloud2, "~/output/query_result", RELIABLE_10, **quiet)
-        self.pub_markers = self.create_publisher(MarkerArray, "~/output/markers", RELIABLE_1, **quiet)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
+        # One publisher per row of the output contract (pdpp_ros.ros.outputs.OUTPUTS).
+        self.pubs = {
+            t.key: self.create_publisher(t.msg_class, t.node_topic, t.qos.rclpy(), **quiet)
+            for t in outputs.OUTPUTS
+        }
         self.create_subscription(PointCloud2, "~/input/tracks", self._on_tracks, RELIABLE_10)
         self.create_subscription(Odometry, "~/input/ego_odometry", self._on_ego, RELIABLE_10)
         self.create_subscription(MarkerArray, "~/input/map", self._on_map, LATCHED_1)
@@ -363,10 +357,9 @@ class PredictorNode(Node):
             return
         predicted = time.perf_counter()
         frame = self.params.world_frame
-        self.pub_intentions.publish(
-            convert.intentions_to_cloud(stamp, frame, pred.intent_xy, pred.intent_prob)
-        )
-        self.pub_whatif.publish(convert.scenes_to_cloud(stamp, frame, pred.rows()))
+        essential = [t.key for t in outputs.OUTPUTS if t.key != "markers"]  # markers: below
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=essential):
+            self.pubs[topic.key].publish(msg)
         done = time.perf_counter()
         # Where the time went, for the diagnostics: waiting for the inference thread, the
         # prediction (model inside it), building and publishing the clouds.
@@ -386,26 +379,22 @@ class PredictorNode(Node):
     def _publish_markers(self, pred: Prediction, stamp) -> None:
         # Markers are for people watching: not built (a few ms of Python) when nobody is.
         p = self.params
-        if not p.markers.enabled or self.pub_markers.get_subscription_count() == 0:
+        pub = self.pubs["markers"]
+        if not p.markers.enabled or pub.get_subscription_count() == 0:
             return
-        self.pub_markers.publish(
-            convert.prediction_markers(
-                stamp,
-                p.world_frame,
-                pred.intent_xy,
-                pred.intent_prob,
-                pred.scenes[:, 0],
-                line_width=p.markers.line_width,
-                point_size=p.markers.point_size,
-                min_alpha=p.markers.min_alpha,
-            )
-        )
+        style = {
+            "line_width": p.markers.line_width,
+            "point_size": p.markers.point_size,
+            "min_alpha": p.markers.min_alpha,
+        }
+        for _, msg in outputs.prediction_messages(pred, stamp, p.world_frame, keys=["markers"], **style):
+            pub.publish(msg)
 
     def _refuse_query(self, stamp, reason: str, message: str) -> None:
         """Count the reason; an empty result with the query's stamp tells the planner."""
         self._count(reason, message)
         empty = {name: [] for name, _ in convert.SCENE_FIELDS}
-        self.pub_query.publish(convert.scenes_to_cloud(stamp, self.params.world_frame, empty))
+        self.pubs["query_result"].publish(convert.scenes_to_cloud(stamp, self.params.world_frame, empty))
 
     @_guarded("query")
     def _on_query(self, msg: PoseArray) -> None:
@@ -449,7 +438,8 @@ class PredictorNode(Node):
         if not lim.finite_output(pred.intent_xy, pred.scenes, pred.yaw, pred.scene_prob):  # prob: NaN
             self._refuse_query(stamp, lim.OUTPUT_NONFINITE, "a query result with non-finite values")
             return
-        self.pub_query.publish(convert.scenes_to_cloud(stamp, frame, pred.rows()))
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, on="query"):
+            self.pubs[topic.key].publish(msg)
         self._bump("queries")
 
     # -- diagnostics -----------------------------------------------------------------------
@@ -495,7 +485,7 @@ class PredictorNode(Node):
         }
         for key in sorted(counters):
             values.setdefault(key, counters[key])
-        self.pub_diag.publish(
+        self.pubs["diagnostics"].publish(
             convert.diagnostics(self.get_clock().now().to_msg(), NODE_NAME, level, message, values)
         )
 
