@@ -11,15 +11,13 @@ from pdpp_ros.evaluate import tables
 from pdpp_ros.evaluate.cli import eval_main
 from pdpp_ros.evaluate.evaluation import (
     CF_ROWS,
-    FACTUAL_ROWS,
     EvalConfig,
     evaluate,
     evaluate_counterfactual,
     evaluate_model,
-    intention_index,
-    nearest_intention,
 )
 from pdpp_ros.evaluate.metrics import METRICS, score_sample
+from pdpp_ros.evaluate.scoring import FACTUAL_ROWS, intention_index, nearest_intention
 from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig, TokenizerConfig
 from pdpp_ros.model.pdpp import PDPP
 from pdpp_ros.schema import (
