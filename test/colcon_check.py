@@ -73,7 +73,8 @@ def tools_env(path: Path) -> Path:
     stamp = path / f".pins-{digest}"
     colcon = path / "bin" / "colcon"
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.parent / f".{path.name}.lock", "w") as lock:  # one builder at a time
+    key = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:12]
+    with open(Path(tempfile.gettempdir()) / f"pdpp-colcon-tools-{key}.lock", "w") as lock:  # one builder
         fcntl.flock(lock, fcntl.LOCK_EX)
         if stamp.exists() and colcon.exists():
             return colcon

@@ -211,28 +211,33 @@ def test_output_clouds_and_markers() -> None:
         ("intention", PointField.UINT8),
         ("x", PointField.FLOAT32),
         ("y", PointField.FLOAT32),
+        ("z", PointField.FLOAT32),  # v1.1: every output cloud carries z = 0
         ("prob", PointField.FLOAT32),
     ]
+    assert (convert.cloud_fields(cloud)["z"] == 0).all()
     cols = convert.cloud_fields(cloud)
     np.testing.assert_array_equal(cols["intention"], [0, 1])
     rows = {name: np.zeros(3) for name, _ in convert.SCENE_FIELDS}
     scenes = convert.scenes_to_cloud(1.0, "map", rows)
     assert [f.name for f in scenes.fields] == [n for n, _ in convert.SCENE_FIELDS]
+    assert {f.name: f.datatype for f in scenes.fields}["z"] == PointField.FLOAT32
     assert {f.name: f.datatype for f in scenes.fields}["id"] == PointField.UINT32
     top = np.cumsum(np.ones((2, 3, 10, 2)), axis=2)  # (I, N, T, 2)
     markers = convert.prediction_markers(
         1.0, "map", np.zeros((2, 2)), np.array([0.8, 0.2]), top, min_alpha=0.1
     )
     assert markers.markers[0].action == Marker.DELETEALL
-    (spheres,) = [m for m in markers.markers if m.ns == "intentions"]
-    lines = [m for m in markers.markers if m.ns == "scenes"]
-    assert spheres.type == Marker.SPHERE_LIST and len(spheres.points) == 2 and len(spheres.colors) == 2
-    assert spheres.colors[0].a == pytest.approx(1.0) and spheres.colors[1].a == pytest.approx(
-        0.1 + 0.9 * 0.25
-    )
-    assert (spheres.colors[0].r, spheres.colors[0].g) != (spheres.colors[1].r, spheres.colors[1].g)
-    assert [m.id for m in lines] == [0, 1] and all(m.type == Marker.LINE_LIST for m in lines)
-    assert [m.color.a for m in lines] == [spheres.colors[0].a, spheres.colors[1].a]
+    # v1.1: one namespace per intention: its endpoint (id 0) and its top scene's paths (id 1)
+    assert [(m.ns, m.id) for m in markers.markers[1:]] == [
+        (f"intention_{k}", i) for k in range(2) for i in (0, 1)
+    ]
+    spheres = [m for m in markers.markers[1:] if m.id == 0]
+    lines = [m for m in markers.markers[1:] if m.id == 1]
+    assert all(m.type == Marker.SPHERE for m in spheres)
+    assert spheres[0].color.a == pytest.approx(1.0) and spheres[1].color.a == pytest.approx(0.1 + 0.9 * 0.25)
+    assert (spheres[0].color.r, spheres[0].color.g) != (spheres[1].color.r, spheres[1].color.g)
+    assert all(m.type == Marker.LINE_LIST for m in lines)
+    assert [m.color.a for m in lines] == [spheres[0].color.a, spheres[1].color.a]
     assert all(len(m.points) == 3 * 9 * 2 for m in lines)  # every agent's 9 segments
     first = lines[0].points
     assert (first[0].x, first[1].x, first[2].x) == (1.0, 2.0, 2.0)  # consecutive steps joined

@@ -27,6 +27,7 @@ SCENE_TYPES = {
     "t": 7,
     "x": 7,
     "y": 7,
+    "z": 7,  # v1.1
     "yaw": 7,
 }
 QUERY_STAMP = (4321, 123_000_000)
@@ -153,6 +154,7 @@ def test_outputs_follow_the_contract(run) -> None:
             ("intention", 2),
             ("x", 7),
             ("y", 7),
+            ("z", 7),  # v1.1
             ("prob", 7),
         ]
         ic = decode(im)
@@ -169,14 +171,16 @@ def test_markers(run) -> None:
     assert g.received["markers"]
     m = g.received["markers"][-1]
     assert m.markers[0].action == 3  # DELETEALL before each update
-    (spheres,) = [x for x in m.markers if x.ns == "intentions"]
-    lines = [x for x in m.markers if x.ns == "scenes"]
+    # v1.1: namespace intention_<k> per intention: endpoint (id 0) and top scene paths (id 1)
+    assert sorted({x.ns for x in m.markers[1:]}) == [f"intention_{k}" for k in range(6)]
+    spheres = [x for x in m.markers[1:] if x.id == 0]
+    lines = [x for x in m.markers[1:] if x.id == 1]
     n_agents = len(np.unique(convert.cloud_fields(g.received["whatif"][-1])["id"]))
-    assert len(spheres.points) == 6 and len(lines) == 6  # each intention and its top scene
+    assert len(spheres) == 6 and len(lines) == 6  # each intention and its top scene
     assert all(len(x.points) == n_agents * 9 * 2 for x in lines)  # every agent's path
     assert all(x.header.frame_id == "map" for x in m.markers[1:])
-    assert spheres.colors[0].a == pytest.approx(1.0) and min(c.a for c in spheres.colors) < 1.0
-    assert len({(round(c.r, 3), round(c.g, 3), round(c.b, 3)) for c in spheres.colors}) == 6
+    assert spheres[0].color.a == pytest.approx(1.0) and min(x.color.a for x in spheres) < 1.0
+    assert len({(round(x.color.r, 3), round(x.color.g, 3), round(x.color.b, 3)) for x in spheres}) == 6
 
 
 def test_diagnostics(run) -> None:

@@ -56,7 +56,7 @@ def test_prediction_messages_follow_the_table() -> None:
     assert np.array_equal(cols["id"], rows["id"]) and np.allclose(cols["x"], rows["x"], atol=1e-4)
     assert got["whatif"].header.frame_id == "map" and convert.to_sec(got["whatif"].header.stamp) == 12.5
     assert np.allclose(convert.cloud_fields(got["intentions"])["prob"], pred.intent_prob, atol=1e-6)
-    assert {m.scale.x for m in got["markers"].markers if m.ns == "scenes"} == {0.3}  # style passed on
+    assert {m.scale.x for m in got["markers"].markers if m.id == 1} == {0.3}  # style passed on
     (query,) = outputs.prediction_messages(pred, pred.stamp, "map", on="query")
     assert query[0].key == "query_result"
     only = outputs.prediction_messages(pred, pred.stamp, "map", keys=["intentions"])

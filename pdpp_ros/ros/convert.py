@@ -50,7 +50,9 @@ _FIELD_TYPES: dict[int, str] = {
 _NP_TO_FIELD = {np.dtype(v).str[1:]: k for k, v in _FIELD_TYPES.items()}
 
 TRACK_FIELDS = ("id", "class", "x", "y", "yaw", "vx", "vy", "length", "width")
-INTENTION_FIELDS = (("intention", "u1"), ("x", "f4"), ("y", "f4"), ("prob", "f4"))
+# Every output cloud carries z (FLOAT32, 0: the ground plane) beside x, y, so RViz and Foxglove
+# draw it (CONTRACT.md v1.1); make_cloud fills a "z" column that is not given with zeros.
+INTENTION_FIELDS = (("intention", "u1"), ("x", "f4"), ("y", "f4"), ("z", "f4"), ("prob", "f4"))
 SCENE_FIELDS = (
     ("intention", "u1"),
     ("intention_prob", "f4"),
@@ -61,6 +63,7 @@ SCENE_FIELDS = (
     ("t", "f4"),
     ("x", "f4"),
     ("y", "f4"),
+    ("z", "f4"),
     ("yaw", "f4"),
 )
 TRACK_CLOUD_FIELDS = (
@@ -145,6 +148,8 @@ def make_cloud(
     n = len(columns[fields[0][0]]) if fields else 0
     arr = np.zeros(n, dtype=dtype)
     for name, _ in fields:
+        if name == "z" and name not in columns:
+            continue  # z = 0 (np.zeros above)
         arr[name] = np.asarray(columns[name])
     msg = PointCloud2()
     msg.header = header(stamp, frame_id)
@@ -384,11 +389,11 @@ def prediction_markers(
     point_size: float = 0.6,
     min_alpha: float = 0.15,
 ) -> MarkerArray:
-    """RViz view: a ``DELETEALL`` first; then the intention endpoints as one ``SPHERE_LIST``
-    (ns ``intentions``, one colour per point) and, per intention ``k``, its top scene as one
-    ``LINE_LIST`` of every agent's path (ns ``scenes``, id ``k``). Colour by intention, alpha by
-    intention probability relative to the most likely (which gets 1). Few markers on purpose:
-    building a Marker costs ~0.1 ms in rclpy.
+    """RViz view (CONTRACT.md v1.1): a ``DELETEALL`` first; then per intention ``k`` the
+    namespace ``intention_<k>`` (a viewer toggles intentions by namespace) with its endpoint
+    (id 0, ``SPHERE``) and its top scene as one ``LINE_LIST`` of every agent's path (id 1).
+    Colour by intention, alpha by intention probability relative to the most likely (which
+    gets 1). Few markers on purpose: building a Marker costs ~0.1 ms in rclpy.
 
     intent_xy (I, 2); intent_prob (I,) (NaN -> uniform); top_scenes (I, N, T, 2) world.
     """
@@ -402,24 +407,22 @@ def prediction_markers(
         prob = np.full(len(intent_xy), 1.0 / max(len(intent_xy), 1))
     pmax = max(float(prob.max()) if len(prob) else 1.0, 1e-9)
     alphas = min_alpha + (1.0 - min_alpha) * prob / pmax
-    colours = [intention_colour(k, float(alphas[k])) for k in range(len(intent_xy))]
     hdr = header(stamp, frame_id)
-    ends = Marker(header=hdr, ns="intentions", id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
-    ends.pose.orientation.w = 1.0
-    ends.scale.x = ends.scale.y = ends.scale.z = float(point_size)
-    ends.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in np.asarray(intent_xy, np.float64)]
-    ends.colors = colours
-    ends.color = colours[0] if colours else ColorRGBA(a=1.0)
-    out.markers.append(ends)
-    for k in range(len(intent_xy)):
+    for k, (x, y) in enumerate(np.asarray(intent_xy, np.float64)):
+        ns, colour = f"intention_{k}", intention_colour(k, float(alphas[k]))
+        end = Marker(header=hdr, ns=ns, id=0, type=Marker.SPHERE, action=Marker.ADD)
+        end.pose.position.x, end.pose.position.y = float(x), float(y)
+        end.pose.orientation.w = 1.0
+        end.scale.x = end.scale.y = end.scale.z = float(point_size)
+        end.color = colour
         paths = np.asarray(top_scenes[k], np.float64)  # (N, T, 2)
         seg = np.stack([paths[:, :-1], paths[:, 1:]], axis=2).reshape(-1, 2)  # segment end pairs
-        line = Marker(header=hdr, ns="scenes", id=k, type=Marker.LINE_LIST, action=Marker.ADD)
+        line = Marker(header=hdr, ns=ns, id=1, type=Marker.LINE_LIST, action=Marker.ADD)
         line.pose.orientation.w = 1.0
         line.scale.x = float(line_width)
-        line.color = colours[k]
-        line.points = [Point(x=x, y=y, z=0.0) for x, y in seg.tolist()]
-        out.markers.append(line)
+        line.color = colour
+        line.points = [Point(x=px, y=py, z=0.0) for px, py in seg.tolist()]
+        out.markers += [end, line]
     return out
 
 
