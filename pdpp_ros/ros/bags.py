@@ -38,7 +38,6 @@ INPUT_TYPES = {
     EGO_TOPIC: "nav_msgs/msg/Odometry",
     MAP_TOPIC: "visualization_msgs/msg/MarkerArray",
 }
-OUTPUT_PREFIX = outputs.BAG_PREFIX
 
 # metadata.yaml custom_data keys: what an odometry message cannot carry about the ego.
 _META = {
