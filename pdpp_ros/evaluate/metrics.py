@@ -178,7 +178,7 @@ def ground_truth_scenes(
     return scenes, np.ones((xy.shape[0], 1)), headings, present[:, None]
 
 
-def _agent_shapes(
+def agent_shapes(
     agent_class: np.ndarray, agent_size: np.ndarray, agent_mask: np.ndarray, config: MetricConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """is_vehicle, is_pedestrian (B, N) bool; half length, half width, bounding radius (B, N)."""
@@ -283,7 +283,7 @@ def scene_overlaps(
     config = config or MetricConfig()
     agent_mask = np.asarray(agent_mask, bool)
     bsz, n_scene, n_agent, n_step = scenes.shape[:4]
-    veh, ped, hl, hw, bound = _agent_shapes(np.asarray(agent_class), agent_size, agent_mask, config)
+    veh, ped, hl, hw, bound = agent_shapes(np.asarray(agent_class), agent_size, agent_mask, config)
     pad = bound[:, None, :, None]  # (B, 1, N, 1)
     lo = scenes.min(axis=3) - pad  # (B, S, N, 2) per-scene trajectory bounds
     hi = scenes.max(axis=3) + pad

@@ -1,0 +1,388 @@
+"""How safe each ego intention is: the rows of CONTRACT.md v1.1 "Intention-risk rows".
+
+For every intention ``i`` the model gives ``S`` joint scenes with probabilities ``p_is``. In a
+scene the ego (agent 0) *conflicts* when at some predicted step its oriented box overlaps
+another agent (a vehicle's box, or a pedestrian's disc) or a ``hard`` map segment, with the
+metrics' geometry (:mod:`pdpp_ros.evaluate.metrics`: the kinematic headings of v1.1 from
+each agent's current pose, its box and disc sizes, SAT tests and tolerance), and with the
+world's hard polylines as they are (not the model's tiles, which stop at ``map_radius_m``).
+Only the ego's pairs count: two other agents overlapping each other is not the ego's risk.
+Per intention:
+
+- ``conflict_prob`` = sum of ``p_is`` over the conflicting scenes;
+- ``min_clearance_m`` = sum over scenes of ``p_is`` times the scene's smallest distance, over
+  its predicted steps, between the ego's box and another agent's box or disc *or a hard
+  segment* (0 exactly in the scenes that conflict, so the two figures agree); a distance is
+  capped at :attr:`RiskConfig.clearance_horizon_m` (30 m: "nothing nearer"), so the figure
+  stays finite in an empty lot;
+- ``first_conflict_t`` = seconds after the stamp of the first overlapping step in the most
+  likely conflicting scene (ties: the lower scene index), NaN when no scene conflicts.
+
+Everything is in one plane frame (the node uses the world frame). Pure numpy; no ROS.
+Shapes: scenes ``(I, S, N, T, 2)``, scene_prob ``(I, S)``, current ``(N, 3)`` [x, y, yaw],
+agent_class ``(N,)``, agent_size ``(N, 2)`` [length, width].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pdpp_ros import geometry
+from pdpp_ros.evaluate import metrics
+from pdpp_ros.evaluate.metrics import MetricConfig
+
+# Row fields in CONTRACT.md order (x, y, z: the intention's endpoint; z = 0 in the plane).
+RISK_FIELDS = ("intention", "x", "y", "z", "prob", "conflict_prob", "min_clearance_m", "first_conflict_t")
+
+
+@dataclass
+class RiskConfig:
+    """Shapes and tolerances come from the metrics; the clearance cap is the risk's own."""
+
+    clearance_horizon_m: float = 30.0  # distances beyond it are reported as it (the node's radius_m)
+    metrics: MetricConfig = field(default_factory=MetricConfig)
+
+
+@dataclass
+class IntentionRisk:
+    """Risk of ``I`` intentions. intent_xy (I, 2); prob (I,) (NaN for query endpoints);
+    conflict_prob, min_clearance_m, first_conflict_t (I,). Per scene, when computed here (not
+    when parsed back from rows): scene_conflict (I, S) bool, scene_clearance (I, S) metres,
+    scene_first_step (I, S) index of the first overlapping step (-1: none)."""
+
+    intent_xy: np.ndarray
+    prob: np.ndarray
+    conflict_prob: np.ndarray
+    min_clearance_m: np.ndarray
+    first_conflict_t: np.ndarray
+    scene_conflict: np.ndarray | None = None
+    scene_clearance: np.ndarray | None = None
+    scene_first_step: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(len(self.conflict_prob))
+
+    def rows(self) -> dict[str, np.ndarray]:
+        """One row per intention, the columns of :data:`RISK_FIELDS`."""
+        n = len(self)
+        xy = np.asarray(self.intent_xy, np.float64).reshape(n, 2)
+        return {
+            "intention": np.arange(n),
+            "x": xy[:, 0],
+            "y": xy[:, 1],
+            "z": np.zeros(n),
+            "prob": np.asarray(self.prob, np.float64),
+            "conflict_prob": np.asarray(self.conflict_prob, np.float64),
+            "min_clearance_m": np.asarray(self.min_clearance_m, np.float64),
+            "first_conflict_t": np.asarray(self.first_conflict_t, np.float64),
+        }
+
+    @classmethod
+    def from_rows(cls, rows: Mapping[str, np.ndarray]) -> IntentionRisk:
+        """Back from rows (a decoded cloud), ordered by ``intention``; unknown columns ignored."""
+        order = np.argsort(np.asarray(rows.get("intention", ()), np.int64), kind="stable")
+
+        def col(name: str) -> np.ndarray:
+            return np.asarray(rows[name], np.float64)[order]
+
+        return cls(
+            intent_xy=np.stack([col("x"), col("y")], -1).reshape(-1, 2),
+            prob=col("prob"),
+            conflict_prob=col("conflict_prob"),
+            min_clearance_m=col("min_clearance_m"),
+            first_conflict_t=col("first_conflict_t"),
+        )
+
+    @classmethod
+    def empty(cls) -> IntentionRisk:
+        z = np.zeros(0)
+        return cls(np.zeros((0, 2)), z, z, z, z)
+
+
+@dataclass
+class Segments:
+    """Hard map segments ``a -> b``, each (Q, 2) (a == b: a point obstacle)."""
+
+    a: np.ndarray
+    b: np.ndarray
+
+
+def hard_segments(polylines: Sequence[np.ndarray]) -> Segments:
+    """The segments of ``hard`` polylines (L_i, 2): consecutive points, a single point as a
+    degenerate segment (a point obstacle); non-finite or malformed polylines dropped."""
+    starts, ends = [np.zeros((0, 2))], [np.zeros((0, 2))]
+    for line in polylines:
+        pts = np.asarray(line, np.float64)
+        if pts.ndim != 2 or pts.shape[-1] != 2 or len(pts) == 0 or not np.isfinite(pts).all():
+            continue
+        if len(pts) == 1:
+            starts.append(pts)
+            ends.append(pts)
+        else:
+            starts.append(pts[:-1])
+            ends.append(pts[1:])
+    return Segments(np.concatenate(starts), np.concatenate(ends))
+
+
+def point_box_distance(
+    points: np.ndarray, box_xy: np.ndarray, box_yaw: np.ndarray, hl: np.ndarray, hw: np.ndarray
+) -> np.ndarray:
+    """Distance from points to oriented boxes (0 inside), broadcast: points, box_xy (..., 2)."""
+    d = np.asarray(points, np.float64) - box_xy
+    c, s = np.cos(box_yaw), np.sin(box_yaw)
+    ex = np.maximum(np.abs(c * d[..., 0] + s * d[..., 1]) - hl, 0.0)
+    ey = np.maximum(np.abs(-s * d[..., 0] + c * d[..., 1]) - hw, 0.0)
+    return np.hypot(ex, ey)
+
+
+def _box_corners(xy: np.ndarray, yaw: np.ndarray, hl: np.ndarray, hw: np.ndarray) -> np.ndarray:
+    return geometry.box_corners(xy, yaw, 2.0 * np.asarray(hl), 2.0 * np.asarray(hw))
+
+
+def _agent_terms(
+    ego: tuple[np.ndarray, np.ndarray, float, float],
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    hl: np.ndarray,
+    hw: np.ndarray,
+    ped: np.ndarray,
+    kk: np.ndarray,
+    mm: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Overlap and distance of ego box ``kk`` with other agent ``mm`` (C candidate pairs).
+
+    ego = (xy (K, 2), yaw (K,), hl, hw); xy (K, M, 2), yaw (K, M); hl, hw, ped (M,).
+    Returns overlap (C,) bool and distance (C,) (0 where they overlap)."""
+    exy, eyaw, ehl, ehw = ego[0][kk], ego[1][kk], ego[2], ego[3]
+    oxy, oyaw, ohl, ohw, oped = xy[kk, mm], yaw[kk, mm], hl[mm], hw[mm], ped[mm]
+    overlap = np.zeros(len(kk), bool)
+    dist = np.zeros(len(kk))
+    veh = ~oped
+    if veh.any():
+        ec = _box_corners(exy[veh], eyaw[veh], ehl, ehw)  # (V, 4, 2)
+        oc = _box_corners(oxy[veh], oyaw[veh], ohl[veh], ohw[veh])
+        hit = geometry.polygons_intersect(ec, oc)
+        # Convex boxes apart: the nearest points include a corner of one of them.
+        d = np.minimum(
+            point_box_distance(
+                ec, oxy[veh][:, None], oyaw[veh][:, None], ohl[veh][:, None], ohw[veh][:, None]
+            ).min(-1),
+            point_box_distance(oc, exy[veh][:, None], eyaw[veh][:, None], ehl, ehw).min(-1),
+        )
+        overlap[veh], dist[veh] = hit, np.where(hit, 0.0, d)
+    if oped.any():
+        pxy, radius = oxy[oped], ohl[oped]  # pedestrians: discs, hl = hw = radius
+        bxy, byaw = exy[oped], eyaw[oped]
+        hit = metrics.disc_hits_box(pxy, radius, bxy, byaw, ehl, ehw)
+        d = np.maximum(point_box_distance(pxy, bxy, byaw, ehl, ehw) - radius, 0.0)
+        overlap[oped], dist[oped] = hit, np.where(hit, 0.0, d)
+    return overlap, dist
+
+
+def _map_terms(
+    ego: tuple[np.ndarray, np.ndarray, float, float],
+    seg_a: np.ndarray,
+    seg_b: np.ndarray,
+    kk: np.ndarray,
+    qq: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Overlap (C,) bool and distance (C,) of ego box ``kk`` with hard segment ``qq``."""
+    xy, yaw, hl, hw = ego[0][kk], ego[1][kk], ego[2], ego[3]
+    a, b = seg_a[qq], seg_b[qq]
+    hit = metrics.segment_hits_box(a, b, xy, yaw, hl, hw)
+    corners = _box_corners(xy, yaw, hl, hw)  # (C, 4, 2)
+    d = np.minimum(
+        np.minimum(point_box_distance(a, xy, yaw, hl, hw), point_box_distance(b, xy, yaw, hl, hw)),
+        segment_distance(corners, a[:, None], b[:, None]).min(-1),
+    )
+    return hit, np.where(hit, 0.0, d)
+
+
+def segment_distance(points: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray) -> np.ndarray:
+    """Distance from points to segments ``a -> b`` (broadcast, (..., 2)); the same values as
+    :func:`pdpp_ros.geometry.point_segment_distance`, in fewer array passes (the hot loop here)."""
+    px, py = points[..., 0], points[..., 1]
+    ax, ay = seg_a[..., 0], seg_a[..., 1]
+    abx, aby = seg_b[..., 0] - ax, seg_b[..., 1] - ay
+    rx, ry = px - ax, py - ay
+    t = np.clip((rx * abx + ry * aby) / np.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+    return np.hypot(rx - t * abx, ry - t * aby)
+
+
+def _near_segments(
+    exy: np.ndarray, steps: int, bound: float, segments: Segments, horizon: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (ego box k, segment q) that can matter, as index arrays.
+
+    Boxes come in paths of ``steps`` (one scene's ego). Distance to a segment is convex, so over
+    the bounding box of a path's centres it peaks at a corner: the smallest such peak over the
+    segments (``reach``) bounds every box's nearest distance along that path, and a segment
+    farther than ``reach`` plus the bounding radius from the path's bounding box never counts.
+    """
+
+    def near(lo: np.ndarray, hi: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(G, Q) whether segment q can matter to the centres in box ``lo``..``hi`` (G, 2)."""
+        corners = np.stack(
+            [lo, np.stack([lo[:, 0], hi[:, 1]], -1), hi, np.stack([hi[:, 0], lo[:, 1]], -1)], 1
+        )
+        reach = segment_distance(corners[:, :, None], a[None, None], b[None, None]).max(1).min(-1)
+        gap = np.maximum(np.maximum(lo[:, None] - np.maximum(a, b), np.minimum(a, b) - hi[:, None]), 0.0)
+        return np.hypot(gap[..., 0], gap[..., 1]) - bound <= np.minimum(reach, horizon)[:, None] + 1e-9
+
+    # All paths at once first (cheap, drops most of a large map), then path by path.
+    index = np.flatnonzero(near(exy.min(0)[None], exy.max(0)[None], segments.a, segments.b)[0])
+    path = exy.reshape(len(exy) // steps, steps, 2)
+    gg, qq = np.nonzero(near(path.min(1), path.max(1), segments.a[index], segments.b[index]))
+    qq = index[qq]  # (path, segment) pairs, then every step of the path
+    kk = (gg[:, None] * steps + np.arange(steps)).reshape(-1)
+    return kk, np.repeat(qq, steps)
+
+
+def ego_conflicts(
+    ego: tuple[np.ndarray, np.ndarray, float, float],
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    hl: np.ndarray,
+    hw: np.ndarray,
+    ped: np.ndarray,
+    segments: Segments,
+    horizon: float,
+    steps: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each of K ego boxes overlaps another agent or a hard segment, and its distance
+    to the nearest of them (capped at ``horizon``).
+
+    ego = (xy (K, 2), yaw (K,), half length, half width), in paths of ``steps`` boxes; the M
+    other agents at the same instants: xy (K, M, 2), yaw (K, M), hl, hw, ped (M,) (a pedestrian
+    is a disc of radius hl). A box's distance to anything lies within its bounding radius of its
+    centre's distance and never above that centre distance, so only pairs whose lower bound
+    beats the box's nearest centre distance get the exact test; every overlapping pair is among
+    them. Returns overlap (K,) bool and clearance (K,).
+    """
+    exy = ego[0]
+    k = len(exy)
+    bound = float(np.hypot(ego[2], ego[3]))
+    rel = xy - exy[:, None]
+    centre_a = np.hypot(rel[..., 0], rel[..., 1])  # (K, M)
+    lower_a = centre_a - bound - np.hypot(hl, hw)
+    upper = np.full(k, float(horizon))
+    if centre_a.shape[1]:
+        upper = np.minimum(upper, centre_a.min(-1))
+    kq = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if len(segments.a) and k:
+        kk, qq = _near_segments(exy, steps, bound, segments, horizon)
+        centre_m = segment_distance(exy[kk], segments.a[qq], segments.b[qq])
+        np.minimum.at(upper, kk, centre_m)
+        keep = centre_m - bound <= upper[kk] + 1e-9
+        kq = (kk[keep], qq[keep])
+    overlap = np.zeros(k, bool)
+    clearance = np.full(k, float(horizon))
+    kk, mm = np.nonzero(lower_a <= upper[:, None] + 1e-9)
+    if len(kk):
+        hit, d = _agent_terms(ego, xy, yaw, hl, hw, ped, kk, mm)
+        np.logical_or.at(overlap, kk, hit)
+        np.minimum.at(clearance, kk, d)
+    if len(kq[0]):
+        hit, d = _map_terms(ego, segments.a, segments.b, *kq)
+        np.logical_or.at(overlap, kq[0], hit)
+        np.minimum.at(clearance, kq[0], d)
+    return overlap, clearance
+
+
+def intention_risk(
+    scenes: np.ndarray,
+    scene_prob: np.ndarray,
+    current: np.ndarray,
+    agent_class: np.ndarray,
+    agent_size: np.ndarray,
+    hard: Segments | Sequence[np.ndarray] = (),
+    dt: float = 0.4,
+    intent_xy: np.ndarray | None = None,
+    intent_prob: np.ndarray | None = None,
+    config: RiskConfig | None = None,
+) -> IntentionRisk:
+    """The risk of every intention of one prediction (agent 0 is the ego).
+
+    scenes (I, S, N, T, 2), scene_prob (I, S), current (N, 3) [x, y, yaw] (the pose the
+    headings start from), agent_class (N,), agent_size (N, 2), ``hard`` the hard polylines or
+    their :func:`hard_segments`, ``dt`` the step (s). ``intent_xy`` (I, 2) defaults to the ego's
+    last step in the most likely scene; ``intent_prob`` (I,) to NaN (queries).
+    """
+    config = config or RiskConfig()
+    scenes = np.asarray(scenes, np.float64)
+    if scenes.ndim != 5 or scenes.shape[-1] != 2:
+        raise ValueError(f"risk: scenes has shape {scenes.shape}, want (I, S, N, T, 2)")
+    n_int, n_scene, n_agent, n_step = scenes.shape[:4]
+    scene_prob = np.asarray(scene_prob, np.float64).reshape(n_int, n_scene)
+    current = np.asarray(current, np.float64).reshape(n_agent, 3)
+    agent_class = np.asarray(agent_class).reshape(n_agent)
+    agent_size = np.asarray(agent_size, np.float64).reshape(n_agent, 2)
+    if intent_xy is None:
+        intent_xy = scenes[np.arange(n_int), scene_prob.argmax(-1), 0, -1]
+    intent_prob = np.full(n_int, np.nan) if intent_prob is None else np.asarray(intent_prob, np.float64)
+    segments = hard if isinstance(hard, Segments) else hard_segments(hard)
+
+    # Headings exactly as the metrics take them: from the motion, starting at the current pose.
+    cur4 = np.concatenate([current[:, :2], np.cos(current[:, 2:3]), np.sin(current[:, 2:3])], -1)
+    flat = scenes.reshape(1, n_int * n_scene, n_agent, n_step, 2)
+    headings = metrics.predicted_headings(flat, cur4[None], config.metrics.kappa_max)
+    headings = headings.reshape(n_int, n_scene, n_agent, n_step)
+    mask = np.ones((1, n_agent), bool)
+    _, ped, hl, hw, _ = metrics.agent_shapes(agent_class[None], agent_size[None], mask, config.metrics)
+    ped, hl, hw = ped[0], hl[0], hw[0]
+
+    # K = I * S * T ego boxes; the M other agents at the same (intention, scene, step).
+    ego = (scenes[:, :, 0].reshape(-1, 2), headings[:, :, 0].reshape(-1), float(hl[0]), float(hw[0]))
+    k = n_int * n_scene * n_step
+    oxy = scenes[:, :, 1:].transpose(0, 1, 3, 2, 4).reshape(k, n_agent - 1, 2)
+    oyaw = headings[:, :, 1:].transpose(0, 1, 3, 2).reshape(k, n_agent - 1)
+    overlap, clearance = ego_conflicts(
+        ego, oxy, oyaw, hl[1:], hw[1:], ped[1:], segments, config.clearance_horizon_m, n_step
+    )
+    overlap = overlap.reshape(n_int, n_scene, n_step)
+    clearance = clearance.reshape(n_int, n_scene, n_step)
+    scene_conflict = overlap.any(-1)
+    first_step = np.where(scene_conflict, overlap.argmax(-1), -1)
+    scene_clearance = np.where(scene_conflict, 0.0, clearance.min(-1))
+    weight = scene_prob / np.maximum(scene_prob.sum(-1, keepdims=True), 1e-12)
+    worst = np.where(scene_conflict, scene_prob, -np.inf).argmax(-1)  # most likely conflicting
+    first_t = np.where(scene_conflict.any(-1), (first_step[np.arange(n_int), worst] + 1) * float(dt), np.nan)
+    return IntentionRisk(
+        intent_xy=np.asarray(intent_xy, np.float64).reshape(n_int, 2),
+        prob=intent_prob.reshape(n_int),
+        conflict_prob=(weight * scene_conflict).sum(-1),
+        min_clearance_m=(weight * scene_clearance).sum(-1),
+        first_conflict_t=first_t,
+        scene_conflict=scene_conflict,
+        scene_clearance=scene_clearance,
+        scene_first_step=first_step,
+    )
+
+
+def prediction_risk(pred, tracks, hard, config: RiskConfig | None = None) -> IntentionRisk:
+    """:func:`intention_risk` of a world-frame prediction (``pdpp_ros.ros.pipeline.Prediction``:
+    ``scenes``, ``scene_prob``, ``agent_ids``, ``intent_xy``, ``intent_prob``, ``dt``) with the
+    agents' current poses, classes and sizes from the :class:`~pdpp_ros.schema.AgentTracks` it
+    was predicted from (matched by id) and ``hard`` the world's hard polylines or segments."""
+    ids = np.asarray(tracks.ids)
+    where = {int(a): r for r, a in enumerate(ids.tolist())}
+    rows = np.array([where[int(a)] for a in np.asarray(pred.agent_ids).tolist()], np.int64)
+    # The pose at the current step, or an agent's latest valid one before it.
+    valid = np.asarray(tracks.mask)[rows, : tracks.current + 1]
+    last = np.where(valid.any(-1), valid.shape[1] - 1 - np.argmax(valid[:, ::-1], -1), tracks.current)
+    current = np.concatenate([tracks.xy[rows, last], tracks.yaw[rows, last][:, None]], -1)
+    return intention_risk(
+        pred.scenes,
+        pred.scene_prob,
+        current,
+        np.asarray(tracks.classes)[rows],
+        np.asarray(tracks.sizes)[rows],
+        hard,
+        dt=pred.dt,
+        intent_xy=pred.intent_xy,
+        intent_prob=pred.intent_prob,
+        config=config,
+    )

@@ -1,0 +1,265 @@
+"""Intention risk (CONTRACT.md v1.1 "Intention-risk rows") on built scenes: hand-computed
+two-agent figures, a parking lot with parked cars and walls, and the metrics' overlap test
+and a dense point-set distance as references for random scenes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pdpp_ros import geometry
+from pdpp_ros.evaluate import metrics
+from pdpp_ros.evaluate.risk import RISK_FIELDS, IntentionRisk, RiskConfig, hard_segments, intention_risk
+from pdpp_ros.schema import AgentClass
+from pdpp_ros.sim.layout import generate_lot, lot_map
+
+CAR, PED = int(AgentClass.CAR), int(AgentClass.PEDESTRIAN)
+T = 10
+STEPS = np.arange(1, T + 1, dtype=np.float64)
+
+
+def along_x(x: np.ndarray, y: float = 0.0) -> np.ndarray:
+    return np.stack([np.asarray(x, np.float64) * np.ones(T), np.full(T, y)], -1)
+
+
+def along_y(y: np.ndarray, x: float) -> np.ndarray:
+    return np.stack([np.full(T, x), np.asarray(y, np.float64) * np.ones(T)], -1)
+
+
+def test_two_agents_by_hand() -> None:
+    """Ego: a 4 m x 2 m car at the origin heading +x. Other: the same car at (10.5, -6) heading
+    +y, so its box spans x 9.5..11.5, y -8..-4. Figures below are worked out on paper."""
+    sc = np.zeros((3, 2, 2, T, 2))
+    # Intention 0. Scene 0 (p 0.6): ego x = t (box x t-2..t+2, y -1..1), other drives +y
+    # (box y t-8..t-4): x overlaps from t = 7.5, y from t = 3 -> first overlap at step 8 = 3.2 s.
+    sc[0, 0, 0], sc[0, 0, 1] = along_x(STEPS), along_y(-6 + STEPS, 10.5)
+    # Scene 1 (p 0.4): the other stays; y gap 3 throughout, x gap 0 from t = 7.5 -> clearance 3.
+    sc[0, 1, 0], sc[0, 1, 1] = along_x(STEPS), along_y(-6.0, 10.5)
+    # Intention 1. Scene 0 (p 0.75): ego stops at x = 3 (box x 1..5): corner to corner
+    # dx 9.5 - 5 = 4.5, dy -1 - -4 = 3 -> hypot(4.5, 3). Scene 1 (p 0.25): ego stays at the
+    # origin, the other reverses (-y, heading kept): nearest at step 1, dx 7.5, dy 5 - 1 = 4.
+    sc[1, 0, 0], sc[1, 0, 1] = along_x(np.minimum(STEPS, 3)), along_y(-6.0, 10.5)
+    sc[1, 1, 0], sc[1, 1, 1] = along_x(0.0), along_y(-6 - STEPS, 10.5)
+    # Intention 2: both scenes conflict; the less likely (p 0.3) earlier (ego at 2 m/step:
+    # x from 2t + 2 >= 9.5, t = 4, other y -4..0 then) -> first_conflict_t from the p 0.7 scene.
+    sc[2, 0, 0], sc[2, 0, 1] = along_x(2 * STEPS), along_y(-6 + STEPS, 10.5)
+    sc[2, 1, 0], sc[2, 1, 1] = along_x(STEPS), along_y(-6 + STEPS, 10.5)
+    prob = np.array([[0.6, 0.4], [0.75, 0.25], [0.3, 0.7]])
+    current = np.array([[0.0, 0.0, 0.0], [10.5, -6.0, math.pi / 2]])
+    size = np.array([[4.0, 2.0], [4.0, 2.0]])
+    r = intention_risk(sc, prob, current, np.array([CAR, CAR]), size, [], dt=0.4)
+    np.testing.assert_allclose(r.conflict_prob, [0.6, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(
+        r.min_clearance_m, [0.4 * 3.0, 0.75 * math.hypot(4.5, 3.0) + 0.25 * math.hypot(7.5, 4.0), 0.0]
+    )
+    np.testing.assert_allclose(r.first_conflict_t[[0, 2]], [3.2, 3.2])
+    assert math.isnan(r.first_conflict_t[1])
+    np.testing.assert_array_equal(r.scene_first_step, [[7, -1], [-1, -1], [3, 7]])
+    assert np.isnan(r.prob).all()  # no intention probabilities given: a query
+
+
+def test_pedestrian_disc_and_wall_by_hand() -> None:
+    """Ego 4 x 2 at rest at the origin; a pedestrian of unknown size (0.5 m disc) at (5, 0);
+    a wall along y = 3. Scene 1 drives the ego (heading +y) at 1 m/step into the wall: its front
+    y + 2 reaches 3 at step 1."""
+    sc = np.zeros((1, 2, 2, T, 2))
+    sc[0, 0, 0], sc[0, 0, 1] = along_x(0.0), along_x(5.0)
+    sc[0, 1, 0], sc[0, 1, 1] = along_y(STEPS, 0.0), along_x(5.0)
+    current = np.array([[0.0, 0.0, math.pi / 2], [5.0, 0.0, 0.0]])
+    size = np.array([[4.0, 2.0], [0.0, 0.0]])
+    classes = np.array([CAR, PED])
+    wall = [np.array([[-10.0, 3.0], [10.0, 3.0]])]
+    # Heading +y at rest: the box spans x -1..1, y -2..2; the disc's edge is 5 - 1 - 0.25 away.
+    alone = intention_risk(sc[:, :1], [[1.0]], current, classes, size, [])
+    np.testing.assert_allclose(alone.min_clearance_m, [3.75])
+    r = intention_risk(sc, [[0.5, 0.5]], current, classes, size, wall)
+    np.testing.assert_array_equal(r.scene_conflict, [[False, True]])
+    np.testing.assert_allclose(r.scene_clearance, [[1.0, 0.0]])  # wall 3 - 2 away at rest
+    np.testing.assert_allclose(r.first_conflict_t, [0.4])
+    np.testing.assert_allclose(r.conflict_prob, [0.5])
+    # Nothing anywhere near: the clearance is the horizon, not infinity.
+    far = intention_risk(sc[:, :1, :1], [[1.0]], current[:1], classes[:1], size[:1], [])
+    np.testing.assert_allclose(far.min_clearance_m, [RiskConfig().clearance_horizon_m])
+
+
+def test_nearest_centre_is_not_the_nearest_box() -> None:
+    """The ego (4.6 x 1.9, heading +x, box x -2.3..2.3, y -0.95..0.95) at rest at the origin.
+    What is nearest to its centre is not what is nearest to its box: the clearance must come
+    from the latter (the pruning may not drop it)."""
+    still = np.zeros((1, 1, 1, T, 2))
+    ego = np.array([[0.0, 0.0, 0.0]])
+    # Map: a post at (0, 3) (centre 3.0, box 3 - 0.95 = 2.05) and one at (3.5, 1.5) (centre
+    # 3.81, box: dx 3.5 - 2.3 = 1.2, dy 1.5 - 0.95 = 0.55).
+    posts = [np.array([[0.0, 3.0]]), np.array([[3.5, 1.5]])]
+    r = intention_risk(still, [[1.0]], ego, [CAR], [[4.6, 1.9]], posts)
+    np.testing.assert_allclose(r.min_clearance_m, [math.hypot(1.2, 0.55)])
+    # Agents: a pedestrian (0.5 m disc) at (0, 3.5) (centre 3.5, edge 3.5 - 0.95 - 0.25 = 2.3)
+    # and a 12 m x 2.5 m truck heading +x at (9, 2) (centre 9.2; box x 3..15, y 0.75..3.25,
+    # overlapping the ego's y range: gap 3 - 2.3 = 0.7).
+    sc = np.zeros((1, 1, 3, T, 2))
+    sc[0, 0, 1], sc[0, 0, 2] = [0.0, 3.5], [9.0, 2.0]
+    current = np.array([[0.0, 0.0, 0.0], [0.0, 3.5, 0.0], [9.0, 2.0, 0.0]])
+    size = [[4.6, 1.9], [0.0, 0.0], [12.0, 2.5]]
+    r = intention_risk(sc, [[1.0]], current, [CAR, PED, CAR], size, [])
+    np.testing.assert_allclose(r.min_clearance_m, [0.7])
+    # Driving the diagonal (t, t), heading pi/4: a post at (10, 0) lies near a corner of the
+    # path's bounding box but 10 / sqrt(2) across the path (box: 7.07 - 0.95); a post at (-3, 5)
+    # lies farther from that box but is nearest at step 1: straight across, 4 * sqrt(2) - 0.95.
+    diagonal = np.stack([STEPS, STEPS], -1)[None, None, None]
+    start = np.array([[0.0, 0.0, math.pi / 4]])
+    posts = [np.array([[10.0, 0.0]]), np.array([[-3.0, 5.0]])]
+    r = intention_risk(diagonal, [[1.0]], start, [CAR], [[4.6, 1.9]], posts)
+    np.testing.assert_allclose(r.min_clearance_m, [4 * math.sqrt(2) - 0.95])
+
+
+@pytest.fixture(scope="module")
+def lot_scene():
+    """A generated lot with a car parked in every spot along its first aisle; the ego on that
+    aisle's centre line, 20 m in, heading along it."""
+    rng = np.random.default_rng(3)
+    lot = generate_lot(rng)
+    aisle = lot.aisles[0]
+    spots = np.flatnonzero(lot.spot_aisle == 0)
+    sizes = np.tile([4.5, 1.8], (len(spots), 1))
+    world = lot_map(lot, lot.spot_center[spots], lot.spot_yaw[spots], sizes)
+    start = aisle.point(20.0)
+    yaw = math.atan2(aisle.unit[1], aisle.unit[0])
+    return lot, aisle, spots, world, start, yaw
+
+
+def straight_scenes(start, ends, rng, scenes=6, jitter=0.3) -> np.ndarray:
+    """(I, S, 1, T, 2) ego paths at constant speed to each end (scene 0 exact, the others with
+    a jittered end, as a model's spread of scenes)."""
+    out = np.zeros((len(ends), scenes, 1, T, 2))
+    f = STEPS[:, None] / T
+    for i, end in enumerate(ends):
+        for s in range(scenes):
+            e = np.asarray(end) + (rng.normal(scale=jitter, size=2) if s else 0.0)
+            out[i, s, 0] = start + (e - start) * f
+    return out
+
+
+def test_parked_car_and_wall_conflict_free_aisle_does_not(lot_scene) -> None:
+    lot, aisle, spots, world, start, yaw = lot_scene
+    rng = np.random.default_rng(0)
+    side = np.flatnonzero(lot.spot_side[spots] == -1)
+    target = spots[side[np.argmin(np.abs(lot.spot_x[spots][side] - 32.0))]]
+    ends = [
+        lot.spot_center[target],  # inside a parked car's footprint
+        aisle.point(35.0),  # 15 m further down the free aisle
+        np.array([lot.bounds[2] + 2.0, start[1]]),  # through the end wall (0.5 m outside the lot)
+    ]
+    sc = straight_scenes(start, ends, rng)
+    prob = np.tile([0.4, 0.2, 0.15, 0.1, 0.1, 0.05], (3, 1))
+    r = intention_risk(
+        sc, prob, np.array([[*start, yaw]]), [CAR], [[4.6, 1.9]], world.hard, intent_xy=np.array(ends)
+    )
+    assert r.conflict_prob[0] > 0.95 and r.conflict_prob[2] > 0.95
+    assert r.conflict_prob[1] < 0.05
+    # Down the aisle the parked cars' fronts are 3.5 + (depth - 4.5) / 2 from the centre line,
+    # the ego's side 0.95: a clearance of a couple of metres, and no conflict time.
+    depth = float(lot.spot_size[spots[0], 0])
+    lateral = aisle.half_width + (depth - 4.5) / 2 - 0.95
+    assert lateral - 0.5 < r.min_clearance_m[1] < lateral + 0.01
+    assert math.isnan(r.first_conflict_t[1]) and r.first_conflict_t[0] > 0 and r.first_conflict_t[2] > 0
+    np.testing.assert_allclose(r.intent_xy, np.array(ends))
+    # The same with the map given as precomputed segments.
+    again = intention_risk(
+        sc, prob, np.array([[*start, yaw]]), [CAR], [[4.6, 1.9]], hard_segments(world.hard)
+    )
+    np.testing.assert_array_equal(again.conflict_prob, r.conflict_prob)
+    np.testing.assert_array_equal(again.min_clearance_m, r.min_clearance_m)
+
+
+def perimeter(corners: np.ndarray, per_edge: int = 400) -> np.ndarray:
+    """Dense points on a polygon's edges (V, 2) -> (V * per_edge, 2)."""
+    f = np.linspace(0.0, 1.0, per_edge, endpoint=False)[:, None]
+    nxt = np.roll(corners, -1, axis=0)
+    return np.concatenate([a + f * (b - a) for a, b in zip(corners, nxt, strict=True)])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_scenes_match_metrics_overlap_and_point_set_distance(seed: int) -> None:
+    """Conflicts equal the metrics' own overlap test on each (ego, other) pair and on the ego
+    against the map; clearances equal a dense point-set distance (within its spacing). Crowded
+    on purpose (agents and short walls all around the ego), so that pruning has work to do."""
+    rng = np.random.default_rng(seed)
+    n_int, n_scene, n_agent = 4, 3, 7
+    classes = rng.choice([CAR, CAR, CAR, PED], size=n_agent)
+    classes[0] = CAR
+    size = np.where(classes[:, None] == PED, [[0.0, 0.0]], rng.uniform([3.5, 1.6], [5.5, 2.2], (n_agent, 2)))
+    start = rng.uniform(-16, 16, size=(n_agent, 2))
+    start[0] = 0.0
+    current = np.concatenate([start, rng.uniform(-math.pi, math.pi, (n_agent, 1))], -1)
+    vel = rng.normal(scale=0.8, size=(n_int, n_scene, n_agent, 1, 2))
+    sc = start[None, None, :, None] + vel * STEPS[:, None]
+    prob = rng.dirichlet(np.ones(n_scene), size=n_int)
+    mid = rng.uniform(-14, 14, size=(8, 2))
+    ang = rng.uniform(-math.pi, math.pi, size=8)
+    half = rng.uniform(0.3, 2.0, size=(8, 1)) * np.stack([np.cos(ang), np.sin(ang)], -1)
+    hard = [np.stack([m - h, m + h]) for m, h in zip(mid, half, strict=True)] + [mid[:1]]  # + a point
+    config = RiskConfig(clearance_horizon_m=12.0)
+    r = intention_risk(sc, prob, current, classes, size, hard, config=config)
+
+    flat = sc.reshape(1, n_int * n_scene, n_agent, T, 2)
+    cur4 = np.concatenate([current[:, :2], np.cos(current[:, 2:]), np.sin(current[:, 2:])], -1)[None]
+    yaw = metrics.predicted_headings(flat, cur4)
+    pieces = np.zeros((1, len(hard), 2, 2))
+    mask = np.zeros((1, len(hard), 2), bool)
+    for p, line in enumerate(hard):
+        pieces[0, p, : len(line)], mask[0, p, : len(line)] = line, True
+    no_map = np.zeros((1, 0, 1, 2)), np.zeros((1, 0, 1), bool)
+    expect = metrics.scene_overlaps(flat[:, :, :1], yaw[:, :, :1], classes[None, :1], size[None, :1],
+                                    np.ones((1, 1), bool), pieces, mask)  # fmt: skip
+    for j in range(1, n_agent):
+        pair = [0, j]
+        expect |= metrics.scene_overlaps(flat[:, :, pair], yaw[:, :, pair], classes[None, pair],
+                                         size[None, pair], np.ones((1, 2), bool), *no_map)  # fmt: skip
+    np.testing.assert_array_equal(r.scene_conflict.reshape(-1), expect[0])
+
+    # Reference: the ego's box edges sampled every ~1 cm against the others' exact edges, the
+    # discs' rims and the map segments (the distance is off by at most half the spacing).
+    segs = [(line[:-1], line[1:]) if len(line) > 1 else (line, line) for line in hard]
+    ref = np.full(n_int * n_scene, config.clearance_horizon_m)
+    for g in range(n_int * n_scene):
+        for t in range(T):
+            ego = perimeter(geometry.box_corners(flat[0, g, 0, t], yaw[0, g, 0, t], *size[0]))
+            d = [geometry.point_segment_distance(ego[:, None], a[None], b[None]).min() for a, b in segs]
+            for j in range(1, n_agent):
+                if classes[j] == PED:
+                    d.append(np.hypot(*(ego - flat[0, g, j, t]).T).min() - 0.25)
+                else:
+                    c = geometry.box_corners(flat[0, g, j, t], yaw[0, g, j, t], *size[j])
+                    d.append(
+                        geometry.point_segment_distance(ego[:, None], c[None], np.roll(c, -1, 0)[None]).min()
+                    )
+            ref[g] = min(ref[g], *d)
+    got = r.scene_clearance.reshape(-1)
+    ok = ~r.scene_conflict.reshape(-1)
+    assert ok.sum() >= 2  # enough scenes without a conflict to compare distances on
+    np.testing.assert_allclose(got[ok], ref[ok], atol=0.01)
+    np.testing.assert_array_equal(got[~ok], 0.0)
+    np.testing.assert_allclose(r.min_clearance_m, (prob * r.scene_clearance).sum(-1))
+
+
+def test_rows_round_trip_and_empty() -> None:
+    r = IntentionRisk(
+        intent_xy=np.array([[1.0, 2.0], [3.0, 4.0]]),
+        prob=np.array([0.7, 0.3]),
+        conflict_prob=np.array([0.1, 0.9]),
+        min_clearance_m=np.array([2.5, 0.0]),
+        first_conflict_t=np.array([np.nan, 1.2]),
+    )
+    rows = r.rows()
+    assert tuple(rows) == RISK_FIELDS
+    np.testing.assert_array_equal(rows["z"], [0.0, 0.0])
+    shuffled = {k: v[::-1] for k, v in rows.items()}  # rows may come in any order
+    back = IntentionRisk.from_rows(shuffled)
+    for name in ("intent_xy", "prob", "conflict_prob", "min_clearance_m", "first_conflict_t"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(r, name))
+    assert len(IntentionRisk.empty()) == 0
+    assert all(len(v) == 0 for v in IntentionRisk.empty().rows().values())
+    with pytest.raises(ValueError, match="scenes"):
+        intention_risk(np.zeros((2, 3, 4)), np.ones((2, 3)), np.zeros((1, 3)), [CAR], [[4, 2]])
