@@ -71,6 +71,14 @@ class Feed:
         return self.g.spin_until(lambda: len(self.g.received["whatif"]) > before, timeout)
 
 
+def f64_cloud(stamp: float, r: TrackRows):
+    """A tracks cloud with FLOAT64 fields (CONTRACT allows them): values beyond FLOAT32 arrive."""
+    fields = [(name, "f8" if t == "f4" else t) for name, t in convert.TRACK_CLOUD_FIELDS]
+    cols = {"id": r.ids, "class": r.classes, "x": r.xy[:, 0], "y": r.xy[:, 1], "yaw": r.yaw}
+    cols.update(vx=r.velocity[:, 0], vy=r.velocity[:, 1], length=r.sizes[:, 0], width=r.sizes[:, 1])
+    return convert.make_cloud(stamp, "map", fields, cols)
+
+
 def counter(g: Graph, key: str) -> int:
     status = g.last_status()
     return int(status[1].get(key, 0)) if status else 0
@@ -173,7 +181,6 @@ def test_finding3_absurd_finite_inputs_never_give_nonfinite_outputs(live) -> Non
         for _ in range(3):
             feed.step()
         feed.step(odom=fast)
-    assert wait_count(g, "ego_speed_out_of_range", 4) == 4, g.last_status()
     n_results = len(g.received["query_result"])
     for k, pts in enumerate(([[1e20, 0.0]], [[3.0, 1e20], [1.0, 1.0]], [[-1e25, -1e25]])):
         q = convert.endpoints_to_poses(0.0, "map", np.array(pts))
@@ -184,11 +191,12 @@ def test_finding3_absurd_finite_inputs_never_give_nonfinite_outputs(live) -> Non
     g.pub_query.publish(good)
     assert g.spin_until(lambda: len(g.received["query_result"]) >= n_results + 4, 15.0)
     results = {m.header.stamp.sec: m for m in g.received["query_result"][n_results:]}
-    assert [results[900 + k].width for k in range(3)] == [0, 0, 0]
     assert results[903].width > 0
-    assert wait_count(g, "query_out_of_range", 3) == 3
     assert feed.predicts()
     assert_all_finite(g)
+    assert [results[900 + k].width for k in range(3)] == [0, 0, 0]  # refused: an empty answer
+    assert wait_count(g, "ego_speed_out_of_range", 4) == 4, g.last_status()
+    assert wait_count(g, "query_out_of_range", 3) == 3
     assert node.alive()
 
 
@@ -209,11 +217,30 @@ def test_finding4_duplicate_node_name_is_reported(live) -> None:
 
 
 def test_finding6_no_numpy_warnings_in_the_node_log(live) -> None:
-    """Runs after the hostile inputs above: nothing numpy warned about reached the log."""
+    """Extreme finite values in every input (after the hostile inputs above): nothing numpy
+    warned about ("overflow encountered in multiply / divide / cast") reaches the log."""
     g, feed, node, _, _ = live
     assert feed.predicts()
+    for big in (1e300, 1e308, 3e38, 1e39):
+        r = rows([[big, big], [1.0, 1.0]], vel=[[big, -big], [1.0, 0.0]], sizes=[[big, big], [4, 2]])
+        g.pub_tracks.publish(f64_cloud(feed.frames[feed.i].stamp, r))
+        g.spin_for(0.05)
+
+        def huge(frame, big=big):
+            msg = feed.odom(frame)
+            msg.pose.pose.position.x = msg.twist.twist.linear.x = big
+            return msg
+
+        feed.step(odom=huge)
+        for _ in range(4):
+            feed.step()
+        g.pub_query.publish(convert.endpoints_to_poses(0.0, "map", np.array([[big, big]])))
+    for _ in range(10):
+        feed.step()
+    g.spin_for(1.0)
     log = node.log()
     assert "RuntimeWarning" not in log and "overflow encountered" not in log, log[-3000:]
+    assert feed.predicts()
     assert node.alive()
 
 
