@@ -10,6 +10,7 @@ shape inside the other proves contact; sampled shapes further apart than the sam
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -20,8 +21,9 @@ from pdpp_ros import geometry
 from pdpp_ros.evaluate import metrics
 from pdpp_ros.schema import AgentClass
 
+# Fewer examples where speed matters more than depth (``make mutation`` runs these per mutant).
 PROPS = settings(
-    max_examples=150,
+    max_examples=int(os.environ.get("PDPP_PROPERTY_EXAMPLES", "150")),
     deadline=None,
     database=None,
     derandomize=True,
