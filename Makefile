@@ -18,7 +18,7 @@ STAMP := $(VENV)/.pins-$(ROS_DISTRO)-$(shell cat $(REQS) setup.py | sha1sum | cu
 # colcon (PyPI) for `make colcon-check`, in its own environment (it needs setuptools<80).
 TOOLS := .venv-tools
 
-.PHONY: venv test lint demo model bench colcon-check clean
+.PHONY: venv test lint demo model bench colcon-check mutation clean
 
 venv: $(STAMP)
 
@@ -50,6 +50,11 @@ model: venv
 
 bench: venv
 	for b in benchmarks/*.py; do $(BIN)/python $$b || exit 1; done
+
+# Mutation testing (mutmut, [tool.mutmut] in pyproject.toml), one module at a time, with a score
+# per module; not part of CI (hours on 2 cores). `make mutation MUTATE=pdpp_ros.model.beam` for one.
+mutation: venv
+	$(BIN)/python test/mutation_report.py run $(MUTATE)
 
 clean:
 	rm -rf $(VENV) $(TOOLS) build install log *.egg-info

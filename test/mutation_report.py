@@ -1,0 +1,84 @@
+"""``make mutation``: mutmut over the modules of issue 17, one module at a time, and a score per
+module (not a test module; not part of CI: it takes long).
+
+    python test/mutation_report.py run [MODULE ...]   # mutmut run per module, then the report
+    python test/mutation_report.py report [MODULE ...]  # the report of the last run only
+
+mutmut's settings (files it may mutate, the tests that cover them) are ``[tool.mutmut]`` in
+pyproject.toml; it works in ``mutants/`` (ignored by git). Score = (killed + timeout) / mutants;
+mutants that no selected test reaches count as survivors. Survivors are listed by name; see
+one with ``mutmut show NAME``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from collections import Counter, defaultdict
+from pathlib import Path
+
+MODULES = (
+    "pdpp_ros.evaluate.metrics",
+    "pdpp_ros.geometry",
+    "pdpp_ros.ros.history",
+    "pdpp_ros.ros.convert",
+    "pdpp_ros.model.beam",
+    "pdpp_ros.model.predictor",
+)
+MUTMUT = Path(sys.executable).parent / "mutmut"
+DETECTED = ("killed", "timeout", "caught by type check", "segfault")
+# mutmut names a mutant <module>.x_<function>__mutmut_<n> (methods: x<Class>ǁ<method>__mutmut_<n>)
+NAME = re.compile(r"^\s*(?P<name>(?P<module>[\w.]+?)\.x\w*?__mutmut_\d+): (?P<status>.+)$")
+
+
+def results() -> dict[str, dict[str, str]]:
+    out = subprocess.run([str(MUTMUT), "results", "--all", "true"], capture_output=True, text=True, check=True)
+    by_module: dict[str, dict[str, str]] = defaultdict(dict)
+    for line in out.stdout.splitlines():
+        m = NAME.match(line.replace("ǁ", "_"))
+        if m:
+            by_module[m["module"]][line.split(":")[0].strip()] = m["status"].strip()
+    return by_module
+
+
+def report(modules: list[str]) -> int:
+    by_module = results()
+    rows, worst = [], 1.0
+    print(f"{'module':32} {'mutants':>8} {'killed':>7} {'timeout':>8} {'survived':>9} {'no tests':>9} {'score':>7}")
+    for mod in modules:
+        statuses = by_module.get(mod, {})
+        c = Counter(statuses.values())
+        total = len(statuses)
+        detected = sum(c[s] for s in DETECTED)
+        score = detected / total if total else float("nan")
+        worst = min(worst, score) if total else worst
+        print(
+            f"{mod:32} {total:8d} {c['killed']:7d} {c['timeout']:8d} {c['survived']:9d} "
+            f"{c['no tests']:9d} {score:7.1%}"
+        )
+        rows.append((mod, [n for n, s in sorted(statuses.items()) if s not in DETECTED]))
+    for mod, left in rows:
+        if left:
+            print(f"\n{mod}: {len(left)} not detected")
+            for name in left:
+                print(f"  {name}: {by_module[mod][name]}")
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("run", "report"):
+        print(__doc__)
+        return 2
+    modules = list(argv[1:]) or list(MODULES)
+    if argv[0] == "run":
+        env = dict(os.environ, PDPP_PROPERTY_EXAMPLES=os.environ.get("PDPP_PROPERTY_EXAMPLES", "40"))
+        for mod in modules:
+            print(f"== mutmut run {mod}.*", flush=True)
+            subprocess.run([str(MUTMUT), "run", f"{mod}.*"], env=env, check=False)
+    return report(modules)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
