@@ -34,7 +34,8 @@ NAME = re.compile(r"^\s*(?P<name>(?P<module>[\w.]+?)\.x\w*?__mutmut_\d+): (?P<st
 
 
 def results() -> dict[str, dict[str, str]]:
-    out = subprocess.run([str(MUTMUT), "results", "--all", "true"], capture_output=True, text=True, check=True)
+    cmd = [str(MUTMUT), "results", "--all", "true"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
     by_module: dict[str, dict[str, str]] = defaultdict(dict)
     for line in out.stdout.splitlines():
         m = NAME.match(line.replace("ǁ", "_"))
@@ -45,19 +46,17 @@ def results() -> dict[str, dict[str, str]]:
 
 def report(modules: list[str]) -> int:
     by_module = results()
-    rows, worst = [], 1.0
-    print(f"{'module':32} {'mutants':>8} {'killed':>7} {'timeout':>8} {'survived':>9} {'no tests':>9} {'score':>7}")
+    rows = []
+    head = ("mutants", "killed", "timeout", "survived", "no tests", "score")
+    print(f"{'module':32} " + " ".join(f"{h:>9}" for h in head))
     for mod in modules:
         statuses = by_module.get(mod, {})
         c = Counter(statuses.values())
         total = len(statuses)
         detected = sum(c[s] for s in DETECTED)
         score = detected / total if total else float("nan")
-        worst = min(worst, score) if total else worst
-        print(
-            f"{mod:32} {total:8d} {c['killed']:7d} {c['timeout']:8d} {c['survived']:9d} "
-            f"{c['no tests']:9d} {score:7.1%}"
-        )
+        counts = (total, c["killed"], c["timeout"], c["survived"], c["no tests"])
+        print(f"{mod:32} " + " ".join(f"{n:9d}" for n in counts) + f" {score:9.1%}")
         rows.append((mod, [n for n, s in sorted(statuses.items()) if s not in DETECTED]))
     for mod, left in rows:
         if left:
