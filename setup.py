@@ -45,6 +45,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(where=str(HERE), exclude=["test", "test.*"]),
+    # The Autoware message definitions (.msg text) that pdpp_ros.ros.autoware registers with rosbags.
+    package_data={"pdpp_ros.ros": ["interfaces/*/msg/*.msg"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

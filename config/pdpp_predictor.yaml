@@ -24,6 +24,9 @@
     max_map_pieces: 50000     # a map cutting into more pieces is refused whole (counted)
     model_retry_s: 5.0
     diagnostics_period_s: 1.0
+    objects_intention: 0      # ~/output/objects (Autoware) carries this intention's scenes (0 = most likely)
+    processing_time_tolerance_ms: 0.0   # a slower prediction is an overrun (WARN); 0.0 = 1000 / max_rate_hz
+    consecutive_overruns_error: 3       # this many overruns in a row: ERROR
     markers:
       enabled: true
       line_width: 0.15

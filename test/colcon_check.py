@@ -124,6 +124,10 @@ def check_install(ws: Path, symlink: bool) -> None:
     missing = [p for p in INSTALLED if not (prefix / p).exists()]
     if missing:
         raise CheckFailed(f"not in the install tree {prefix}: {missing}")
+    if not symlink:  # package data: the Autoware .msg definitions beside the modules
+        msgs = list(prefix.glob("lib/python*/site-packages/pdpp_ros/ros/interfaces/*/msg/*.msg"))
+        if len(msgs) < 7:
+            raise CheckFailed(f"the Autoware .msg files are not installed: {msgs}")
     linked = (prefix / f"share/{PACKAGE}/config/pdpp_predictor.yaml").is_symlink()
     if linked != symlink:  # colcon falls back to a plain install when setuptools lacks develop
         raise CheckFailed(

@@ -28,6 +28,9 @@ def _prediction(i: int = 3, s: int = 2, n: int = 3, t: int = 4) -> Prediction:
         agent_ids=np.array([0, 7, 9]),
         origin=np.zeros(3),
         dt=0.4,
+        agent_class=np.array([1, 1, 3]),
+        agent_size=np.array([[4.6, 1.9], [4.4, 1.8], [0.5, 0.5]]),
+        agent_state=rng.normal(size=(n, 5)),
     )
 
 
@@ -37,7 +40,10 @@ def test_table_rows_are_consistent() -> None:
     for row in outputs.OUTPUTS:
         assert row.on in ("trigger", "query", "timer")
         assert (row.build is None) == (row.on == "timer"), row.key
-        assert row.msg_class.__name__ == row.msgtype.split("/")[-1]
+        if row.available:  # the optional Autoware row: only where its message package imports
+            assert row.msg_class.__name__ == row.msgtype.split("/")[-1]
+        else:
+            assert row.key == "objects"
         assert row.bag_topic == f"/pdpp/output/{row.key}"
     assert outputs.OUTPUT_TOPICS == {t.bag_topic: t.msgtype for t in outputs.OUTPUTS if t.recorded}
     assert outputs.BY_KEY["diagnostics"].node_topic == "/diagnostics"
@@ -49,7 +55,10 @@ def test_prediction_messages_follow_the_table() -> None:
     msgs = outputs.prediction_messages(pred, pred.stamp, "map", line_width=0.3)
     assert [t.key for t, _ in msgs] == [t.key for t in outputs.OUTPUTS if t.on == "trigger"]
     for row, msg in msgs:
-        assert isinstance(msg, row.msg_class), row.key
+        if row.available:
+            assert isinstance(msg, row.msg_class), row.key
+        else:  # a rosbags message for bags
+            assert type(msg).__msgtype__ == row.msgtype, row.key
     got = dict((t.key, m) for t, m in msgs)
     cols = convert.cloud_fields(got["whatif"])
     rows = pred.rows()
@@ -76,6 +85,9 @@ def test_the_node_publishes_every_row_with_its_type_and_qos(tmp_path: Path) -> N
                 topic = row.live_topic("/pdpp_predictor")
                 infos = node.get_publishers_info_by_topic(topic)
                 infos = [i for i in infos if i.node_name == node.get_name()]
+                if not row.available:  # no Autoware messages here: no publisher, no topic
+                    assert not infos and row.key not in node.pubs, topic
+                    continue
                 assert len(infos) == 1, topic
                 assert infos[0].topic_type == row.msgtype
                 qos = infos[0].qos_profile  # the graph carries no depth: that is checked below

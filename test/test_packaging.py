@@ -37,7 +37,7 @@ def test_setup_py_reads_its_files_from_any_working_directory(tmp_path) -> None:
         "from distutils.core import run_setup\n"
         "d = run_setup(sys.argv[1], stop_after='init')\n"
         "print(json.dumps({'data_files': d.data_files, 'install_requires': d.install_requires,"
-        " 'extras': d.extras_require, 'packages': d.packages}))\n"
+        " 'extras': d.extras_require, 'packages': d.packages, 'package_data': d.package_data}))\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code, str(REPO / "setup.py")], cwd=tmp_path, capture_output=True, text=True
@@ -47,6 +47,8 @@ def test_setup_py_reads_its_files_from_any_working_directory(tmp_path) -> None:
     assert got["install_requires"] == pins("base.txt")
     assert got["extras"] == {"ros": pins("ros.txt")}
     assert "pdpp_ros.ros" in got["packages"] and not any(p.startswith("test") for p in got["packages"])
+    (pattern,) = got["package_data"]["pdpp_ros.ros"]  # the Autoware .msg definitions
+    assert len(list((REPO / "pdpp_ros" / "ros").glob(pattern))) == 7
     installed = {f"{dest}/{Path(src).name}": src for dest, srcs in got["data_files"] for src in srcs}
     for path in (
         "share/pdpp_ros/package.xml",

@@ -279,4 +279,5 @@ def test_realtime_replay_matches_offline(setup: dict[str, Path], monkeypatch: py
         assert np.allclose(rows["scene_prob"], ref["scene_prob"], atol=1e-5)
     report = json.loads((live_report / "report.json").read_text())
     assert report["meta"]["mode"] == "realtime" and report["cv"]["minADE"] == pytest.approx(0.0, abs=1e-3)
-    assert set(bags.bag_topics(live_bag)) == set(outputs.OUTPUT_TOPICS)
+    live_rows = {t.bag_topic for t in outputs.RECORDED if t.available}  # objects: where Autoware's are
+    assert set(bags.bag_topics(live_bag)) == live_rows

@@ -23,9 +23,8 @@ from typing import Any
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
-from rosbags.typesys import Stores, get_typestore
 
-from pdpp_ros.ros import convert, outputs
+from pdpp_ros.ros import autoware, convert, outputs
 from pdpp_ros.ros.history import EGO_LENGTH_M, EGO_WIDTH_M, EgoState, TrackRows
 from pdpp_ros.ros.outputs import msg_class
 from pdpp_ros.schema import AgentClass, MapPolylines, WorldFrame
@@ -73,13 +72,30 @@ INPUT_QOS = {TRACKS_TOPIC: outputs.RELIABLE_10, EGO_TOPIC: outputs.RELIABLE_10, 
 
 @cache
 def _typestore():
-    return get_typestore(Stores.ROS2_JAZZY)
+    """The Jazzy typestore plus the shipped Autoware definitions (pdpp_ros.ros.autoware)."""
+    return autoware.typestore()
 
 
 def msgtype_of(msg: Any) -> str:
-    """``sensor_msgs/msg/PointCloud2`` for an rclpy message object."""
+    """``sensor_msgs/msg/PointCloud2`` for an rclpy message object (or a rosbags one)."""
+    if _is_rosbags(msg):
+        return type(msg).__msgtype__
     module = type(msg).__module__.split(".")
     return f"{module[0]}/{module[1]}/{type(msg).__name__}"
+
+
+def _is_rosbags(msg: Any) -> bool:
+    """A ``rosbags`` dataclass message (the Autoware objects where their package is not installed)."""
+    return hasattr(type(msg), "__msgtype__")
+
+
+def _deserialize(raw: bytes, msgtype: str) -> Any:
+    """CDR -> an rclpy message, or a ``rosbags`` one where the rclpy class does not import."""
+    try:
+        cls = msg_class(msgtype)
+    except ImportError:
+        return _typestore().deserialize_cdr(raw, msgtype)
+    return deserialize_message(raw, cls)
 
 
 def _stamp_ns(stamp: float | int) -> int:
@@ -119,7 +135,8 @@ def write_bag(
                 )
             elif conn.msgtype != msgtype:
                 raise BagError(f"{topic}: {msgtype} written to a {conn.msgtype} topic")
-            writer.write(conn, _stamp_ns(stamp), serialize_message(msg))
+            raw = ts.serialize_cdr(msg, msgtype) if _is_rosbags(msg) else serialize_message(msg)
+            writer.write(conn, _stamp_ns(stamp), raw)
     except BaseException:
         writer.close()
         raise
@@ -249,7 +266,7 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[
         try:
             for conn, stamp, raw in reader.messages(connections=conns):
                 try:
-                    msg = deserialize_message(bytes(raw), msg_class(conn.msgtype))
+                    msg = _deserialize(bytes(raw), conn.msgtype)
                 except Exception as exc:
                     raise BagError(f"{path}: {conn.topic}: undecodable {conn.msgtype} ({exc})") from exc
                 yield BagMessage(conn.topic, conn.msgtype, int(stamp), msg)

@@ -79,7 +79,8 @@ def run_live(
             return lambda msg: received[key].append((time.monotonic(), msg))
 
         for t in outputs.RECORDED:
-            node.create_subscription(t.msg_class, t.live_topic(ns), keep(t.key), t.qos.rclpy())
+            if t.available:  # the optional Autoware objects only where their package imports
+                node.create_subscription(t.msg_class, t.live_topic(ns), keep(t.key), t.qos.rclpy())
 
         def spin_until(cond, timeout: float) -> bool:
             end = time.monotonic() + timeout

@@ -161,10 +161,12 @@ class PredictorNode(Node):
         # every wake-up, and a subscriber with incompatible QoS is warned on its own side; the
         # inputs keep theirs (a mismatched publisher upstream is the failure users must see).
         quiet = {"event_callbacks": PublisherEventCallbacks(use_default_callbacks=False)}
-        # One publisher per row of the output contract (pdpp_ros.ros.outputs.OUTPUTS).
+        # One publisher per row of the output contract (pdpp_ros.ros.outputs.OUTPUTS) whose message
+        # package imports: the optional Autoware objects only where autoware_perception_msgs does.
         self.pubs = {
             t.key: self.create_publisher(t.msg_class, t.node_topic, t.qos.rclpy(), **quiet)
             for t in outputs.OUTPUTS
+            if t.available
         }
         self.create_subscription(PointCloud2, "~/input/tracks", self._on_tracks, RELIABLE_10)
         self.create_subscription(Odometry, "~/input/ego_odometry", self._on_ego, RELIABLE_10)
@@ -357,8 +359,9 @@ class PredictorNode(Node):
             return
         predicted = time.perf_counter()
         frame = self.params.world_frame
-        essential = [t.key for t in outputs.OUTPUTS if t.key != "markers"]  # markers: below
-        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=essential):
+        essential = [k for k in self.pubs if k != "markers"]  # markers: below
+        chosen = {"objects_intention": self.params.objects_intention}
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=essential, **chosen):
             self.pubs[topic.key].publish(msg)
         done = time.perf_counter()
         # Where the time went, for the diagnostics: waiting for the inference thread, the

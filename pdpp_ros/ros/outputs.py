@@ -77,9 +77,18 @@ def scenes_message(pred: Prediction, stamp: Any, frame_id: str, **_: Any):
 def markers_message(pred: Prediction, stamp: Any, frame_id: str, **style: Any):
     """RViz view of every intention's top scene; ``style``: ``line_width``, ``point_size``,
     ``min_alpha`` (the node's ``markers_*`` parameters; defaults in ``convert``)."""
+    style = {k: v for k, v in style.items() if k in ("line_width", "point_size", "min_alpha")}
     return convert.prediction_markers(
         stamp, frame_id, pred.intent_xy, pred.intent_prob, pred.scenes[:, 0], **style
     )
+
+
+def objects_message(pred: Prediction, stamp: Any, frame_id: str, objects_intention: int = 0, **_: Any):
+    """Autoware ``PredictedObjects`` of one intention (CONTRACT.md v1.1; :mod:`.autoware`): an
+    rclpy message where ``autoware_perception_msgs`` is importable, else a ``rosbags`` one."""
+    from pdpp_ros.ros import autoware
+
+    return autoware.objects_message(pred, stamp, frame_id, objects_intention)
 
 
 Builder = Callable[..., Any]
@@ -115,6 +124,16 @@ class OutputTopic:
     def msg_class(self) -> type:
         return msg_class(self.msgtype)
 
+    @property
+    def available(self) -> bool:
+        """Whether the rclpy message class imports (the optional Autoware row may not): the node
+        publishes only available rows; bags hold every recorded row (rosbags types otherwise)."""
+        try:
+            msg_class(self.msgtype)
+        except ImportError:
+            return False
+        return True
+
 
 OUTPUTS: tuple[OutputTopic, ...] = (
     OutputTopic("intentions", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "trigger", intentions_message),
@@ -125,6 +144,10 @@ OUTPUTS: tuple[OutputTopic, ...] = (
     ),
     OutputTopic(
         "diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE_10, "timer", topic="/diagnostics"
+    ),
+    # Optional (CONTRACT.md v1.1): published where autoware_perception_msgs imports, always recorded.
+    OutputTopic(
+        "objects", "autoware_perception_msgs/msg/PredictedObjects", RELIABLE_1, "trigger", objects_message
     ),
 )
 BY_KEY = {t.key: t for t in OUTPUTS}

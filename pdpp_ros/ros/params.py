@@ -67,6 +67,15 @@ class NodeParams:
         5.0, "Seconds between attempts to load a missing or broken model.", 0.1, 3600.0
     )
     diagnostics_period_s: float = setting(1.0, "Seconds between /diagnostics messages.", 0.05, 60.0)
+    objects_intention: int = setting(
+        0, "Intention (0 = most likely) whose scenes ~/output/objects (Autoware) carries.", 0, 255
+    )
+    processing_time_tolerance_ms: float = setting(
+        0.0, "A prediction slower than this is an overrun (WARN); 0 = 1000 / max_rate_hz.", 0.0, 1e6
+    )
+    consecutive_overruns_error: int = setting(
+        3, "This many overruns in a row make the diagnostics ERROR (until one is in time).", 1, 10000
+    )
     pipeline: PipelineConfig = setting(PipelineConfig(), "The prediction core.")
     markers: MarkerParams = setting(MarkerParams(), "The RViz markers.")
     limits: InputLimits = setting(InputLimits(), "Physical ranges of the inputs (README: Input limits).")

@@ -100,6 +100,9 @@ class Prediction:
     intent_xy (I, 2); intent_prob (I,) (NaN for query endpoints); scenes (I, S, N, T, 2);
     yaw (I, S, N, T) from the direction of motion; scene_prob (I, S) summing to one over S;
     agent_ids (N,) with the ego's id first; origin (3,) the ego pose [x, y, yaw] at ``stamp``.
+    agent_class (N,) and agent_size (N, 2) [length, width] of the agents, agent_state (N, 5)
+    their world [x, y, yaw, vx, vy] at ``stamp`` (the Autoware objects' kinematics and shape;
+    ``None`` where a caller built a Prediction without them).
     """
 
     stamp: float
@@ -114,6 +117,9 @@ class Prediction:
     model_ms: float = 0.0
     refined: bool = False
     extras: dict = field(default_factory=dict)
+    agent_class: np.ndarray | None = None
+    agent_size: np.ndarray | None = None
+    agent_state: np.ndarray | None = None
 
     @property
     def num_agents(self) -> int:
@@ -354,6 +360,11 @@ class Pipeline:
             [np.broadcast_to(cur_xy[:, None], scenes.shape[:2] + (n, 1, 2)), scenes], axis=-2
         )
         yaw = geometry.heading_from_motion(ext, np.broadcast_to(cur_yaw, scenes.shape[:3]))[..., 1:]
+        tracks = snap.tracks  # the agents' world velocities at the current step, by id
+        row_of = {int(i): r for r, i in enumerate(tracks.ids)}
+        rows = np.array([row_of.get(int(i), 0) for i in sample.agent_id], np.int64)
+        velocity = tracks.velocity[rows, tracks.current].astype(np.float64)
+        state = np.column_stack([cur_xy, geometry.wrap_angle(cur_yaw), velocity])
         return Prediction(
             stamp=snap.stamp,
             intent_xy=geometry.to_world(out["intent_xy"][0].astype(np.float64), origin),
@@ -366,4 +377,7 @@ class Pipeline:
             dt=self.data_config.dt,
             model_ms=model_ms,
             refined=refine,
+            agent_class=np.asarray(sample.agent_class).copy(),
+            agent_size=np.asarray(sample.agent_size, np.float64).copy(),
+            agent_state=state,
         )

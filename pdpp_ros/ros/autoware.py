@@ -1,0 +1,262 @@
+"""Autoware's ``autoware_perception_msgs/PredictedObjects`` (CONTRACT.md v1.1, ``~/output/objects``).
+
+The scenes of one intention as an Autoware planner reads them: one ``PredictedObject`` per
+predicted agent other than the ego, for the most likely intention (or parameter
+``objects_intention``); ``kinematics.predicted_paths[k]`` is scene ``k`` (``confidence`` = the
+scene's probability, ``time_step`` 0.4 s, ``path[0]`` the agent's pose at the stamp and
+``path[j]`` step ``j``, Autoware's convention); ``object_id`` a UUID derived from the track id
+(:func:`object_uuid`); the class mapped to ``ObjectClassification`` (1 CAR, 2 TRUCK,
+3 PEDESTRIAN, 4 BICYCLE, 0 UNKNOWN); kinematics from the latest track row (pose, and twist in
+the agent's body frame as Autoware expects); shape its box (``BOUNDING_BOX``, ``dimensions``
+length, width and a nominal height by class: the tracks carry none).
+
+The message definitions ship as ``.msg`` text under ``pdpp_ros/ros/interfaces/``
+(``autoware_perception_msgs``, ``unique_identifier_msgs``); :func:`register` adds them to a
+``rosbags`` typestore, so replay output bags always hold the topic, decodable by any rosbag2 /
+MCAP tool. Live, the node publishes it where ``autoware_perception_msgs`` is importable (a
+ROS 2 system with Autoware's messages): :func:`live_available`. Both paths build the message
+with the same :func:`build` from the same :class:`ObjectsData`, through a message factory
+(:func:`rclpy_factory`, :func:`rosbags_factory`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from pdpp_ros.ros.pipeline import Prediction
+
+INTERFACES = Path(__file__).with_name("interfaces")
+OBJECTS_TYPE = "autoware_perception_msgs/msg/PredictedObjects"
+# Contract class (schema.AgentClass) -> ObjectClassification label.
+LABELS = {0: 0, 1: 1, 2: 2, 3: 7, 4: 6}  # UNKNOWN, CAR, TRUCK, PEDESTRIAN, BICYCLE
+HEIGHTS_M = {0: 1.5, 1: 1.5, 2: 3.0, 3: 1.7, 4: 1.7}  # nominal box heights by contract class
+BOUNDING_BOX = 0
+UUID_NAMESPACE = uuid.uuid5(uuid.NAMESPACE_URL, "pdpp_ros/track")
+
+Factory = Callable[..., Any]  # (msgtype, **fields) -> message
+
+
+def object_uuid(track_id: int) -> bytes:
+    """The 16 bytes of the object's UUID: ``uuid5(UUID_NAMESPACE, str(track_id))`` (stable per id)."""
+    return uuid.uuid5(UUID_NAMESPACE, str(int(track_id))).bytes
+
+
+# ----------------------------------------------------------------------------------------------
+# Message definitions
+
+
+def msg_definitions() -> dict[str, str]:
+    """``package/msg/Name`` -> ``.msg`` text of every shipped definition."""
+    return {
+        f"{p.parents[1].name}/msg/{p.stem}": p.read_text(encoding="utf-8")
+        for p in sorted(INTERFACES.glob("*/msg/*.msg"))
+    }
+
+
+def register(typestore: Any) -> Any:
+    """Add the shipped definitions to a ``rosbags`` typestore (types it holds already, such as
+    the Jazzy store's ``unique_identifier_msgs/msg/UUID``, are kept); returns the store."""
+    from rosbags.typesys import get_types_from_msg
+
+    add: dict[str, Any] = {}
+    for name, text in msg_definitions().items():
+        if name not in typestore.types:
+            add.update(get_types_from_msg(text, name))
+    typestore.register(add)
+    return typestore
+
+
+@cache
+def typestore() -> Any:
+    """The ``rosbags`` Jazzy typestore with the Autoware definitions (bags write and read with it)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return register(get_typestore(Stores.ROS2_JAZZY))
+
+
+def live_available() -> bool:
+    """Whether ``autoware_perception_msgs`` is importable (then the node publishes the topic)."""
+    try:
+        importlib.import_module("autoware_perception_msgs.msg")
+        importlib.import_module("unique_identifier_msgs.msg")
+    except ImportError:
+        return False
+    return True
+
+
+def rclpy_factory() -> Factory:
+    """Messages as rclpy objects (needs the message packages)."""
+
+    def new(msgtype: str, **fields: Any) -> Any:
+        pkg, _, name = msgtype.split("/")
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)(**fields)
+
+    return new
+
+
+def rosbags_factory(store: Any | None = None) -> Factory:
+    """Messages as ``rosbags`` dataclasses of ``store`` (default :func:`typestore`)."""
+    types = (store or typestore()).types
+
+    def new(msgtype: str, **fields: Any) -> Any:
+        return types[msgtype](**fields)
+
+    return new
+
+
+# ----------------------------------------------------------------------------------------------
+# Prediction -> objects (plain arrays), then -> message
+
+
+@dataclass(frozen=True)
+class ObjectsData:
+    """The objects of one intention as arrays (``M`` agents, ``S`` scenes, ``T`` steps).
+
+    ids (M,); labels (M,) ObjectClassification labels; state (M, 5) world x, y, yaw, vx, vy;
+    size (M, 3) length, width, height; paths (M, S, T + 1, 3) world x, y, yaw with
+    ``paths[:, :, 0]`` the pose at the stamp; confidence (S,); dt (s); intention (its index).
+    """
+
+    ids: np.ndarray
+    labels: np.ndarray
+    state: np.ndarray
+    size: np.ndarray
+    paths: np.ndarray
+    confidence: np.ndarray
+    dt: float
+    intention: int
+
+
+def objects_data(pred: Prediction, intention: int = 0) -> ObjectsData:
+    """The non-ego agents of ``pred`` under intention ``intention`` (clamped to the last one)."""
+    if pred.agent_state is None or pred.agent_class is None or pred.agent_size is None:
+        raise ValueError("the prediction carries no agent states (agent_state/class/size)")
+    k = min(max(int(intention), 0), len(pred.intent_xy) - 1)
+    state = np.asarray(pred.agent_state, np.float64)[1:]  # (M, 5), agent 0 is the ego
+    classes = np.asarray(pred.agent_class).astype(np.int64)[1:]
+    xy = np.moveaxis(np.asarray(pred.scenes, np.float64)[k, :, 1:], 0, 1)  # (M, S, T, 2)
+    yaw = np.moveaxis(np.asarray(pred.yaw, np.float64)[k, :, 1:], 0, 1)  # (M, S, T)
+    m, s = xy.shape[:2]
+    now = np.broadcast_to(state[:, None, None, :3], (m, s, 1, 3))
+    paths = np.concatenate([now, np.concatenate([xy, yaw[..., None]], axis=-1)], axis=2)
+    heights = np.array([HEIGHTS_M.get(int(c), HEIGHTS_M[0]) for c in classes], np.float64)
+    return ObjectsData(
+        ids=np.asarray(pred.agent_ids)[1:].astype(np.int64),
+        labels=np.array([LABELS.get(int(c), 0) for c in classes], np.int64),
+        state=state,
+        size=np.column_stack([np.asarray(pred.agent_size, np.float64)[1:].reshape(m, 2), heights]),
+        paths=paths,
+        confidence=np.asarray(pred.scene_prob, np.float64)[k],
+        dt=float(pred.dt),
+        intention=k,
+    )
+
+
+def _sec_nsec(stamp: Any) -> tuple[int, int]:
+    if hasattr(stamp, "nanosec"):
+        return int(stamp.sec), int(stamp.nanosec)
+    ns = int(round(float(stamp) * 1e9))
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def build(data: ObjectsData, stamp: Any, frame_id: str, new: Factory) -> Any:
+    """``PredictedObjects`` from :class:`ObjectsData` through the factory ``new``; ``stamp`` a
+    ``builtin_interfaces/Time`` or seconds. Every field is given (rosbags types have no defaults)."""
+    zero36 = np.zeros(36, np.float64)
+
+    def vec(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> Any:
+        return new("geometry_msgs/msg/Vector3", x=float(x), y=float(y), z=float(z))
+
+    def pose(x: float, y: float, yaw: float) -> Any:
+        q = new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+        return new(
+            "geometry_msgs/msg/Pose", position=new("geometry_msgs/msg/Point", x=x, y=y, z=0.0), orientation=q
+        )
+
+    sec, nsec = _sec_nsec(stamp)
+    step_ns = int(round(data.dt * 1e9))
+    time_step = new(
+        "builtin_interfaces/msg/Duration", sec=step_ns // 1_000_000_000, nanosec=step_ns % 1_000_000_000
+    )
+    objects = []
+    for i, track_id in enumerate(data.ids.tolist()):
+        x, y, yaw, vx, vy = data.state[i].tolist()
+        c, s = math.cos(yaw), math.sin(yaw)
+        twist = new(
+            "geometry_msgs/msg/Twist", linear=vec(c * vx + s * vy, -s * vx + c * vy), angular=vec()
+        )  # body frame (x forward), as Autoware's kinematics
+        accel = new("geometry_msgs/msg/Accel", linear=vec(), angular=vec())
+        paths = [
+            new(
+                "autoware_perception_msgs/msg/PredictedPath",
+                path=[pose(px, py, pyaw) for px, py, pyaw in data.paths[i, k].tolist()],
+                time_step=time_step,
+                confidence=float(data.confidence[k]),
+            )
+            for k in range(data.paths.shape[1])
+        ]
+        kinematics = new(
+            "autoware_perception_msgs/msg/PredictedObjectKinematics",
+            initial_pose_with_covariance=new(
+                "geometry_msgs/msg/PoseWithCovariance", pose=pose(x, y, yaw), covariance=zero36.copy()
+            ),
+            initial_twist_with_covariance=new(
+                "geometry_msgs/msg/TwistWithCovariance", twist=twist, covariance=zero36.copy()
+            ),
+            initial_acceleration_with_covariance=new(
+                "geometry_msgs/msg/AccelWithCovariance", accel=accel, covariance=zero36.copy()
+            ),
+            predicted_paths=paths,
+        )
+        length, width, height = data.size[i].tolist()
+        shape = new(
+            "autoware_perception_msgs/msg/Shape",
+            type=BOUNDING_BOX,
+            footprint=new("geometry_msgs/msg/Polygon", points=[]),
+            dimensions=vec(length, width, height),
+        )
+        objects.append(
+            new(
+                "autoware_perception_msgs/msg/PredictedObject",
+                object_id=new(
+                    "unique_identifier_msgs/msg/UUID",
+                    uuid=np.frombuffer(object_uuid(track_id), np.uint8).copy(),
+                ),
+                existence_probability=1.0,
+                classification=[
+                    new(
+                        "autoware_perception_msgs/msg/ObjectClassification",
+                        label=int(data.labels[i]),
+                        probability=1.0,
+                    )
+                ],
+                kinematics=kinematics,
+                shape=shape,
+            )
+        )
+    header = new(
+        "std_msgs/msg/Header",
+        stamp=new("builtin_interfaces/msg/Time", sec=sec, nanosec=nsec),
+        frame_id=frame_id,
+    )
+    return new(OBJECTS_TYPE, header=header, objects=objects)
+
+
+def objects_message(
+    pred: Prediction, stamp: Any, frame_id: str, intention: int = 0, live: bool | None = None
+) -> Any:
+    """The ``PredictedObjects`` of ``pred``: an rclpy message where the package is importable
+    (``live`` None: :func:`live_available`), else a ``rosbags`` message (for bags)."""
+    use_rclpy = live_available() if live is None else live
+    new = rclpy_factory() if use_rclpy else rosbags_factory()
+    return build(objects_data(pred, intention), stamp, frame_id, new)
