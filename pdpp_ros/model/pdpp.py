@@ -128,46 +128,55 @@ class PDPP(nn.Module):
         if was_training:  # Module.train walks every submodule: ~1 ms a call, so only when needed
             self.eval()
         try:
-            with torch.no_grad():
+            # inference_mode skips autograd's bookkeeping entirely (~1.2x); the denoiser's
+            # guidance takes gradients of the potentials, so a refined predict runs under no_grad.
+            with torch.no_grad() if refine else torch.inference_mode():
                 device = next(self.parameters()).device
-                batch = batch.to(device)
-                ctx = self.encode(batch)
-                if intents is None:
-                    tokens = self.tokenize(ctx if self.scene_encoder is None else self.encode_intent(batch))
-                    intent_xy, intent_prob = tokens.sorted()
-                else:
-                    intent_xy = torch.as_tensor(intents, dtype=ctx.context.dtype, device=device)
-                    if (
-                        intent_xy.dim() != 3
-                        or intent_xy.shape[0] != batch.batch_size
-                        or intent_xy.shape[-1] != 2
-                    ):
-                        raise ValueError(
-                            f"intents must be (B={batch.batch_size}, I, 2) ego-frame endpoints, "
-                            f"got {tuple(intent_xy.shape)}"
-                        )
-                    if not torch.isfinite(intent_xy).all():
-                        raise ValueError("intents contain non-finite values")
-                    intent_prob = torch.full(intent_xy.shape[:2], float("nan"), device=device)
-                pred = self.decode(ctx, intent_xy)
-                scenes, scene_prob = pred.ranked()
-                if refine:
-                    scenes = self.denoiser.refine(scenes, intent_xy, ctx, batch)  # type: ignore[union-attr]
-                scenes = scenes * batch.agent_mask[:, None, None, :, None, None]
-                out = WhatIf(
-                    intent_xy=intent_xy,
-                    intent_prob=intent_prob,
-                    scenes=scenes,
-                    scene_prob=scene_prob,
-                    agent_mask=batch.agent_mask,
-                )
-                if return_marginals:
-                    out.marginals = pred.marginals
-                    out.marginal_prob = pred.marginal_logits.softmax(-1)
-                return out
+                return self.whatif(batch.to(device), intents, refine, return_marginals)
         finally:
             if was_training:
                 self.train()
+
+    def whatif(
+        self,
+        batch: SceneBatch,
+        intents: Tensor | None = None,
+        refine: bool = False,
+        return_marginals: bool = False,
+    ) -> WhatIf:
+        """The computation of :meth:`predict` without its checks and mode switches (eval mode,
+        no gradients): what ``pdpp_ros.model.backend`` traces into a graph. Call :meth:`predict`."""
+        ctx = self.encode(batch)
+        device = ctx.context.device
+        if intents is None:
+            tokens = self.tokenize(ctx if self.scene_encoder is None else self.encode_intent(batch))
+            intent_xy, intent_prob = tokens.sorted()
+        else:
+            intent_xy = torch.as_tensor(intents, dtype=ctx.context.dtype, device=device)
+            if intent_xy.dim() != 3 or intent_xy.shape[0] != batch.batch_size or intent_xy.shape[-1] != 2:
+                raise ValueError(
+                    f"intents must be (B={batch.batch_size}, I, 2) ego-frame endpoints, "
+                    f"got {tuple(intent_xy.shape)}"
+                )
+            if not torch.isfinite(intent_xy).all():
+                raise ValueError("intents contain non-finite values")
+            intent_prob = torch.full(intent_xy.shape[:2], float("nan"), device=device)
+        pred = self.decode(ctx, intent_xy)
+        scenes, scene_prob = pred.ranked()
+        if refine:
+            scenes = self.denoiser.refine(scenes, intent_xy, ctx, batch)  # type: ignore[union-attr]
+        scenes = scenes * batch.agent_mask[:, None, None, :, None, None]
+        out = WhatIf(
+            intent_xy=intent_xy,
+            intent_prob=intent_prob,
+            scenes=scenes,
+            scene_prob=scene_prob,
+            agent_mask=batch.agent_mask,
+        )
+        if return_marginals:
+            out.marginals = pred.marginals
+            out.marginal_prob = pred.marginal_logits.softmax(-1)
+        return out
 
     # -- files -----------------------------------------------------------------------------
     def save(
