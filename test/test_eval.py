@@ -11,6 +11,7 @@ from pdpp_ros.evaluate import tables
 from pdpp_ros.evaluate.cli import eval_main
 from pdpp_ros.evaluate.evaluation import (
     CF_ROWS,
+    GROUND_TRUTH_ROW,
     EvalConfig,
     evaluate,
     evaluate_counterfactual,
@@ -18,6 +19,7 @@ from pdpp_ros.evaluate.evaluation import (
 )
 from pdpp_ros.evaluate.metrics import METRICS, score_sample
 from pdpp_ros.evaluate.scoring import FACTUAL_ROWS, intention_index, nearest_intention
+from pdpp_ros.evaluate.whatif import WHATIF_KEYS, whatif_metrics
 from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig, TokenizerConfig
 from pdpp_ros.model.pdpp import PDPP
 from pdpp_ros.schema import (
@@ -124,15 +126,18 @@ def test_intention_selection_by_hand():
 
 
 def test_evaluate_rows_and_constant_velocity_is_exact_on_straight_motion(result):
-    assert set(result.rows) == set(FACTUAL_ROWS)
+    assert set(result.rows) == set(FACTUAL_ROWS) | {GROUND_TRUTH_ROW}
     for row in result.rows.values():
         assert row["samples"] == N_SAMPLES and set(METRICS) <= set(row)
     cv = result.rows["cv"]
     assert cv["minADE"] < 1e-4 and cv["minFDE"] < 1e-4 and cv["minMR"] == 0.0 and cv["mAP"] == 1.0
     assert cv["fADE"] == cv["minADE"]  # one scene
-    # the recorded futures are the CV scenes here, so their overlap rate is the CV row's
-    assert result.ground_truth_or["samples"] == N_SAMPLES
-    assert result.ground_truth_or["OR"] == pytest.approx(cv["fOR"])
+    # the recorded futures are the CV scenes here (recorded yaw = the motion's), so the
+    # ground_truth row is exact and overlaps where the CV row does
+    truth = result.rows[GROUND_TRUTH_ROW]
+    assert truth["samples"] == N_SAMPLES and truth["minADE"] == 0.0 and truth["mAP_hit"] == 1.0
+    assert truth["minOR"] == pytest.approx(cv["fOR"]) and truth["minOR"] == truth["fOR"]
+    assert result.also["top1"][GROUND_TRUTH_ROW] == truth  # blind to the intention
     untrained = result.rows["pdpp"]
     assert untrained["minADE"] > 0.5 and untrained["minADE"] <= untrained["fADE"]
 
@@ -171,6 +176,64 @@ def test_pdpp_row_matches_per_sample_scoring(files):
     for name in METRICS:
         assert rows["pdpp"][name] == pytest.approx(np.nanmean([p[name] for p in per]), abs=1e-5), name
     assert rows["pdpp"]["samples"] == 6
+
+
+def test_whatif_block_matches_an_independent_per_pair_path():
+    """The what-if block of the batched pass against pairs built one sample at a time: k_fac /
+    k_cf picked here by hand (nearest the ego's factual / counterfactual endpoint at T_f, not the
+    goal: the goals are moved 30 m further), the top scene taken here, the metrics from the pure
+    functions. The tiny model's endpoint head is scaled so that its tokens spread out and k_cf
+    differs from k_fac, and from the token nearest the goal, in most pairs."""
+    model = tiny_model()
+    with torch.no_grad():
+        model.tokenizer.endpoint_head.weight.mul_(8.0)
+        model.tokenizer.endpoint_head.bias.zero_()
+    samples = make_samples()
+    for s in samples:
+        s.cf_goals = s.cf_goals + np.array([30.0, 0.0], np.float32)
+    got = evaluate(model, samples, EvalConfig(batch_size=8, cf_query=False), progress=False).whatif
+    parts = {name: [] for name in ("sf", "pf", "sc", "pc", "fut", "fm", "cf", "cm", "am")}
+    differ = by_goal = 0
+    for s in samples:
+        wi = model.predict(collate([s])).numpy()
+        tokens = wi["intent_xy"][0]
+        k_fac = int(np.linalg.norm(tokens - s.future[0, -1, :2], axis=-1).argmin())
+        for k in range(s.cf_goals.shape[0]):
+            k_cf = int(np.linalg.norm(tokens - s.cf_future[k, 0, -1, :2], axis=-1).argmin())
+            differ += k_cf != k_fac
+            by_goal += k_cf != int(np.linalg.norm(tokens - s.cf_goals[k], axis=-1).argmin())
+            for key, value in (
+                ("sf", wi["scenes"][0, k_fac]),
+                ("pf", wi["scene_prob"][0, k_fac]),
+                ("sc", wi["scenes"][0, k_cf]),
+                ("pc", wi["scene_prob"][0, k_cf]),
+                ("fut", s.future),
+                ("fm", s.future_mask),
+                ("cf", s.cf_future[k]),
+                ("cm", s.cf_future_mask[k]),
+                ("am", np.ones(s.num_agents, bool)),
+            ):
+                parts[key].append(value)
+    n = max(len(x) for x in parts["am"])
+    assert differ > len(parts["am"]) / 2 and by_goal > len(parts["am"]) / 2
+
+    def pad(key: str) -> np.ndarray:
+        out = []
+        for x in parts[key]:
+            if key in ("sf", "sc"):
+                x = np.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0), (0, 0)))
+            elif key not in ("pf", "pc"):
+                x = np.pad(x, [(0, n - x.shape[0])] + [(0, 0)] * (x.ndim - 1))
+            out.append(x)
+        return np.stack(out)
+
+    ref = whatif_metrics(*(pad(k) for k in ("sf", "pf", "sc", "pc", "fut", "fm", "cf", "cm", "am")))
+    assert got["pairs"] == len(parts["am"]) and got["SS"] > 0.01  # the tokens' scenes do differ
+    for key in WHATIF_KEYS:
+        assert got[key] == pytest.approx(ref[key], abs=1e-5, nan_ok=True), key
+    # the data's figures: agent 1 stops in every third sample's rollouts and nobody else reacts
+    react_pairs = sum(s.cf_goals.shape[0] for i, s in enumerate(samples) if reacts(i) and 1 in s.agent_id)
+    assert got["reacting_pair_share"] == pytest.approx(react_pairs / got["pairs"])
 
 
 def test_results_do_not_depend_on_batch_size(files, result):
@@ -220,9 +283,11 @@ def test_cli_prints_tables_and_writes_json(files, capsys):
         assert name in text
     payload = json.loads(out_json.read_text())
     assert payload["intention"] == "top1"
-    assert set(payload["rows"]) == {"cv", "parkdiffusion_dagger", "pdpp"}
+    assert set(payload["rows"]) == {"cv", "parkdiffusion_dagger", "pdpp", "ground_truth"}
     assert payload["rows"]["pdpp"]["samples"] == 20
-    assert payload["ground_truth"]["samples"] == 20 and 0 <= payload["ground_truth"]["OR"] <= 1
+    assert payload["rows"]["ground_truth"]["samples"] == 20 and payload["rows"]["ground_truth"]["minADE"] == 0
+    assert tuple(payload["whatif"]) == WHATIF_KEYS and payload["whatif"]["pairs"] > 0
+    assert "What-if metrics" in text and "RE/RE0" in text and "Ground truth" in text
     assert set(METRICS) <= set(payload["rows"]["cv"])
     assert {"pdpp_cf_token", "pdpp_factual_token", "parkdiffusion_dagger", "cv"} <= set(
         payload["counterfactual"]
@@ -286,9 +351,9 @@ def test_evaluate_on_simulated_parking_data():
     assert all(row["samples"] == 10 for row in result.rows.values())
     pairs = sum(s.cf_goals.shape[0] for s in samples)
     assert pairs > 0 and all(row["samples"] == pairs for row in result.counterfactual.values())
-    complete = sum(bool(s.future_mask.all()) for s in samples)
-    if complete:
-        assert result.ground_truth_or["samples"] == complete
+    truth = result.rows[GROUND_TRUTH_ROW]
+    assert truth["minADE"] == 0.0 and truth["minMR"] == 0.0 and truth["mAP"] == 1.0
+    assert result.whatif["pairs"] == pairs and set(result.whatif) == set(WHATIF_KEYS)
     # an untrained model is worse than constant velocity on real motion
     assert result.rows["cv"]["minADE"] < result.rows["pdpp"]["minADE"]
     for row in list(result.rows.values()) + list(result.counterfactual.values()):

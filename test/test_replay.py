@@ -105,7 +105,7 @@ def test_offline_replay_outputs_and_scores(setup: dict[str, Path], capsys: pytes
     # Every agent moves at constant velocity: the baseline is exact, which checks that the
     # recorded future is looked up at the right stamps, ids and frame.
     assert report["cv"]["minADE"] == pytest.approx(0.0, abs=1e-3)
-    assert report["cv"]["minMR"] == 0.0 and report["cv"]["mAP"] == 1.0
+    assert report["cv"]["minMR"] == 0.0 and report["cv"]["mAP"] == 1.0 and report["cv"]["mAP_hit"] == 1.0
     assert report["gt"]["minADE"] <= report["gt"]["fADE"] + 1e-9
     assert report["gt"]["minADE"] > 0.01  # an untrained model is not exact
     assert (report_dir / "report.md").read_text().count("|") > 20

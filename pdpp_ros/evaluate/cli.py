@@ -1,11 +1,13 @@
-"""``pdpp-eval``: Table I (constant velocity, ParkDiffusion†, ParkDiffusion++) for one intention,
-plus the counterfactual table when the data carries counterfactual futures.
+"""``pdpp-eval``: Table I (constant velocity, ParkDiffusion†, ParkDiffusion++ and the recorded
+futures, ``ground_truth``) for one intention, plus the counterfactual tables and the what-if
+metrics (CONTRACT.md v1.1) when the data carries counterfactual futures.
 
     pdpp-eval --model CKPT --data DIR --intention gt|top1|both [--json FILE] [--batch-size 64]
               [--max-samples N] [--seed 0] [--refine] [--no-counterfactual] [--markdown]
 
-``--json`` writes ``{"intention", "rows": {"cv", "parkdiffusion_dagger", "pdpp"}, "counterfactual",
-"counterfactual_reacting", "ground_truth"}``. ``--intention both`` scores gt and top1 in one pass
+``--json`` writes ``{"intention", "rows": {"cv", "parkdiffusion_dagger", "pdpp", "ground_truth"},
+"counterfactual", "counterfactual_reacting", "whatif"}`` (``whatif``: the keys of
+:data:`pdpp_ros.evaluate.whatif.WHATIF_KEYS`). ``--intention both`` scores gt and top1 in one pass
 (one prediction serves both): the JSON is the gt one plus ``"also": {"top1": {"intention", "rows"}}``.
 """
 
@@ -111,12 +113,8 @@ def eval_main(argv: list[str]) -> int:
     for intention, rows in [(config.intention, result.rows)] + list(result.also.items()):
         print(f"\nIntention {intention}: {INTENTION_TEXT[intention]}")
         print(tables.table_one(rows, style=style))
-    if result.ground_truth_or is not None:
-        ref = result.ground_truth_or
-        print(
-            f"(overlap rate of the recorded futures themselves: {ref['OR']:.3f} "
-            f"over {int(ref['samples'])} samples)"
-        )
+    if "ground_truth" in result.rows:
+        print("(ground truth: the recorded futures scored as one scene; its minOR is the data's floor)")
     if result.counterfactual is not None:
         cf_n = int(result.counterfactual["pdpp_cf_token"]["samples"])
         print(
@@ -131,6 +129,12 @@ def eval_main(argv: list[str]) -> int:
                 f"(its counterfactual future departs by > {config.reaction_threshold_m} m):"
             )
             print(tables.counterfactual_table(result.counterfactual_reacting, style=style))
+        if result.whatif is not None:
+            print(
+                f"\nWhat-if metrics ({result.whatif['pairs']} pairs; reactions between the tokens nearest "
+                "the ego's factual and counterfactual endpoints, CONTRACT.md v1.1):"
+            )
+            print(tables.whatif_table({"pdpp": result.whatif}, style=style))
     elif not args.no_counterfactual:
         print("\n(no counterfactual futures in this data: generate it with --counterfactuals K)")
     if args.json is not None:

@@ -10,18 +10,26 @@ with :class:`pdpp_ros.evaluate.scoring.FactualScorer` (the scorer ``pdpp-replay`
 Counterfactual evaluation (simulated data with ``cf_goals`` / ``cf_future``): every valid
 (sample, alternative goal) pair is one scored unit, against that goal's simulated future:
 
-- ``pdpp_cf_token``: scenes under the Stage 1 token nearest the alternative goal;
+- ``pdpp_cf_token``: scenes under ``k_cf``, the Stage 1 token nearest the ego's counterfactual
+  endpoint at T_f (CONTRACT.md v1.1; not the far-away goal itself);
 - ``pdpp_factual_token``: scenes under the factual token (nearest the true ego endpoint,
   whatever ``intention`` the factual table uses), i.e. what a model that ignores the ego's
   alternatives would predict;
 - ``pdpp_cf_query``: scenes conditioned on the alternative goal itself (the planner-query path,
   ``predict(batch, intents=cf_goals)``), when ``cf_query`` is on;
-- ``parkdiffusion_dagger``: random joints from the marginals under the counterfactual token;
+- ``parkdiffusion_dagger``: random joints from the marginals under ``k_cf``;
 - ``cv``: constant velocity (blind to the ego's intention).
 
 ``counterfactual_reacting`` repeats those rows over the pairs where some other agent's
 counterfactual future departs from its factual one by more than ``reaction_threshold_m``:
 the pairs where conditioning on the ego's alternative can matter at all.
+
+The same pairs give the what-if block (``EvalResult.whatif``, :mod:`pdpp_ros.evaluate.whatif`):
+true against predicted reactions of the other agents between ``k_fac`` and ``k_cf``.
+
+Every intention's rows also carry ``ground_truth``: the recorded futures scored as one scene of
+probability 1 (recorded headings, steps without ground truth left out of overlaps), whose
+minOR is the floor the data allows.
 
 Rows carry the metrics of :mod:`pdpp_ros.evaluate.metrics` (``minADE_nonego`` /
 ``minFDE_nonego`` are the error of the non-ego agents alone) and ``samples`` (scored units).
@@ -37,17 +45,18 @@ import numpy as np
 import torch
 
 from pdpp_ros.evaluate.baselines import parkdiffusion_dagger
-from pdpp_ros.evaluate.metrics import MetricAccumulator, MetricConfig
+from pdpp_ros.evaluate.metrics import MetricAccumulator, MetricConfig, ground_truth_scenes, score_batch
 from pdpp_ros.evaluate.scoring import (
     INTENTIONS,
     FactualScorer,
     intention_index,
-    nearest_intention,
     score_rows,
 )
+from pdpp_ros.evaluate.whatif import WhatIfAccumulator, pair_terms, whatif_tokens
 from pdpp_ros.schema import Sample, SceneBatch, collate
 
 CF_ROWS = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
+GROUND_TRUTH_ROW = "ground_truth"  # the recorded futures as one scene, in every intention's rows
 
 
 @dataclass
@@ -77,10 +86,8 @@ class EvalResult:
     rows: dict[str, dict[str, float]]
     counterfactual: dict[str, dict[str, float]] | None = None
     counterfactual_reacting: dict[str, dict[str, float]] | None = None  # reacting pairs only
-    # The overlap rate of the recorded futures themselves (samples whose agents all have a
-    # complete future): the floor the OR columns can be read against.
-    ground_truth_or: dict[str, float] | None = None
     also: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)  # {intention: rows}
+    whatif: dict[str, float] | None = None  # the what-if block (pdpp_ros.evaluate.whatif)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-safe dict (NaN, e.g. a metric with no scored sample, becomes null)."""
@@ -89,8 +96,8 @@ class EvalResult:
             out["counterfactual"] = _clean(self.counterfactual)
         if self.counterfactual_reacting is not None:
             out["counterfactual_reacting"] = _clean(self.counterfactual_reacting)
-        if self.ground_truth_or is not None:
-            out["ground_truth"] = _clean({"gt": self.ground_truth_or})["gt"]
+        if self.whatif is not None:
+            out["whatif"] = _clean({"whatif": self.whatif})["whatif"]
         if self.also:
             out["also"] = {
                 name: {"intention": name, "rows": _clean(rows)} for name, rows in self.also.items()
@@ -200,6 +207,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
     cf_acc = {name: MetricAccumulator() for name in cf_names}
     react_acc = {name: MetricAccumulator() for name in cf_names}
     gt_acc = MetricAccumulator()
+    whatif_acc = WhatIfAccumulator()
     seen_cf = False
     total = len(dataset) if config.max_samples is None else min(len(dataset), config.max_samples)
     batches = iterate_batches(dataset, config.batch_size, config.max_samples)
@@ -216,14 +224,13 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             return score_rows(scenes, probs, arr, mcfg, **over)
 
         cv_scenes, cv_probs = factual.add(wi, arrays, ego_end, sample_ids=idx)
-        complete = np.flatnonzero((arrays["future_mask"] | ~arrays["agent_mask"][..., None]).all((1, 2)))
-        if complete.size:
-            part = take(arrays, complete)
-            gt_scenes = np.where(
-                part["agent_mask"][:, None, :, None, None], part["future"][:, None, ..., :2], 0.0
-            )
-            overlap = score(gt_scenes, np.ones((complete.size, 1)), part)["fOR"]
-            gt_acc.add({"OR": overlap})
+        gt_scenes, gt_probs, gt_heads, gt_present = ground_truth_scenes(
+            arrays["future"], arrays["future_mask"], arrays["agent_mask"], arrays["current"], mcfg.kappa_max
+        )
+        truth = {k: v for k, v in arrays.items() if k != "past"}
+        gt_acc.add(
+            score_batch(gt_scenes, gt_probs, **truth, config=mcfg, headings=gt_heads, present=gt_present)
+        )
 
         if not (config.counterfactual and batch.cf_valid.numel() and bool(batch.cf_valid.any())):
             continue
@@ -237,7 +244,28 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             "future_mask": batch.cf_future_mask.cpu().numpy()[b, k],
         }
         factual_tok = intention_index(wi["intent_xy"], ego_end, "gt")
-        cf_tok = nearest_intention(wi["intent_xy"], goals)[b, k]
+        # k_fac / k_cf: tokens nearest the ego's factual / counterfactual endpoint at T_f
+        k_fac, cf_tok = whatif_tokens(
+            wi["intent_xy"][b],
+            arrays["future"][b],
+            arrays["future_mask"][b],
+            cf_over["future"],
+            cf_over["future_mask"],
+        )
+        whatif_acc.add(
+            pair_terms(
+                wi["scenes"][b, k_fac],
+                wi["scene_prob"][b, k_fac],
+                wi["scenes"][b, cf_tok],
+                wi["scene_prob"][b, cf_tok],
+                arrays["future"][b],
+                arrays["future_mask"][b],
+                cf_over["future"],
+                cf_over["future_mask"],
+                pair["agent_mask"],
+                mcfg,
+            )
+        )
         reacting = reacting_pairs(
             arrays["future"][b],
             arrays["future_mask"][b],
@@ -273,18 +301,21 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             wq = model.predict(batch, intents=query, refine=config.refine).numpy()
             add("pdpp_cf_query", score(wq["scenes"][b, k], wq["scene_prob"][b, k], pair, **cf_over))
     summaries = factual.rows()
+    if gt_acc.samples:
+        gt_row = gt_acc.summary()
+        for rows in summaries.values():
+            rows[GROUND_TRUTH_ROW] = dict(gt_row)
     rows_out = summaries[config.intention]
     cf_out = {name: a.summary() for name, a in cf_acc.items()} if seen_cf else None
     any_reacting = any(a.samples for a in react_acc.values())
     react_out = {name: a.summary() for name, a in react_acc.items()} if any_reacting else None
-    gt_or = gt_acc.summary() if gt_acc.samples else None
     return EvalResult(
         intention=config.intention,
         rows=rows_out,
         counterfactual=cf_out,
         counterfactual_reacting=react_out,
-        ground_truth_or=gt_or,
         also={intent: summaries[intent] for intent in intentions[1:]},
+        whatif=whatif_acc.summary() if seen_cf else None,
     )
 
 

@@ -69,12 +69,15 @@ ROW_NAMES = {
     "parkdiffusion_dagger": "ParkDiffusion†",
     "pdpp": "ParkDiffusion++",
     "ground_truth": "Ground truth (recorded futures)",
-    "pdpp_cf_token": "ParkDiffusion++ (token nearest the alternative goal)",
+    "pdpp_cf_token": "ParkDiffusion++ (k_cf: token nearest the counterfactual endpoint)",
     "pdpp_factual_token": "ParkDiffusion++ (factual token)",
     "pdpp_cf_query": "ParkDiffusion++ (alternative goal as query)",
 }
 TABLE_I_ORDER = ("cv", "parkdiffusion_dagger", "pdpp", "ground_truth")
 REFERENCE_ROWS = ("ground_truth",)  # shown for reading, never bold
+# One-scene predictors: AP of a single candidate is 1 wherever it hits, so their mAP_hit is 1 by
+# construction and does not compete.
+SINGLE_SCENE_ROWS = ("cv",)
 CF_ORDER = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
 
 Row = tuple[str, Mapping[str, float]]
@@ -88,10 +91,14 @@ def _cell(value: float | int | None, digits: int) -> str:
     return f"{value:.{digits}f}"
 
 
+def _unranked(reference: frozenset[tuple[str, str]], label: str, column: str) -> bool:
+    return (label, "") in reference or (label, column) in reference
+
+
 def _best(
-    rows: Sequence[Row], column: str, digits: int, reference: frozenset[str] = frozenset()
+    rows: Sequence[Row], column: str, digits: int, reference: frozenset[tuple[str, str]] = frozenset()
 ) -> str | None:
-    values = [r[1].get(column) for r in rows if r[0] not in reference]
+    values = [r[1].get(column) for r in rows if not _unranked(reference, r[0], column)]
     values = [round(float(v), digits) for v in values if v is not None and not math.isnan(float(v))]
     if len(values) < 2 or column in NOT_RANKED:
         return None
@@ -108,28 +115,29 @@ def format_table(
     digits: int = 3,
     highlight: bool = True,
     sections: Mapping[int, str] | None = None,
-    reference: Sequence[str] = (),
+    reference: Sequence[str | tuple[str, str]] = (),
 ) -> str:
     """A table of ``rows`` over ``columns`` (metric names; :data:`HEADERS` labels them).
 
     style: ``markdown`` (GitHub table, best values bold) or ``text`` (aligned, ``|`` between the
     column ``groups``, each group named on a line above). ``sections`` ``{row index: title}`` puts
     a section line before that row (the ladders' "Capacity K_intent" blocks). Rows labelled
-    in ``reference`` are never bold and do not set the best value.
+    in ``reference`` (or ``(label, column)`` cells) are never bold and do not set the best value.
     """
     if style not in ("markdown", "text"):
         raise ValueError(f"style must be 'markdown' or 'text', got {style!r}")
     columns = list(columns)
     sections = dict(sections or {})
     heads = [first_header] + [HEADERS.get(c, c) for c in columns]
-    ref = frozenset(reference)
+    ref = frozenset((r, "") if isinstance(r, str) else tuple(r) for r in reference)
     best = {c: _best(rows, c, digits, ref) for c in columns} if highlight else {}
     body: list[list[str]] = []
     for label, values in rows:
         cells = [label]
         for c in columns:
             text = _cell(values.get(c), digits)
-            if style == "markdown" and label not in ref and best.get(c) is not None and text == best[c]:
+            ranked = not _unranked(ref, label, c)
+            if style == "markdown" and ranked and best.get(c) is not None and text == best[c]:
                 text = f"**{text}**"
             cells.append(text)
         body.append(cells)
@@ -204,9 +212,10 @@ def table_one(
     )
 
 
-def _reference(rows: Mapping[str, object], names: Mapping[str, str] | None) -> list[str]:
+def _reference(rows: Mapping[str, object], names: Mapping[str, str] | None) -> list[str | tuple[str, str]]:
     labels = {**ROW_NAMES, **(names or {})}
-    return [labels.get(k, k) for k in REFERENCE_ROWS if k in rows]
+    out: list[str | tuple[str, str]] = [labels.get(k, k) for k in REFERENCE_ROWS if k in rows]
+    return out + [(labels.get(k, k), "mAP_hit") for k in SINGLE_SCENE_ROWS if k in rows]
 
 
 def counterfactual_table(
@@ -231,6 +240,7 @@ def counterfactual_table(
         groups=groups,
         digits=digits,
         first_header="Method",
+        reference=_reference(rows, names),
     )
 
 
