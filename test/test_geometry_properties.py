@@ -14,16 +14,18 @@ import os
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from pdpp_ros import geometry
 from pdpp_ros.evaluate import metrics
 from pdpp_ros.schema import AgentClass
 
-# Fewer examples where speed matters more than depth (``make mutation`` runs these per mutant).
+# Fewer examples where speed matters more than depth (``make mutation`` runs these per mutant),
+# and no shrinking of a failure under mutmut (a killed mutant needs no minimal example).
 PROPS = settings(
     max_examples=int(os.environ.get("PDPP_PROPERTY_EXAMPLES", "150")),
+    phases=[p for p in Phase if p != Phase.shrink or "MUTANT_UNDER_TEST" not in os.environ],
     deadline=None,
     database=None,
     derandomize=True,
