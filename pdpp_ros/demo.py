@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
             "  or point --model / PDPP_MODEL at a checkpoint.",
             file=sys.stderr,
         )
-        return 1
+        return 2
     bag = args.bag or shipped_file("bags", DEMO_BAG)
     if not bag.exists():
         print(
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  Make it with: pdpp-bag sim --out bags/{DEMO_BAG} --seconds 60 --seed 7",
             file=sys.stderr,
         )
-        return 1
+        return 2
 
     import torch
 

@@ -37,12 +37,12 @@ def test_shipped_demo_bag_is_a_contract_bag() -> None:
 
 
 def test_missing_model_or_bag_exit_non_zero(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    assert demo.main(["--model", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")]) == 1
+    assert demo.main(["--model", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")]) == 2
     assert "no trained model" in capsys.readouterr().err
     model = save_tiny_model(tmp_path / "tiny.pt")
     assert (
         demo.main(["--model", str(model), "--bag", str(tmp_path / "nobag"), "--out", str(tmp_path / "o")])
-        == 1
+        == 2
     )
     assert "no demo bag" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

@@ -5,7 +5,8 @@
 3. absurd but finite inputs (ego twist 1e20 m/s, query endpoints at 1e20 m) are rejected and
    counted, and no output ever carries a non-finite value;
 4. a second node of the same name is reported (WARN diagnostic, log line);
-5. a replay leaves no staging names behind, and a report with nothing scored is strict JSON;
+5. a replay leaves no staging names behind, and a report with nothing scored is strict JSON
+   (``null`` metrics), said on stderr, exit 2 since ``--report`` asked for the scores;
 6. checkpoint errors say what is wrong (a directory, a random-bytes file without torch's
    ``weights_only=False`` advice), ``pdpp-eval`` and ``pdpp-replay`` both exit 2 on them, and
    numpy's floating-point warnings never reach the node's log.
@@ -270,6 +271,9 @@ def cli_inputs(tmp_path_factory):
     write_shards(samples, tmp / "data", DataConfig(), shard_size=10)
     world_map, frames = straight_stream(seconds=6.0, seed=1)
     bags.write_input_bag(tmp / "in_bag", frames, world_map)
+    short_map, short = straight_stream(seconds=3.5, seed=2)  # no prediction has 4 s of future
+    bags.write_input_bag(tmp / "short_bag", short, short_map)
+    save_tiny_model(tmp / "tiny.pt")
     (tmp / "ckpt_dir").mkdir()
     (tmp / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
     return tmp
@@ -296,6 +300,45 @@ def test_finding6_checkpoint_errors_exit_2_with_a_clear_message(cli_inputs, caps
         assert expect in err and ckpt in err, err
         assert "weights_only" not in err and "not found" not in err, err
         assert len(err.strip().splitlines()) == 1, err
+
+
+# ------------------------------------------------------------------------------------------
+# Finding 5: replay leftovers
+
+
+def strict_load(path):
+    """JSON as a strict parser reads it: a bare NaN / Infinity is an error."""
+    import json
+
+    def refuse(token):
+        raise ValueError(f"not strict JSON: {token}")
+
+    return json.loads(path.read_text(encoding="utf-8"), parse_constant=refuse)
+
+
+def test_finding5_replay_final_names_and_strict_json_when_nothing_is_scored(cli_inputs, capsys) -> None:
+    from pdpp_ros.cli import replay_main
+
+    tmp = cli_inputs
+    model = ["--model", str(tmp / "tiny.pt"), "--quiet", "--figures", "0"]
+    out, rep = tmp / "replayed", tmp / "report"
+    assert replay_main([str(tmp / "in_bag"), "--out", str(out), "--report", str(rep), *model]) == 0
+    capsys.readouterr()
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["metadata.yaml", "replayed.mcap"], names
+    assert ".partial" not in (out / "metadata.yaml").read_text(encoding="utf-8")
+    assert not [p.name for p in tmp.iterdir() if "partial" in p.name]
+    assert strict_load(rep / "report.json")["gt"]["samples"] > 0
+    # A bag too short to score any prediction: the outputs and a strict report, null metrics,
+    # stderr says why, and exit 2 because --report asked for the scores.
+    out2, rep2 = tmp / "short_out", tmp / "short_report"
+    rc = replay_main([str(tmp / "short_bag"), "--out", str(out2), "--report", str(rep2), *model])
+    err = capsys.readouterr().err
+    assert rc == 2 and "nothing could be scored" in err, (rc, err)
+    report = strict_load(rep2 / "report.json")
+    assert report["gt"]["samples"] == 0 and report["gt"]["minADE"] is None
+    assert report["meta"]["scored"] == 0 and report["meta"]["predictions"] > 0
+    assert sorted(p.name for p in out2.iterdir()) == ["metadata.yaml", "short_out.mcap"]
 
 
 # ------------------------------------------------------------------------------------------

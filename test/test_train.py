@@ -165,11 +165,11 @@ def test_cli_trains_resumes_and_reports_bad_input(sim_data, tmp_path, capsys):
     assert load_model(s2).meta["tokenizer_checkpoint"] == str(out)
 
     capsys.readouterr()
-    assert stage1_main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x.pt")]) == 1
+    assert stage1_main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x.pt")]) == 2
     assert "missing" in capsys.readouterr().err
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    assert stage2_main([*common, "--out", str(tmp_path / "y.pt"), "--tokenizer", str(bad)]) == 1
+    assert stage2_main([*common, "--out", str(tmp_path / "y.pt"), "--tokenizer", str(bad)]) == 2
     assert "bad.pt" in capsys.readouterr().err
 
 

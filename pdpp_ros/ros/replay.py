@@ -20,7 +20,16 @@ blocks ``gt`` (the token nearest the true ego endpoint), ``top1`` (the most like
 are scored (the last 4 s of a bag have no complete future).
 
 Outputs are written under temporary names and renamed at the end, so a failed run never
-leaves an output bag or report behind that looks complete.
+leaves an output bag or report behind that looks complete; the bag is written under its final
+name inside a staging folder (rosbags names the ``.mcap`` and ``metadata.yaml``'s entry after
+the bag folder), so no staging name survives in it.
+
+``report.json`` is strict JSON: a metric that could not be computed (nothing scored) is ``null``.
+Exit codes (the same for every pdpp CLI): 0 done; 1 failed while running (e.g. cannot write);
+2 bad input (arguments, an unreadable bag or checkpoint, or a bag of which nothing could be
+scored while ``--report`` was given: the outputs and the report with ``null`` metrics are still
+written, and stderr says why); 130 interrupted. Without ``--report`` an unscorable bag only
+warns on stderr and exits 0.
 """
 
 from __future__ import annotations
@@ -261,8 +270,9 @@ def replay(
     # Stage everything under temporary names, then move into place.
     report_dir.mkdir(parents=True, exist_ok=True)
     stage = Path(str(report_dir) + ".partial")
-    tmp_bag = out_bag.with_name(out_bag.name + ".partial")
-    for p in (stage, tmp_bag):
+    bag_stage = out_bag.with_name(f".{out_bag.name}.partial")  # holds the bag under its final name
+    tmp_bag = bag_stage / out_bag.name
+    for p in (stage, bag_stage):
         if p.exists():
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     try:
@@ -273,7 +283,9 @@ def replay(
         (stage / "report.md").write_text(format_report(summary, meta), encoding="utf-8")
         report = {b: summary[b] for b in BLOCKS}
         report["meta"] = dict(meta, figures=[f.name for f in figs])
-        (stage / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True), encoding="utf-8")
+        (stage / "report.json").write_text(
+            json.dumps(strict_json(report), indent=2, allow_nan=False), encoding="utf-8"
+        )
         staged = [(tmp_bag, out_bag)] + [(f, report_dir / f.name) for f in figs]
         staged += [
             (stage / "report.md", report_dir / "report.md"),
@@ -281,12 +293,23 @@ def replay(
         ]
         _finish_atomically(staged)
     finally:
-        for p in (stage, tmp_bag):
+        for p in (stage, bag_stage):
             if p.exists():
                 shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
     return ReplayResult(
         summary, meta, report_dir, out_bag, [report_dir / f.name for f in figs], [p for _, p in pairs]
     )
+
+
+def strict_json(value: Any) -> Any:
+    """``value`` with every non-finite float as ``None``: strict JSON (``null``, never ``NaN``)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
 
 
 def replay_main(argv: list[str]) -> int:
@@ -347,6 +370,12 @@ def replay_main(argv: list[str]) -> int:
         return 2
     print(format_report(result.summary, result.meta, style="text"))
     m = result.meta
+    if m["scored"] == 0:
+        print(
+            f"pdpp-replay: nothing could be scored: none of the {m['predictions']} predictions has its "
+            f"ego's whole recorded future in {args.bag}; report.json holds null metrics",
+            file=sys.stderr,
+        )
     if m["predictions_per_s"] is not None and m["mode"] == "offline":
         print(
             f"{m['predictions']} predictions in {m['run_s']:.2f} s: {m['predictions_per_s']:.1f} "
@@ -356,4 +385,4 @@ def replay_main(argv: list[str]) -> int:
     print(f"report: {result.report_dir / 'report.json'}, {result.report_dir / 'report.md'}")
     for f in result.figures:
         print(f"figure: {f}")
-    return 0
+    return 2 if m["scored"] == 0 and args.report is not None else 0

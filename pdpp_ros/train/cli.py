@@ -130,7 +130,7 @@ def _guard(fn, args: argparse.Namespace, prog: str) -> int:
         fn(args)
     except (ShardError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 1
+        return 2  # bad input (data, checkpoint, settings): the exit code of every pdpp CLI
     return 0
 
 
