@@ -151,6 +151,10 @@ class PredictorNode(Node):
         self._model_path = ""
         self._latency_ms = float("nan")
         self._model_ms = float("nan")
+        # Autoware-style processing time: the last triggered prediction's (prediction + outputs)
+        # against processing_time_tolerance_ms, and how many in a row were over it.
+        self._processing_ms = float("nan")
+        self._overruns = 0
         self._timing: dict[str, float] = {}
         self._last_stamp = ""  # stamp of the last published prediction
         self._agents = 0
@@ -373,6 +377,8 @@ class PredictorNode(Node):
             "publish_ms": (done - predicted) * 1e3,
         }
         self._latency_ms = (done - received) * 1e3
+        self._processing_ms = (done - started) * 1e3
+        self._overruns = 0 if self._processing_ms <= self._tolerance_ms() else self._overruns + 1
         self._last_stamp = f"{stamp.sec}.{stamp.nanosec:09d}"
         self._publish_markers(pred, stamp)
         self._model_ms = pred.model_ms
@@ -446,6 +452,11 @@ class PredictorNode(Node):
         self._bump("queries")
 
     # -- diagnostics -----------------------------------------------------------------------
+    def _tolerance_ms(self) -> float:
+        """processing_time_tolerance_ms, or 1000 / max_rate_hz where it is 0 (the default)."""
+        p = self.params
+        return p.processing_time_tolerance_ms or 1000.0 / p.pipeline.max_rate_hz
+
     def counters(self) -> Counter:
         with self._events_lock:
             events = Counter(self.events)
@@ -458,12 +469,24 @@ class PredictorNode(Node):
         rejected = sum(
             n for k, n in counters.items() if k not in INFO_EVENTS and k not in ("predictions", "queries")
         )
+        tolerance, overruns = self._tolerance_ms(), self._overruns
         if self.pipeline.model is None:
             level, message = "ERROR", f"no model ({self._model_error})"
+        elif overruns >= self.params.consecutive_overruns_error:
+            level, message = (
+                "ERROR",
+                f"{overruns} predictions in a row over processing_time_tolerance_ms={tolerance:.1f}",
+            )
         elif self._duplicates:
             level, message = "WARN", f"{self._duplicates} other node(s) with this name in the graph"
         elif not self.pipeline.has_map:
             level, message = "WARN", "no map received yet; predicting without one"
+        elif overruns:
+            level, message = (
+                "WARN",
+                f"prediction took {self._processing_ms:.1f} ms, over processing_time_tolerance_ms="
+                f"{tolerance:.1f}",
+            )
         elif rejected > self._rejected_at_last_diag:
             level, message = (
                 "WARN",
@@ -474,6 +497,10 @@ class PredictorNode(Node):
         self._rejected_at_last_diag = rejected
         values: dict[str, Any] = {
             "latency_ms": f"{self._latency_ms:.2f}",
+            "processing_time_ms": f"{self._processing_ms:.2f}",
+            "is_processing_in_time": "false" if overruns else "true",
+            "processing_time_tolerance_ms": f"{tolerance:.2f}",
+            "consecutive_overruns": overruns,
             "model_ms": f"{self._model_ms:.2f}",
             **{k: f"{v:.2f}" for k, v in self._timing.items()},
             "last_prediction_stamp": self._last_stamp,
