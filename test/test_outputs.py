@@ -66,10 +66,35 @@ def test_prediction_messages_follow_the_table() -> None:
     assert got["whatif"].header.frame_id == "map" and convert.to_sec(got["whatif"].header.stamp) == 12.5
     assert np.allclose(convert.cloud_fields(got["intentions"])["prob"], pred.intent_prob, atol=1e-6)
     assert {m.scale.x for m in got["markers"].markers if m.id == 1} == {0.3}  # style passed on
-    (query,) = outputs.prediction_messages(pred, pred.stamp, "map", on="query")
-    assert query[0].key == "query_result"
+    query = outputs.prediction_messages(pred, pred.stamp, "map", on="query")
+    assert [t.key for t, _ in query] == ["query_result", "query_risk"]
     only = outputs.prediction_messages(pred, pred.stamp, "map", keys=["intentions"])
     assert [t.key for t, _ in only] == ["intentions"]
+
+
+def test_risk_rows_and_their_reader() -> None:
+    """The intention-risk cloud (CONTRACT.md v1.1): the prediction's risk rows with the contract's
+    field types, read back by outputs.risk_from_message; the endpoints' marker colours follow
+    conflict_prob; a prediction without risk gives an empty cloud."""
+    from pdpp_ros.evaluate.risk import prediction_risk
+
+    pred = _prediction()
+    pred.risk = prediction_risk(pred, [np.array([[-50.0, 0.0], [50.0, 0.0]])])  # a wall through it all
+    pred.risk.conflict_prob[:] = [0.0, 0.5, 1.0]  # distinct colours to look for
+    got = {t.key: m for t, m in outputs.prediction_messages(pred, pred.stamp, "map")}
+    msg = got["intention_risk"]
+    types = {f.name: f.datatype for f in msg.fields}
+    assert types == {"intention": 2, "x": 7, "y": 7, "z": 7, "prob": 7, "conflict_prob": 7,
+                     "min_clearance_m": 7, "first_conflict_t": 7}  # fmt: skip
+    back = outputs.risk_from_message(msg)
+    for name in ("intent_xy", "prob", "conflict_prob", "min_clearance_m", "first_conflict_t"):
+        assert np.allclose(getattr(back, name), getattr(pred.risk, name), atol=1e-4, equal_nan=True), name
+    assert np.allclose(convert.cloud_fields(msg)["z"], 0.0)
+    ends = [m for m in got["markers"].markers if m.id == 0 and m.ns.startswith("intention_")]
+    assert [(round(m.color.r, 3), round(m.color.g, 3)) for m in ends] == [(0.0, 1.0), (0.5, 0.5), (1.0, 0.0)]
+    pred.risk = None
+    empty = outputs.BY_KEY["intention_risk"].build(pred, pred.stamp, "map")
+    assert empty.width == 0 and len(outputs.risk_from_message(empty)) == 0
 
 
 def test_the_node_publishes_every_row_with_its_type_and_qos(tmp_path: Path) -> None:

@@ -362,24 +362,21 @@ def intention_risk(
     )
 
 
-def prediction_risk(pred, tracks, hard, config: RiskConfig | None = None) -> IntentionRisk:
+def prediction_risk(
+    pred, hard: Segments | Sequence[np.ndarray], config: RiskConfig | None = None
+) -> IntentionRisk:
     """:func:`intention_risk` of a world-frame prediction (``pdpp_ros.ros.pipeline.Prediction``:
-    ``scenes``, ``scene_prob``, ``agent_ids``, ``intent_xy``, ``intent_prob``, ``dt``) with the
-    agents' current poses, classes and sizes from the :class:`~pdpp_ros.schema.AgentTracks` it
-    was predicted from (matched by id) and ``hard`` the world's hard polylines or segments."""
-    ids = np.asarray(tracks.ids)
-    where = {int(a): r for r, a in enumerate(ids.tolist())}
-    rows = np.array([where[int(a)] for a in np.asarray(pred.agent_ids).tolist()], np.int64)
-    # The pose at the current step, or an agent's latest valid one before it.
-    valid = np.asarray(tracks.mask)[rows, : tracks.current + 1]
-    last = np.where(valid.any(-1), valid.shape[1] - 1 - np.argmax(valid[:, ::-1], -1), tracks.current)
-    current = np.concatenate([tracks.xy[rows, last], tracks.yaw[rows, last][:, None]], -1)
+    ``scenes``, ``scene_prob``, ``intent_xy``, ``intent_prob``, ``dt`` and the agents'
+    ``agent_class``, ``agent_size``, ``agent_state`` [x, y, yaw, ...] at its stamp), with
+    ``hard`` the world's hard polylines or their :func:`hard_segments`."""
+    if pred.agent_state is None or pred.agent_class is None or pred.agent_size is None:
+        raise ValueError("risk: the prediction carries no agent classes, sizes and states")
     return intention_risk(
         pred.scenes,
         pred.scene_prob,
-        current,
-        np.asarray(tracks.classes)[rows],
-        np.asarray(tracks.sizes)[rows],
+        np.asarray(pred.agent_state, np.float64)[:, :3],
+        pred.agent_class,
+        pred.agent_size,
         hard,
         dt=pred.dt,
         intent_xy=pred.intent_xy,

@@ -66,6 +66,17 @@ SCENE_FIELDS = (
     ("z", "f4"),
     ("yaw", "f4"),
 )
+# Intention-risk rows (CONTRACT.md v1.1; pdpp_ros.evaluate.risk.RISK_FIELDS in this order).
+RISK_CLOUD_FIELDS = (
+    ("intention", "u1"),
+    ("x", "f4"),
+    ("y", "f4"),
+    ("z", "f4"),
+    ("prob", "f4"),
+    ("conflict_prob", "f4"),
+    ("min_clearance_m", "f4"),
+    ("first_conflict_t", "f4"),
+)
 TRACK_CLOUD_FIELDS = (
     ("id", "u4"),
     ("class", "u1"),
@@ -367,6 +378,11 @@ def scenes_to_cloud(stamp: Time | float, frame_id: str, rows: Mapping[str, np.nd
     return make_cloud(stamp, frame_id, SCENE_FIELDS, rows)
 
 
+def risk_to_cloud(stamp: Time | float, frame_id: str, rows: Mapping[str, np.ndarray]) -> PointCloud2:
+    """Risk rows (``IntentionRisk.rows()``: columns of :data:`RISK_CLOUD_FIELDS`) -> a risk cloud."""
+    return make_cloud(stamp, frame_id, RISK_CLOUD_FIELDS, rows)
+
+
 def _hsv(h: float) -> tuple[float, float, float]:
     import colorsys
 
@@ -388,6 +404,7 @@ def prediction_markers(
     line_width: float = 0.15,
     point_size: float = 0.6,
     min_alpha: float = 0.15,
+    conflict_prob: np.ndarray | None = None,
 ) -> MarkerArray:
     """RViz view (CONTRACT.md v1.1): a ``DELETEALL`` first; then per intention ``k`` the
     namespace ``intention_<k>`` (a viewer toggles intentions by namespace) with its endpoint
@@ -396,6 +413,8 @@ def prediction_markers(
     gets 1). Few markers on purpose: building a Marker costs ~0.1 ms in rclpy.
 
     intent_xy (I, 2); intent_prob (I,) (NaN -> uniform); top_scenes (I, N, T, 2) world.
+    ``conflict_prob`` (I,) (the intention risk), when given, colours each endpoint from green
+    (0) to red (1) instead of by intention.
     """
     out = MarkerArray()
     clear = Marker()
@@ -415,6 +434,9 @@ def prediction_markers(
         end.pose.orientation.w = 1.0
         end.scale.x = end.scale.y = end.scale.z = float(point_size)
         end.color = colour
+        if conflict_prob is not None and np.isfinite(conflict_prob[k]):
+            c = float(np.clip(conflict_prob[k], 0.0, 1.0))
+            end.color = ColorRGBA(r=c, g=1.0 - c, b=0.1, a=float(alphas[k]))
         paths = np.asarray(top_scenes[k], np.float64)  # (N, T, 2)
         seg = np.stack([paths[:, :-1], paths[:, 1:]], axis=2).reshape(-1, 2)  # segment end pairs
         line = Marker(header=hdr, ns=ns, id=1, type=Marker.LINE_LIST, action=Marker.ADD)

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
 from pdpp_ros.ros import bags, convert, outputs
@@ -40,9 +39,11 @@ class LiveRun:
         return self.bag_t0 + (t - self.start) * self.rate
 
     def messages(self) -> list[tuple[str, float, Any]]:
-        """Everything received as output-bag messages, logged at their bag time of arrival."""
+        """Everything received as output-bag messages, logged at their bag time of arrival (what
+        came while waiting for the node, before the bag's first message, at the bag's start: a
+        bag starting at 0 has no earlier time)."""
         return [
-            (outputs.BY_KEY[key].bag_topic, self.bag_time(t), m)
+            (outputs.BY_KEY[key].bag_topic, max(self.bag_time(t), self.bag_t0), m)
             for key, got in self.received.items()
             for t, m in got
         ]
@@ -130,40 +131,6 @@ def run_live(
     return LiveRun(received, start, t_bag0 * 1e-9, rate)
 
 
-def prediction_from_messages(intentions, whatif, dt: float) -> Prediction:
-    """A :class:`Prediction` rebuilt from a node's ``intentions`` and ``whatif`` clouds."""
-    ic = convert.cloud_fields(intentions)
-    wc = convert.cloud_fields(whatif)
-    if len(wc.get("x", ())) == 0:
-        raise ReplayError("a whatif message without rows")
-    ii, ss, step = (np.asarray(wc[k], np.int64) for k in ("intention", "scene", "step"))
-    ids = np.asarray(wc["id"], np.int64)
-    n_i, n_s, n_t = ii.max() + 1, ss.max() + 1, step.max()
-    agent_ids = list(dict.fromkeys(ids.tolist()))  # order of first appearance: ego first
-    col = {a: k for k, a in enumerate(agent_ids)}
-    nn = np.array([col[a] for a in ids.tolist()])
-    scenes = np.zeros((n_i, n_s, len(agent_ids), n_t, 2))
-    yaw = np.zeros((n_i, n_s, len(agent_ids), n_t))
-    scenes[ii, ss, nn, step - 1, 0] = wc["x"]
-    scenes[ii, ss, nn, step - 1, 1] = wc["y"]
-    yaw[ii, ss, nn, step - 1] = wc["yaw"]
-    scene_prob = np.zeros((n_i, n_s))
-    scene_prob[ii, ss] = wc["scene_prob"]
-    order = np.argsort(np.asarray(ic["intention"], np.int64))
-    intent_xy = np.stack([ic["x"], ic["y"]], -1).astype(np.float64)[order]
-    return Prediction(
-        stamp=convert.to_sec(whatif.header.stamp),
-        intent_xy=intent_xy,
-        intent_prob=np.asarray(ic["prob"], np.float64)[order],
-        scenes=scenes,
-        yaw=yaw,
-        scene_prob=scene_prob,
-        agent_ids=np.asarray(agent_ids, np.int64),
-        origin=np.zeros(3),
-        dt=dt,
-    )
-
-
 def live_predictions(live: LiveRun, dt: float) -> list[Prediction]:
     """Pair the node's intentions and whatif clouds by stamp and rebuild the predictions."""
     intents = {convert.to_nsec(m.header.stamp): m for _, m in live.received["intentions"]}
@@ -171,6 +138,6 @@ def live_predictions(live: LiveRun, dt: float) -> list[Prediction]:
     for _, w in live.received["whatif"]:
         key = convert.to_nsec(w.header.stamp)
         if key in intents and w.width > 0:
-            preds.append(prediction_from_messages(intents[key], w, dt))
+            preds.append(outputs.prediction_from_messages(w, intentions=intents[key], dt=dt))
     preds.sort(key=lambda p: p.stamp)
     return preds

@@ -78,9 +78,23 @@ def markers_message(pred: Prediction, stamp: Any, frame_id: str, **style: Any):
     """RViz view of every intention's top scene; ``style``: ``line_width``, ``point_size``,
     ``min_alpha`` (the node's ``markers_*`` parameters; defaults in ``convert``)."""
     style = {k: v for k, v in style.items() if k in ("line_width", "point_size", "min_alpha")}
+    risk = getattr(pred, "risk", None)  # endpoints coloured by conflict_prob where it is known
     return convert.prediction_markers(
-        stamp, frame_id, pred.intent_xy, pred.intent_prob, pred.scenes[:, 0], **style
+        stamp,
+        frame_id,
+        pred.intent_xy,
+        pred.intent_prob,
+        pred.scenes[:, 0],
+        conflict_prob=None if risk is None else risk.conflict_prob,
+        **style,
     )
+
+
+def risk_message(pred: Prediction, stamp: Any, frame_id: str, **_: Any):
+    """Intention-risk rows (CONTRACT.md v1.1): one per intention, from ``pred.risk`` (computed
+    with the prediction by the pipeline); a prediction without it gives an empty cloud."""
+    rows = pred.risk.rows() if pred.risk is not None else {n: [] for n, _ in convert.RISK_CLOUD_FIELDS}
+    return convert.risk_to_cloud(stamp, frame_id, rows)
 
 
 def objects_message(pred: Prediction, stamp: Any, frame_id: str, objects_intention: int = 0, **_: Any):
@@ -139,8 +153,12 @@ OUTPUTS: tuple[OutputTopic, ...] = (
     OutputTopic("intentions", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "trigger", intentions_message),
     OutputTopic("whatif", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "trigger", scenes_message),
     OutputTopic("markers", "visualization_msgs/msg/MarkerArray", RELIABLE_1, "trigger", markers_message),
+    OutputTopic("intention_risk", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "trigger", risk_message),
     OutputTopic(
         "query_result", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "query", scenes_message, recorded=False
+    ),
+    OutputTopic(
+        "query_risk", "sensor_msgs/msg/PointCloud2", RELIABLE_10, "query", risk_message, recorded=False
     ),
     OutputTopic(
         "diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE_10, "timer", topic="/diagnostics"
@@ -181,3 +199,65 @@ def prediction_messages(
         for t in OUTPUTS
         if t.on == on and t.build is not None and (wanted is None or t.key in wanted)
     ]
+
+
+# ----------------------------------------------------------------------------------------------
+# Readers: messages back into the types they were built from (the live recorder, the client)
+
+
+def prediction_from_messages(whatif, intentions=None, endpoints=None, dt: float | None = None) -> Prediction:
+    """A :class:`~pdpp_ros.ros.pipeline.Prediction` rebuilt from a ``whatif`` or
+    ``query_result`` cloud (rows found by name), with its endpoints from an ``intentions`` cloud
+    or given as ``endpoints`` (Q, 2) (a query: ``intent_prob`` NaN). ``dt`` defaults to the rows'
+    ``t / step``. The ego pose at the stamp is not in the messages: ``origin`` is NaN. Raises
+    ``ValueError`` for a cloud without rows (a refused query)."""
+    import numpy as np
+
+    from pdpp_ros.ros.pipeline import Prediction
+
+    wc = convert.cloud_fields(whatif)
+    if len(wc.get("x", ())) == 0:
+        raise ValueError("a scenes cloud without rows")
+    ii, ss, step = (np.asarray(wc[k], np.int64) for k in ("intention", "scene", "step"))
+    ids = np.asarray(wc["id"], np.int64)
+    n_i, n_s, n_t = ii.max() + 1, ss.max() + 1, step.max()
+    agent_ids = list(dict.fromkeys(ids.tolist()))  # order of first appearance: ego first
+    col = {a: k for k, a in enumerate(agent_ids)}
+    nn = np.array([col[a] for a in ids.tolist()])
+    scenes = np.zeros((n_i, n_s, len(agent_ids), n_t, 2))
+    yaw = np.zeros((n_i, n_s, len(agent_ids), n_t))
+    scenes[ii, ss, nn, step - 1, 0] = wc["x"]
+    scenes[ii, ss, nn, step - 1, 1] = wc["y"]
+    yaw[ii, ss, nn, step - 1] = wc["yaw"]
+    scene_prob = np.zeros((n_i, n_s))
+    scene_prob[ii, ss] = wc["scene_prob"]
+    if intentions is not None:
+        ic = convert.cloud_fields(intentions)
+        order = np.argsort(np.asarray(ic["intention"], np.int64), kind="stable")
+        intent_xy = np.stack([ic["x"], ic["y"]], -1).astype(np.float64)[order]
+        intent_prob = np.asarray(ic["prob"], np.float64)[order]
+    else:
+        intent_xy = np.asarray(endpoints, np.float64).reshape(n_i, 2)
+        intent_prob = np.full(n_i, np.nan)
+    if dt is None:
+        dt = float(np.median(np.asarray(wc["t"], np.float64) / np.maximum(step, 1)))
+    return Prediction(
+        stamp=convert.to_sec(whatif.header.stamp),
+        intent_xy=intent_xy,
+        intent_prob=intent_prob,
+        scenes=scenes,
+        yaw=yaw,
+        scene_prob=scene_prob,
+        agent_ids=np.asarray(agent_ids, np.int64),
+        origin=np.full(3, np.nan),
+        dt=dt,
+    )
+
+
+def risk_from_message(msg):
+    """The :class:`~pdpp_ros.evaluate.risk.IntentionRisk` of an ``intention_risk`` or
+    ``query_risk`` cloud (empty for an empty cloud)."""
+    from pdpp_ros.evaluate.risk import IntentionRisk
+
+    rows = convert.cloud_fields(msg)
+    return IntentionRisk.from_rows(rows) if len(rows.get("intention", ())) else IntentionRisk.empty()

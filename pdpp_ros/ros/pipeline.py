@@ -25,6 +25,7 @@ import torch
 
 from pdpp_ros import geometry
 from pdpp_ros.config import setting
+from pdpp_ros.evaluate.risk import IntentionRisk, Segments, hard_segments, prediction_risk
 from pdpp_ros.ros.history import (
     EGO_LENGTH_M,
     EGO_WIDTH_M,
@@ -102,7 +103,9 @@ class Prediction:
     agent_ids (N,) with the ego's id first; origin (3,) the ego pose [x, y, yaw] at ``stamp``.
     agent_class (N,) and agent_size (N, 2) [length, width] of the agents, agent_state (N, 5)
     their world [x, y, yaw, vx, vy] at ``stamp`` (the Autoware objects' kinematics and shape;
-    ``None`` where a caller built a Prediction without them).
+    ``None`` where a caller built a Prediction without them). ``risk``: how safe each intention
+    is for the ego (CONTRACT.md v1.1 "Intention-risk rows", :mod:`pdpp_ros.evaluate.risk`),
+    computed once by :meth:`Pipeline.predict_snapshot`.
     """
 
     stamp: float
@@ -120,6 +123,7 @@ class Prediction:
     agent_class: np.ndarray | None = None
     agent_size: np.ndarray | None = None
     agent_state: np.ndarray | None = None
+    risk: IntentionRisk | None = None
 
     @property
     def num_agents(self) -> int:
@@ -159,6 +163,7 @@ class Pipeline:
         self._map = MapPolylines()
         self._has_map = False
         self._tiles: TiledMap | None = None
+        self._risk_map: tuple[MapPolylines, Segments] | None = None  # the hard segments of a map
         self._last_trigger: float | None = None
         self._seen_tracks = False
         data = model.config.data if model is not None else DataConfig()
@@ -365,7 +370,7 @@ class Pipeline:
         rows = np.array([row_of.get(int(i), 0) for i in sample.agent_id], np.int64)
         velocity = tracks.velocity[rows, tracks.current].astype(np.float64)
         state = np.column_stack([cur_xy, geometry.wrap_angle(cur_yaw), velocity])
-        return Prediction(
+        pred = Prediction(
             stamp=snap.stamp,
             intent_xy=geometry.to_world(out["intent_xy"][0].astype(np.float64), origin),
             intent_prob=out["intent_prob"][0].astype(np.float64),
@@ -381,3 +386,13 @@ class Pipeline:
             agent_size=np.asarray(sample.agent_size, np.float64).copy(),
             agent_state=state,
         )
+        pred.risk = prediction_risk(pred, self._hard_segments(snap.world_map))
+        return pred
+
+    def _hard_segments(self, world_map: MapPolylines) -> Segments:
+        """The hard segments of ``world_map``, cut once per map (the inference thread's cache)."""
+        cached = self._risk_map
+        if cached is None or cached[0] is not world_map:
+            cached = (world_map, hard_segments(world_map.hard))
+            self._risk_map = cached
+        return cached[1]

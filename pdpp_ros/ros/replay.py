@@ -320,8 +320,14 @@ def replay_main(argv: list[str]) -> int:
         description="Replay a contract bag through the predictor and score it (CONTRACT.md).",
     )
     p.add_argument("bag", type=Path, help="input bag (rosbag2 folder or .mcap)")
-    p.add_argument("--out", required=True, type=Path, help="output bag with /pdpp/output/... topics")
-    p.add_argument("--report", required=True, type=Path, help="folder for report.json, report.md, figures")
+    p.add_argument(
+        "--out", type=Path, help="output bag with /pdpp/output/... topics (default: out/replay/<bag>/bag)"
+    )
+    p.add_argument(
+        "--report",
+        type=Path,
+        help="folder for report.json, report.md, figures (default: out/replay/<bag>/report)",
+    )
     p.add_argument("--model", type=Path, help="checkpoint (default: the shipped models/pdpp_sim.pt)")
     p.add_argument("--realtime", action="store_true", help="publish to a running pdpp-predictor instead")
     p.add_argument("--rate", type=float, default=1.0, help="--realtime playback speed factor")
@@ -349,14 +355,17 @@ def replay_main(argv: list[str]) -> int:
     if args.rate <= 0:
         print("pdpp-replay: --rate must be positive", file=sys.stderr)
         return 2
+    # Without --out / --report the run goes to a scratch folder per bag, replaced every time.
+    scratch = Path("out") / "replay" / (args.bag.stem if args.bag.suffix == ".mcap" else args.bag.name)
+    defaults = args.out is None and args.report is None
     try:
         result = replay(
             args.bag,
-            args.out,
-            args.report,
+            args.out or scratch / "bag",
+            args.report or scratch / "report",
             Path(model),
             realtime=args.realtime,
-            force=args.force,
+            force=args.force or defaults,
             figures=args.figures,
             rate=args.rate,
             node_name=args.node,
@@ -368,6 +377,9 @@ def replay_main(argv: list[str]) -> int:
     except (ReplayError, bags.BagError) as exc:
         print(f"pdpp-replay: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C while playing to a live node: stop, no report
+        print("pdpp-replay: interrupted; nothing written", file=sys.stderr)
+        return 130
     print(format_report(result.summary, result.meta, style="text"))
     m = result.meta
     if m["scored"] == 0:
