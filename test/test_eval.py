@@ -287,6 +287,7 @@ def test_cli_prints_tables_and_writes_json(files, capsys):
     assert payload["rows"]["pdpp"]["samples"] == 20
     assert payload["rows"]["ground_truth"]["samples"] == 20 and payload["rows"]["ground_truth"]["minADE"] == 0
     assert tuple(payload["whatif"]) == WHATIF_KEYS and payload["whatif"]["pairs"] > 0
+    assert isinstance(payload["whatif"]["pairs"], int)
     assert "What-if metrics" in text and "RE/RE0" in text and "Ground truth" in text
     assert set(METRICS) <= set(payload["rows"]["cv"])
     assert {"pdpp_cf_token", "pdpp_factual_token", "parkdiffusion_dagger", "cv"} <= set(

@@ -107,7 +107,7 @@ class EvalResult:
 
 def _clean(rows: dict[str, dict[str, float]]) -> dict[str, dict[str, float | int | None]]:
     def value(name: str, v: float) -> float | int | None:
-        if name == "samples":
+        if name in ("samples", "pairs"):  # counts
             return int(v)
         return None if v != v else float(v)
 
