@@ -92,7 +92,8 @@ def test_rosbags_deserialiser_matches_contract(bag: Path) -> None:
                 seen["tracks"] += 1
                 assert msg.height == 1 and msg.width == 2  # the ego row is not a track
                 types = {fl.name: fl.datatype for fl in msg.fields}
-                assert types == {"id": 6, "class": 2, **{n: 7 for n in convert.TRACK_FIELDS[2:]}}
+                # the contract's fields, and z = 0 after them (drawable in RViz; the node ignores it)
+                assert types == {"id": 6, "class": 2, **{n: 7 for n in convert.TRACK_FIELDS[2:]}, "z": 7}
                 dtype = np.dtype(
                     {
                         "names": [fl.name for fl in msg.fields],

@@ -115,9 +115,10 @@ def test_tracks_cloud_layout() -> None:
     msg = convert.tracks_to_cloud(12.5, "map", rows)
     assert (msg.height, msg.width, msg.header.frame_id) == (1, 1, "map")
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 500_000_000)
-    assert [f.name for f in msg.fields] == list(convert.TRACK_FIELDS)
+    assert [f.name for f in msg.fields] == [*convert.TRACK_FIELDS, "z"]  # z = 0 for viewers, ignored
     types = [f.datatype for f in msg.fields]
-    assert types == [PointField.UINT32, PointField.UINT8] + [PointField.FLOAT32] * 7
+    assert types == [PointField.UINT32, PointField.UINT8] + [PointField.FLOAT32] * 8
+    assert (convert.cloud_fields(msg)["z"] == 0).all()
     back = convert.cloud_to_tracks(msg)
     np.testing.assert_allclose(back.sizes, rows.sizes)
 

@@ -207,7 +207,9 @@ def tracks_to_cloud(stamp: Time | float, frame_id: str, rows: TrackRows) -> Poin
         "length": rows.sizes[:, 0],
         "width": rows.sizes[:, 1],
     }
-    return make_cloud(stamp, frame_id, TRACK_CLOUD_FIELDS, cols)
+    # z (0) after the contract's fields: ignored by the node (extra fields are), but RViz's and
+    # Foxglove's PointCloud2 displays need it to draw the tracks of a bag.
+    return make_cloud(stamp, frame_id, (*TRACK_CLOUD_FIELDS, ("z", "f4")), cols)
 
 
 # ----------------------------------------------------------------------------------------------
