@@ -21,7 +21,7 @@
     max_query_poses: 32       # larger planner queries are refused (counted)
     publish_scenes: 6         # scenes per intention
     refine: false             # safety-guided denoiser at inference, when the model has one
-    max_map_pieces: 50000     # a map cutting into more pieces is refused whole (counted)
+    max_map_pieces: 20000     # a map cutting into more pieces is refused whole (counted)
     model_retry_s: 5.0
     diagnostics_period_s: 1.0
     objects_intention: 0      # ~/output/objects (Autoware) carries this intention's scenes (0 = most likely)

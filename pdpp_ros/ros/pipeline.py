@@ -69,9 +69,10 @@ class PipelineConfig:
     publish_scenes: int = setting(6, "Scenes published per intention (at most the model's K_scene).", 1, 64)
     refine: bool = setting(False, "Apply the safety-guided denoiser at inference when the model has one.")
     max_map_pieces: int = setting(
-        50_000,
+        20_000,
         "A map that would cut into more pieces than this (soft and hard together) is refused whole "
-        "and the previous one kept (counted as map_too_many_pieces).",
+        "and the previous one kept (counted as map_too_many_pieces); each 10,000 pieces cost ~10 ms "
+        "per prediction.",
         1,
         10_000_000,
     )
