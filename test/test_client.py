@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from node_support import Graph, NodeProcess, domain_id, sim_stream
 
-from pdpp_ros.ros import convert
+from pdpp_ros.ros import convert, outputs
 from pdpp_ros.ros.client import OK, REFUSED, TIMEOUT, PredictorClient
 
 MAX_POSES = 4
@@ -163,13 +163,32 @@ def test_concurrent_queries_are_matched_by_stamp(live) -> None:
 
 
 def test_refused_query_is_a_clear_result(live) -> None:
+    """Too many poses: refused at once, with empty answers on both topics (what a C++ planner
+    without the client sees)."""
+    from sensor_msgs.msg import PointCloud2
+
     planner = live["planner"]
-    ends = live["ego"] + np.arange(2 * (MAX_POSES + 1), dtype=float).reshape(-1, 2)
-    started = time.monotonic()
-    result = planner.client.query(ends, timeout_s=10.0)
-    assert result.status == REFUSED and not result.ok and result.prediction is None
-    assert time.monotonic() - started < 5.0  # told, not left to time out
-    assert "refused" in result.reason
+    raw: list = []
+    sub = planner.node.create_subscription(
+        PointCloud2, "/pdpp_predictor/output/query_risk", raw.append, outputs.RELIABLE_10.rclpy()
+    )
+    try:
+        ends = live["ego"] + np.arange(2 * (MAX_POSES + 1), dtype=float).reshape(-1, 2)
+        started = time.monotonic()
+        result = planner.client.query(ends, timeout_s=10.0)
+        assert result.status == REFUSED and not result.ok and result.prediction is None
+        assert time.monotonic() - started < 5.0  # told, not left to time out
+        assert "refused" in result.reason
+        end = time.monotonic() + 5.0
+        while (
+            not any(convert.to_nsec(m.header.stamp) == result.stamp_ns for m in raw)
+            and time.monotonic() < end
+        ):
+            time.sleep(0.02)
+        (risk,) = [m for m in raw if convert.to_nsec(m.header.stamp) == result.stamp_ns]
+        assert risk.width == 0
+    finally:
+        planner.node.destroy_subscription(sub)
 
 
 def test_unanswered_query_times_out(live) -> None:

@@ -400,10 +400,14 @@ class PredictorNode(Node):
             pub.publish(msg)
 
     def _refuse_query(self, stamp, reason: str, message: str) -> None:
-        """Count the reason; an empty result with the query's stamp tells the planner."""
+        """Count the reason; empty answers with the query's stamp (scenes, then risk) tell the
+        planner."""
         self._count(reason, message)
+        frame = self.params.world_frame
         empty = {name: [] for name, _ in convert.SCENE_FIELDS}
-        self.pubs["query_result"].publish(convert.scenes_to_cloud(stamp, self.params.world_frame, empty))
+        self.pubs["query_result"].publish(convert.scenes_to_cloud(stamp, frame, empty))
+        no_risk = {name: [] for name, _ in convert.RISK_CLOUD_FIELDS}
+        self.pubs["query_risk"].publish(convert.risk_to_cloud(stamp, frame, no_risk))
 
     @_guarded("query")
     def _on_query(self, msg: PoseArray) -> None:
