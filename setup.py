@@ -34,6 +34,8 @@ CONSOLE_SCRIPTS = [
     "pdpp-eval = pdpp_ros.cli:eval_main",
     "pdpp-replay = pdpp_ros.cli:replay_main",
     "pdpp-predictor = pdpp_ros.cli:predictor_main",
+    # The example planner (examples/choose_intention.py; docs/PLANNERS.md).
+    "pdpp-choose-intention = pdpp_ros.examples.choose_intention:main",
     # `ros2 run pdpp_ros predictor` looks for this name in lib/pdpp_ros.
     "predictor = pdpp_ros.cli:predictor_main",
 ]

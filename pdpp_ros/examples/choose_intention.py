@@ -1,0 +1,1 @@
+../../examples/choose_intention.py
