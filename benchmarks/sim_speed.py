@@ -11,6 +11,7 @@ ego's own future changes. The timing covers simulation and sample building, not 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
 
     agents, classes = [], np.zeros(len(AgentClass), np.int64)
     reacting = ego_changes = with_cf = 0
+    load_before = os.getloadavg()[0]
     start = time.perf_counter()
     stream = generate_samples(
         args.samples, args.seed, args.counterfactuals, args.dlp_map, workers=args.workers
@@ -56,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     n = len(agents)
     rate = n / elapsed
     setup = f"{args.workers} workers, K={args.counterfactuals}"
-    print(f"samples: {n} in {elapsed:.1f} s = {rate:.1f} samples/s ({setup})")
+    load = f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} CPUs"
+    print(f"samples: {n} in {elapsed:.1f} s = {rate:.1f} samples/s ({setup}; {load})")
     print(f"agents per sample: mean {np.mean(agents):.2f}, max {np.max(agents)}")
     mix = ", ".join(f"{c.name.lower()} {classes[c] / classes.sum():.1%}" for c in AgentClass if classes[c])
     print(f"class mix (agent rows): {mix}")

@@ -1,9 +1,11 @@
 """Counterfactual ego goals: other goals the ego could have had at a sample's current step.
 
 For a sample cut while the ego drives on a lane, :func:`alternative_goals` picks free spots
-near it (and the exit) with feasible paths from its pose, preferring those whose paths leave
-the factual one within the sample's horizon; the branches are simulated in
-:mod:`pdpp_ros.sim.samples`.
+near it (and the exit) with feasible paths from its pose, preferring those that move the ego's
+endpoint at the sample's horizon (METHOD.md, "Counterfactual supervision": by more than about
+1.5 m; estimated from where the ego would be on the other path after the distance it really
+drives); the branches are simulated in :mod:`pdpp_ros.sim.samples`, which keeps only goals whose
+simulated endpoint moves by more than ``SimConfig.cf_min_shift_m``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,16 @@ def divergence(factual: Path, s0: float, other: Path, reach: float) -> float:
     return float(d[apart[0]]) if len(apart) else np.inf
 
 
+def endpoint_shift(other: Path, travel: float, factual_end: np.ndarray) -> float:
+    """Estimated distance between the ego's endpoint on ``other`` (from its start) and the
+    factual endpoint, the ego driving ``travel`` metres (or three quarters of it, slowing for a
+    turn) on the other path: the smaller of the two."""
+    d = np.array([travel, 0.75 * travel])
+    x = np.interp(d, other.s, other.xy[:, 0])
+    y = np.interp(d, other.s, other.xy[:, 1])
+    return float(np.hypot(x - factual_end[0], y - factual_end[1]).min())
+
+
 def alternative_goals(
     ep: Episode,
     factual: Path,
@@ -37,17 +49,35 @@ def alternative_goals(
     sim: SimConfig,
     rng: np.random.Generator,
     horizon_m: float = 20.0,
+    factual_future: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, Path]]:
     """Up to ``k`` other ego goals (free spots near the ego, the exit) with paths from its pose,
-    preferring goals whose paths leave the factual one within ``horizon_m`` (so the ego's future
-    differs within the sample's horizon)."""
+    preferring goals that move the ego's endpoint at the horizon by more than
+    ``sim.cf_min_shift_m`` (estimated with :func:`endpoint_shift` from ``factual_future`` (T+1, 2),
+    the ego's factual positions from now to the horizon), else whose paths leave the factual one
+    within ``horizon_m``."""
     lot = ep.lot
     planner = Planner(lot, sim.geometry)
     found: list[tuple[float, np.ndarray, Path]] = []
+    if factual_future is not None:
+        travel = float(np.hypot(*np.diff(factual_future, axis=0).T).sum())
+        horizon_m = max(travel + 4.0, 6.0)
+
+    def score(path: Path) -> float:
+        """How far the goal moves the ego within the horizon (larger is better)."""
+        if factual_future is not None:
+            return endpoint_shift(path, travel, factual_future[-1])
+        return -divergence(factual, s0, path, horizon_m)
+
+    def good(value: float) -> bool:
+        if factual_future is not None:
+            return value > sim.cf_min_shift_m + 0.5
+        return np.isfinite(value)
+
     if ep.ego_goal[0] != "exit":
         path = planner.to_exit(lane)
         if path is not None:
-            found.append((divergence(factual, s0, path, horizon_m), lot.exit_point.copy(), path))
+            found.append((score(path), lot.exit_point.copy(), path))
     free = np.flatnonzero(ep.free_spots)
     if len(free):
         heading = factual.heading[min(np.searchsorted(factual.s, s0), len(factual.s) - 1)]
@@ -66,13 +96,11 @@ def alternative_goals(
         for spot in order:  # infeasible spots fail fast (no route); stop after a few real paths
             path = planner.to_spot(lane, int(spot), rng.random() < sim.reverse_park_share)
             if path is not None:
-                found.append(
-                    (divergence(factual, s0, path, horizon_m), lot.spot_center[int(spot)].copy(), path)
-                )
+                found.append((score(path), lot.spot_center[int(spot)].copy(), path))
                 built += 1
-                if built >= k + 1:
+                if built >= 2 * k + 2 or sum(good(v) for v, _, _ in found) >= k:
                     break
-    # Goals that diverge within the horizon first (random among them), then the others.
-    keys = [(0 if np.isfinite(div) else 1, rng.random()) for div, _, _ in found]
+    # Goals that move the ego within the horizon first (random among them), then the others.
+    keys = [(0 if good(value) else 1, rng.random()) for value, _, _ in found]
     chosen = [found[i] for i in sorted(range(len(found)), key=lambda i: keys[i])][:k]
     return [(goal, path) for _, goal, path in chosen]

@@ -74,13 +74,17 @@ def run_episode(
     observations = []
     snapshots: dict[int, WorldState] = {}
     lanes: dict[int, LanePosition] = {}
+    last = -1
     for c in range(n_rec):
         if c >= tp - 1 and (c - (tp - 1)) % sim.sample_stride == 0 and c + tf < n_rec:
             lane = ego_lane(world, ep.lot)
             if lane is not None and world.state.v[0] >= sim.min_ego_speed and world.present()[0]:
                 snapshots[c] = world.state.copy()
                 lanes[c] = lane
+                last = c
         observations.append(world.observe())
+        if world.state.s[0] >= world.plen[0] - 1e-6 and c >= last + tf:
+            break  # the ego is done and every sample's future is recorded: nothing more to cut
         for _ in range(substeps):
             world.step()
     return EpisodeRun(ep, world, Recording.stack(observations), substeps, snapshots, lanes)
@@ -114,7 +118,15 @@ def _sample_jobs(
         if counterfactuals > 0:
             rng = np.random.default_rng(np.random.SeedSequence([seed, episode, c]))
             alternatives = alternative_goals(
-                ep, world.paths[0], float(snap.s[0]), run.lanes[c], rec.xy[0, c], counterfactuals, sim, rng
+                ep,
+                world.paths[0],
+                float(snap.s[0]),
+                run.lanes[c],
+                rec.xy[0, c],
+                counterfactuals,
+                sim,
+                rng,
+                factual_future=rec.xy[0, c : c + tf + 1],
             )
             if not alternatives:
                 continue  # counterfactuals were asked for: keep only samples that have some
@@ -175,6 +187,13 @@ def episode_samples(
             rows = [slice((block + k) * n, (block + k + 1) * n) for k in range(len(goals))]
             block += len(goals)
             cf_tracks = [_branch_tracks(world, job.tracks, cf, r, tp) for r in rows]
+            # Only goals that move the ego's endpoint at the horizon (the others teach nothing).
+            end = job.tracks.xy[0, -1]
+            moves = [np.hypot(*(tr.xy[0, -1] - end)) > sim.cf_min_shift_m for tr in cf_tracks]
+            goals = [g for g, m in zip(goals, moves, strict=True) if m]
+            cf_tracks = [tr for tr, m in zip(cf_tracks, moves, strict=True) if m]
+            if counterfactuals > 0 and not goals:
+                continue
             sample = build_sample(
                 job.tracks,
                 0,

@@ -1,12 +1,14 @@
 """What each agent of the :class:`~pdpp_ros.sim.world.World` sees ahead, and the speed it aims for.
 
-Other agents are seen as discs (three along a vehicle, one for a pedestrian) now and where
-they will be after ``Kinematics.lookahead_s`` on their own paths. Probes along each active
-agent's path ahead find the free distance to a body now and to a predicted one; a body part
-about to touch another stops the agent as if it were in the path. Conflicts: an agent in the
-path now is always respected; one predicted to cross it is yielded to unless both paths
-conflict and this agent is the nearer one to the conflict (ties: the lower id goes first).
-Pedestrians also step aside for approaching vehicles.
+Other agents are seen as the oriented boxes of CONTRACT.md (the metrics' geometry; a
+pedestrian is a disc) now and where they will be after ``Kinematics.lookahead_s`` on their own
+paths (the ego also after ``ego_lookahead_s``: people read where the ego is heading). Probe
+discs along each active agent's path ahead find the free distance to a body now and to a
+predicted one; a box about to touch another (a turning car's swinging end) stops the agent as
+if it were in the path. Conflicts: an agent in the path now is always respected; one predicted
+to cross it is yielded to unless both paths conflict and this agent is the nearer one to the
+conflict (ties: the lower id goes first); against the ego, others yield wherever they can still
+stop and the ego keeps its way. Pedestrians also step aside for approaching vehicles.
 """
 
 from __future__ import annotations
@@ -23,30 +25,36 @@ def speed_targets(world: World, act: np.ndarray, obs: np.ndarray):
     """Speed targets (len(act),), the free distance to bodies in the path now, and the
     pedestrians' sideways targets."""
     st, kin = world.state, world.kin
-    n_obs = len(obs)
-    # Bodies of every present agent as discs: 3 now (+ 2 predicted centres for movers).
+    # Bodies of every present agent as the oriented boxes of CONTRACT.md (the metrics' geometry;
+    # a pedestrian is a disc): now, and for movers where they will be after ``lookahead_s`` on
+    # their own paths (the ego also after ``ego_lookahead_s``: others read where it is going).
     ox, oy, ohx, ohy, og = world.path_pose(obs, st.s[obs])
     ogear = np.where(np.interp(og, world.G, world.GEAR) >= 0, 1.0, -1.0)
     olat = st.lat[obs]
     ox, oy = ox - ohy * olat, oy + ohx * olat
     o_ped = world.is_ped[obs]
-    half = np.maximum(world.length[obs] - world.width[obs], 0.0) / 2
-    offs = np.stack([-half, np.zeros_like(half), half], 1)  # (O, 3)
-    rad = np.where(o_ped, kin.ped_radius, world.width[obs] / 2)
+    o_ego = world.is_ego[obs]
+    o_hl = np.where(o_ped, 0.0, world.length[obs] / 2)
+    o_hw = np.where(o_ped, 0.0, world.width[obs] / 2)
+    rad = np.where(o_ped, kin.ped_radius, 0.0)  # pedestrians: a disc around the centre
+    bound = np.hypot(o_hl, o_hw) + rad
     o_next = world.next_stop(obs, st.s[obs])
     moving = (st.v[obs] > 0.3) & (st.s[obs] < world.plen[obs]) & (st.t[obs] >= world.hold[obs])
     taus = np.asarray(kin.lookahead_s, float)
-    ps = np.minimum(st.s[obs][:, None] + st.v[obs][:, None] * taus[None], o_next[:, None])  # (O, 2)
-    prx, pry, phx, phy, _ = world.path_pose(np.repeat(obs, len(taus)), ps.ravel())
-    nan = np.where(moving, 0.0, np.nan)[:, None, None]
-    # Predicted bodies: three discs along the predicted heading, like the current ones.
-    pred_x = (prx.reshape(ps.shape)[:, :, None] + phx.reshape(ps.shape)[:, :, None] * offs[:, None]) + nan
-    pred_y = (pry.reshape(ps.shape)[:, :, None] + phy.reshape(ps.shape)[:, :, None] * offs[:, None]) + nan
-    n_pred = pred_x.shape[1] * 3
-    disc_x = np.concatenate(
-        [ox[:, None] + ohx[:, None] * offs, pred_x.reshape(n_obs, n_pred)], 1
-    )  # (O, 3 + 6)
-    disc_y = np.concatenate([oy[:, None] + ohy[:, None] * offs, pred_y.reshape(n_obs, n_pred)], 1)
+    ego_taus = np.asarray(kin.ego_lookahead_s, float)
+    all_taus = np.concatenate([taus, ego_taus])
+    n_tau = len(taus)
+    ps = np.minimum(st.s[obs][:, None] + st.v[obs][:, None] * all_taus[None], o_next[:, None])
+    prx, pry, phx, phy, _ = world.path_pose(np.repeat(obs, len(all_taus)), ps.ravel())
+    shape = ps.shape
+    known = moving[:, None] & np.concatenate(
+        [np.ones((len(obs), n_tau), bool), np.repeat(o_ego[:, None], len(ego_taus), 1)], 1
+    )
+    nan = np.where(known, 0.0, np.nan)
+    box_x = np.concatenate([ox[:, None], prx.reshape(shape) + nan], 1)  # (O, 1 + taus + ego taus)
+    box_y = np.concatenate([oy[:, None], pry.reshape(shape) + nan], 1)
+    box_hx = np.concatenate([ohx[:, None], phx.reshape(shape)], 1)
+    box_hy = np.concatenate([ohy[:, None], phy.reshape(shape)], 1)
     # The active agents are a subset of the present ones.
     ai = np.searchsorted(obs, act)
     n_act = len(act)
@@ -75,7 +83,8 @@ def speed_targets(world: World, act: np.ndarray, obs: np.ndarray):
     pj = lo[pi] + np.arange(len(pi)) - np.repeat(np.cumsum(count) - count, count)
     keep = (ai[pi] != pj) & ~(ped[pi] & o_ped[pj])
     sep = np.hypot(a_x[pi] - ox[pj], a_y[pi] - oy[pj])
-    keep &= sep < reach[pi] + world.length[obs][pj] / 2 + st.v[obs][pj] * taus[-1] + 1.0
+    horizon = np.where(o_ego[pj], max(all_taus.max(), 0.0), taus[-1])
+    keep &= sep < reach[pi] + bound[pj] + st.v[obs][pj] * horizon + 1.0
     pi, pj = pi[keep], pj[keep]
     n_pairs = len(pi)
     cur_p = np.full(n_pairs, np.inf)  # free distance along i's path to j's body now
@@ -90,30 +99,64 @@ def speed_targets(world: World, act: np.ndarray, obs: np.ndarray):
         margin = np.where(ped, kin.ped_margin, kin.vehicle_margin)
         body = np.where(ped, kin.ped_radius, world.width[act] / 2) + margin
         caution = np.where(ped[pi] & ~o_ped[pj], kin.ped_caution, 0.0)
-        thr2 = ((body[pi] + rad[pj] + caution) ** 2)[:, None, None]
-        dk_p, valid_p = dk[pi], valid[pi]
+        thr = body[pi] + caution  # (P,) probe disc radius
+        dk_p, valid_p, spacing_p = dk[pi], valid[pi], spacing[pi]
 
-        def first_hit(sel_pairs: np.ndarray, discs: slice) -> np.ndarray:
-            """Distance along the path to the first probe touching any of the discs (P',)."""
-            dx = px[sel_pairs][:, :, None] - disc_x[pj[sel_pairs], discs][:, None]
-            dy = py[sel_pairs][:, :, None] - disc_y[pj[sel_pairs], discs][:, None]
-            hit = ((dx * dx + dy * dy) < thr2[sel_pairs]).any(2) & valid_p[sel_pairs]  # (P', K)
-            return np.where(hit.any(1), dk_p[sel_pairs][np.arange(len(hit)), hit.argmax(1)], np.inf)
+        def first_hit(sel_pairs: np.ndarray, cols: slice) -> np.ndarray:
+            """Free distance along the path to the first probe disc touching one of j's boxes
+            (P',): the probe's distance, less how deep it reaches into the box (at most one
+            probe spacing: the contact lies between this probe and the one before)."""
+            jj = pj[sel_pairs]
+            dx = px[sel_pairs][:, :, None] - box_x[jj, cols][:, None]  # (P', K, C)
+            dy = py[sel_pairs][:, :, None] - box_y[jj, cols][:, None]
+            hx, hy = box_hx[jj, cols][:, None], box_hy[jj, cols][:, None]
+            ex = np.maximum(np.abs(dx * hx + dy * hy) - o_hl[jj, None, None], 0.0)
+            ey = np.maximum(np.abs(dy * hx - dx * hy) - o_hw[jj, None, None], 0.0)
+            d = np.sqrt(ex * ex + ey * ey) - rad[jj, None, None]
+            d = np.where(np.isnan(d), np.inf, d).min(2)  # (P', K) distance of each probe to j
+            depth = thr[sel_pairs, None] - d
+            hit = (depth > 0) & valid_p[sel_pairs]
+            first = hit.argmax(1)
+            rows = np.arange(len(hit))
+            free = dk_p[sel_pairs][rows, first] - np.minimum(depth[rows, first], spacing_p[sel_pairs])
+            return np.where(hit.any(1), free, np.inf)
 
-        cur_p = first_hit(np.arange(n_pairs), slice(0, 3))
+        cur_p = first_hit(np.arange(n_pairs), slice(0, 1))
         movers = np.flatnonzero(moving[pj])  # only moving agents have predicted bodies
-        pred_p[movers] = first_hit(movers, slice(3, None))
-    # Body contact: a body part of ours (a turning car's swinging end) about to touch another
-    # body, with our motion closing the gap, stops us as if it were in the path.
+        pred_p[movers] = first_hit(movers, slice(1, 1 + n_tau))
+        ego_movers = np.flatnonzero(moving[pj] & o_ego[pj] & ~o_ego[ai][pi])
+        if len(ego_movers) and len(ego_taus):
+            pred_p[ego_movers] = np.minimum(pred_p[ego_movers], first_hit(ego_movers, slice(1 + n_tau, None)))
+    # Body contact: our box a little further along our path (a turning car's swinging end, a
+    # reversing car's nose), grown by the contact margin, touching another body stops us as if
+    # it were in the path, unless we already touch it now and move away from it.
     if n_pairs:
-        own_x = (a_x[:, None] + a_hx[:, None] * offs[ai])[pi]  # (P, 3)
-        own_y = (a_y[:, None] + a_hy[:, None] * offs[ai])[pi]
-        gx = disc_x[pj, None, :3] - own_x[:, :, None]  # (P, 3 own, 3 other)
-        gy = disc_y[pj, None, :3] - own_y[:, :, None]
-        reach2 = (rad[ai][pi] + rad[pj] + kin.contact_margin)[:, None, None] ** 2
-        closing = gx * (a_hx * a_gear)[pi, None, None] + gy * (a_hy * a_gear)[pi, None, None] > 0
-        touching = ((gx * gx + gy * gy < reach2) & closing).any((1, 2)) & ~(ped[pi] | o_ped[pj])
-        cur_p = np.where(touching, 0.0, cur_p)
+        veh_i = ~ped[pi]
+        near = veh_i & (sep[keep] < bound[ai][pi] + bound[pj] + kin.contact_margin + 2.5)
+        cand = np.flatnonzero(near)
+        if len(cand):
+            ci, cj = pi[cand], pj[cand]
+            look = np.maximum(st.v[act][ci], 0.5) * kin.contact_lookahead_s + 0.1
+            fx, fy, fhx, fhy, _ = world.path_pose(act[ci], s_act[ci] + look)
+            o_c, o_s = ohx[cj], ohy[cj]
+
+            def touches(x, y, hx, hy, grow: float) -> np.ndarray:
+                """Whether our box at (x, y, heading), grown by ``grow``, touches j's box or disc."""
+                hl = (world.length[act][ci] + grow) / 2
+                hw = (world.width[act][ci] + grow) / 2
+                dx, dy = ox[cj] - x, oy[cj] - y
+                ex = np.maximum(np.abs(dx * hx + dy * hy) - hl, 0.0)
+                ey = np.maximum(np.abs(dy * hx - dx * hy) - hw, 0.0)
+                disc = ex * ex + ey * ey <= rad[cj] ** 2  # a pedestrian: the disc against our box
+                return np.where(
+                    o_ped[cj], disc, boxes_overlap(dx, dy, hx, hy, hl, hw, o_c, o_s, o_hl[cj], o_hw[cj])
+                )
+
+            grow = 2 * kin.contact_margin
+            # Into the margin from outside, or into the body itself: stop.
+            into = touches(fx, fy, fhx, fhy, grow) & ~touches(a_x[ci], a_y[ci], a_hx[ci], a_hy[ci], grow)
+            into |= touches(fx, fy, fhx, fhy, 0.05)
+            cur_p[cand] = np.where(into, 0.0, cur_p[cand])
     # Conflict resolution on pairs: find each pair's reverse (j's view of i), if j is active.
     d_any = np.minimum(cur_p, pred_p)
     n_all = world.num_agents
@@ -129,6 +172,11 @@ def speed_targets(world: World, act: np.ndarray, obs: np.ndarray):
     other_stops = other_d >= v_obs[pj] ** 2 / (2 * kin.brake_comfort) + kin.min_gap
     nearer = (d_any < other_d) | ((d_any == other_d) & (act[pi] < obs[pj]))
     goes_first = ~self_stops | (other_stops & nearer)
+    # People in a lot let the ego (the car whose plan is being asked about) go first where they
+    # can still stop: an agent yields to the ego's predicted body, the ego keeps its way.
+    i_ego, j_ego = o_ego[ai][pi], o_ego[pj]
+    goes_first = np.where(j_ego & ~i_ego, ~self_stops, goes_first)
+    goes_first = np.where(i_ego & ~j_ego, ~self_stops | other_stops, goes_first)
     pred_p = np.where(mutual & goes_first, np.inf, pred_p)
     # Speed of what is ahead along our motion (for following a moving agent).
     vel_o = v_obs * moving
@@ -153,16 +201,32 @@ def speed_targets(world: World, act: np.ndarray, obs: np.ndarray):
     hard_room = _group_min(cur_p - 0.3, pi, n_act)
     # Pedestrians step aside (to their right) for vehicles near them now or soon.
     aside = np.zeros(n_act)
-    veh_pairs = ped[pi] & ~o_ped[pj] & moving[pj]
+    veh_pairs = ped[pi] & ~o_ped[pj]
     if veh_pairs.any():
         qi, qj = pi[veh_pairs], pj[veh_pairs]
-        d = np.hypot(a_x[qi, None] - disc_x[qj], a_y[qi, None] - disc_y[qj])
-        close = _group_min(np.nan_to_num(d, nan=np.inf).min(1), qi, n_act) < kin.step_aside_range_m
+        d = np.hypot(a_x[qi, None] - box_x[qj, : 1 + n_tau], a_y[qi, None] - box_y[qj, : 1 + n_tau])
+        d = np.nan_to_num(d - o_hl[qj, None], nan=np.inf).min(1)  # roughly to the nearer end
+        close = _group_min(np.where(moving[qj], d, np.inf), qi, n_act) < kin.step_aside_range_m
         pk = np.flatnonzero(close)
         # Only on straight walks: round a corner back on the path.
         turning = (np.abs(np.interp(g_probe[pk], world.G, world.TURN)) > 0.05).any(1)
         aside[pk] = np.where(turning, 0.0, -kin.step_aside_m)
+        # Beside a vehicle that stands (it may move again), stay where you are.
+        hold = ~close & (_group_min(d, qi, n_act) < kin.step_aside_range_m)
+        aside[hold] = st.lat[act][hold]
     return v_target, hard_room, aside
+
+
+def boxes_overlap(dx, dy, ac, as_, ahl, ahw, bc, bs, bhl, bhw) -> np.ndarray:
+    """Whether oriented boxes A and B overlap (separating axes; touching counts), B's centre at
+    (dx, dy) from A's; headings as unit vectors (ac, as_), (bc, bs); half lengths and widths."""
+    dot = np.abs(ac * bc + as_ * bs)  # |cos| between the headings
+    crs = np.abs(ac * bs - as_ * bc)  # |sin|
+    sep = np.abs(dx * ac + dy * as_) > ahl + bhl * dot + bhw * crs  # A's long axis
+    sep |= np.abs(dy * ac - dx * as_) > ahw + bhl * crs + bhw * dot  # A's short axis
+    sep |= np.abs(dx * bc + dy * bs) > bhl + ahl * dot + ahw * crs  # B's long axis
+    sep |= np.abs(dy * bc - dx * bs) > bhw + ahl * crs + ahw * dot  # B's short axis
+    return ~sep
 
 
 def _group_min(values: np.ndarray, groups: np.ndarray, n: int) -> np.ndarray:

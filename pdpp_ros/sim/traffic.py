@@ -28,7 +28,7 @@ EGO_ID = 0
 class SimConfig:
     """Traffic and sampling of simulated episodes."""
 
-    sim_dt: float = 0.4  # s per world step for data sets (the bag stream uses 1 / rate)
+    sim_dt: float = 0.2  # s per world step (samples stay on DataConfig.dt; the bag stream: 1 / rate)
     max_episode_s: float = 70.0
     occupancy: tuple[float, float] = (0.35, 0.9)  # share of spots taken by parked cars
     arrivals_per_min: tuple[float, float] = (3.0, 9.0)  # vehicles entering the lot
@@ -45,6 +45,7 @@ class SimConfig:
     cf_batch: int = 8  # samples whose counterfactual branches are simulated together
     min_ego_speed: float = 0.5  # m/s at the current step (the ego is a moving vehicle)
     cf_radius_m: float = 40.0  # alternative goal spots within this distance of the ego
+    cf_min_shift_m: float = 1.5  # an alternative goal must move the ego's endpoint at T_f this far
     exit_goal_share: float = 0.5  # chance that the exit is one of the alternative goals
     kinematics: Kinematics = field(default_factory=Kinematics)
     geometry: PathGeometry = field(default_factory=PathGeometry)

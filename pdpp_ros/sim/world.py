@@ -37,8 +37,10 @@ class Kinematics:
     min_gap: float = 1.0  # m kept to the agent ahead at standstill
     time_gap: float = 0.6  # s of extra gap per m/s
     ped_radius: float = 0.35
-    contact_margin: float = 0.3  # m between vehicle bodies that counts as about to touch
+    contact_margin: float = 0.3  # m around a vehicle's box that counts as about to touch
+    contact_lookahead_s: float = 0.5  # the box is checked this far ahead along the path
     lookahead_s: tuple[float, ...] = (0.7, 1.4, 2.1)  # where others are predicted on their paths
+    ego_lookahead_s: tuple[float, ...] = (2.8, 3.5, 4.2)  # ... and the ego, further (its intent is read)
     step_aside_m: float = 0.7
     step_aside_rate: float = 0.8  # m/s
     step_aside_range_m: float = 3.0
@@ -113,6 +115,7 @@ class World:
         self.is_ped = np.array([a.is_pedestrian for a in specs], bool)
         self.hold = np.array([a.hold_until for a in specs], float)
         self.vanish = np.array([a.vanish_at_end for a in specs], bool)
+        self.is_ego = self.ids == 0  # the ego (row 0 of every copy of the scene)
         self.paths: list[Path] = [a.path for a in specs]
         self._index_paths()
         self.state = WorldState(
@@ -155,6 +158,7 @@ class World:
             "is_ped",
             "hold",
             "vanish",
+            "is_ego",
             "entrance_blocking",
         ):
             setattr(w, name, np.tile(getattr(self, name), k))
@@ -239,20 +243,22 @@ class World:
             x0, y0, *_ = self.path_pose(due, st.s[due])
             ox, oy, *_ = self.path_pose(obs_rows, st.s[obs_rows])
             driving = ~self.is_ped[obs_rows] & (st.v[obs_rows] > 0.3)
-            occupied = list(zip(self.branch[obs_rows], ox, oy, driving, strict=True))
+            ped = self.is_ped[due]
+            reach = np.where(ped, 10.0, 8.0)
+            # pedestrians: not beside a vehicle driving by, nor inside a standing one
+            reach_obs = np.where(ped[:, None] & ~driving[None], 3.0, reach[:, None])
+            counts = (self.branch[due][:, None] == self.branch[obs_rows][None]) & ~(
+                ped[:, None] & self.is_ped[obs_rows][None]
+            )
+            near = np.hypot(ox[None] - x0[:, None], oy[None] - y0[:, None]) < reach_obs
+            blocked = (counts & near).any(1)
             for k, row in enumerate(due):
-                ped = self.is_ped[row]
-                clear = all(
-                    b != self.branch[row]
-                    or (ped and not moving)
-                    or np.hypot(x - x0[k], y - y0[k]) >= (10.0 if ped else 8.0)
-                    for b, x, y, moving in occupied
-                )
-                if clear:
-                    if not ped:
-                        occupied.append((self.branch[row], x0[k], y0[k], False))
-                else:
+                if blocked[k]:
                     st.appear[row] = st.t[row] + 2 * dt
+                elif not ped[k]:  # a vehicle let in blocks the later ones due at its start
+                    later = np.arange(len(due)) > k
+                    same = self.branch[due] == self.branch[row]
+                    blocked |= later & same & (np.hypot(x0 - x0[k], y0 - y0[k]) < reach)
         active = present & (st.t + 1e-9 >= self.hold) & (st.s < self.plen - 1e-6)
         act = np.flatnonzero(active)
         if len(act) and len(obs_rows):
