@@ -72,7 +72,14 @@ def main(argv: list[str]) -> int:
         return 2
     modules = list(argv[1:]) or list(MODULES)
     if argv[0] == "run":
-        env = dict(os.environ, PDPP_PROPERTY_EXAMPLES=os.environ.get("PDPP_PROPERTY_EXAMPLES", "40"))
+        # One torch/OpenMP thread: mutmut forks a child per mutant from a process that already ran
+        # torch, and a forked child's inherited thread pool deadlocks (every such mutant "timed out").
+        env = dict(
+            os.environ,
+            OMP_NUM_THREADS="1",
+            MKL_NUM_THREADS="1",
+            PDPP_PROPERTY_EXAMPLES=os.environ.get("PDPP_PROPERTY_EXAMPLES", "40"),
+        )
         for mod in modules:
             print(f"== mutmut run {mod}.*", flush=True)
             subprocess.run([str(MUTMUT), "run", f"{mod}.*"], env=env, check=False)

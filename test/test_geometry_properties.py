@@ -313,3 +313,93 @@ def test_scene_hits_are_every_evaluated_agent_within_the_threshold(seed, thr) ->
         for si in range(3):
             agents = [fde[bi, si, ni] for ni in range(4) if evaluated[bi, ni]]
             assert hits[bi, si] == (bool(agents) and all(f <= thr for f in agents))
+
+
+# -- polylines and headings by hand ------------------------------------------------------------
+
+
+def _ref_point_polyline_distance(p: complex, line: np.ndarray) -> float:
+    """Distance from p to a polyline, by projection on each segment (complex numbers)."""
+    z = line[:, 0] + 1j * line[:, 1]
+    best = abs(p - z[0])
+    for a, b in zip(z[:-1], z[1:], strict=True):
+        if abs(b - a) < 1e-9:
+            continue
+        t = min(max(((p - a) / (b - a)).real, 0.0), 1.0)
+        best = min(best, abs(p - (a + t * (b - a))))
+    return best
+
+
+def test_resample_polyline_by_hand() -> None:
+    # 10 m at spacing 3: ceil(10 / 3) + 1 = 5 points, evenly 2.5 m apart, ends kept
+    out = geometry.resample_polyline([[0, 0], [10, 0]], 3.0)
+    np.testing.assert_allclose(out, [[0, 0], [2.5, 0], [5, 0], [7.5, 0], [10, 0]])
+    assert out.dtype == np.float64
+    # an L of 3 + 4 m at spacing 1: 8 points along both legs, through the corner
+    out = geometry.resample_polyline([[0, 0], [3, 0], [3, 4]], 1.0)
+    want = [[0, 0], [1, 0], [2, 0], [3, 0], [3, 1], [3, 2], [3, 3], [3, 4]]
+    np.testing.assert_allclose(out, want, atol=1e-12)
+    # shorter than the spacing: its two ends; 0.8 m at 0.5: ceil(1.6) + 1 = 3 points
+    np.testing.assert_allclose(geometry.resample_polyline([[0, 0], [0.5, 0]], 1.0), [[0, 0], [0.5, 0]])
+    np.testing.assert_allclose(
+        geometry.resample_polyline([[0, 0], [0.8, 0]], 0.5), [[0, 0], [0.4, 0], [0.8, 0]]
+    )
+    # a single point, and a line of length zero, are one point
+    np.testing.assert_allclose(geometry.resample_polyline([[1, 2]], 1.0), [[1, 2]])
+    np.testing.assert_allclose(geometry.resample_polyline([[1, 2], [1, 2], [1, 2]], 1.0), [[1, 2]])
+    # the input is not modified nor aliased
+    src = np.array([[0.0, 0.0]])
+    out = geometry.resample_polyline(src, 1.0)
+    out[0, 0] = 5.0
+    assert src[0, 0] == 0.0
+
+
+@PROPS
+@given(
+    st.lists(st.tuples(coord, coord), min_size=2, max_size=5),
+    st.floats(0.3, 3.0),
+)
+def test_resample_polyline_stays_on_the_line_at_the_spacing(points, spacing) -> None:
+    line = np.array(points, np.float64)
+    length = float(np.abs(np.diff(line[:, 0] + 1j * line[:, 1])).sum())
+    out = geometry.resample_polyline(line, spacing)
+    if length <= 0:
+        assert len(out) == 1
+        return
+    assert len(out) == max(math.ceil(length / spacing), 1) + 1
+    np.testing.assert_allclose(out[[0, -1]], line[[0, -1]], atol=1e-9)
+    chords = np.hypot(*np.diff(out, axis=0).T)
+    assert (chords <= spacing + 1e-9).all()
+    for x, y in out:
+        assert _ref_point_polyline_distance(complex(x, y), line) < 1e-9
+
+
+def test_heading_from_motion_by_hand() -> None:
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.01], [1.0, 1.0], [1.05, 1.0]])
+    yaw = geometry.heading_from_motion(xy, 0.3, min_step=0.05)
+    # t0 the initial yaw; (1, 0) east; 1 cm: kept; (0, 0.99) north; exactly min_step: moving (east)
+    np.testing.assert_allclose(yaw, [0.3, 0.0, 0.0, math.pi / 2, 0.0], atol=1e-12)
+    # leading dimensions, each its own initial yaw
+    both = geometry.heading_from_motion(np.stack([xy, xy[:, ::-1]]), np.array([0.3, -1.0]), min_step=0.05)
+    assert both.shape == (2, 5)
+    np.testing.assert_allclose(both[0], yaw)
+    np.testing.assert_allclose(both[1], [-1.0, math.pi / 2, math.pi / 2, 0.0, math.pi / 2], atol=1e-12)
+
+
+def test_rotation_and_frames_by_hand() -> None:
+    r = geometry.rotation(math.pi / 6)
+    np.testing.assert_allclose(r @ [1.0, 0.0], [math.cos(math.pi / 6), math.sin(math.pi / 6)])
+    np.testing.assert_allclose(r @ [0.0, 1.0], [-math.sin(math.pi / 6), math.cos(math.pi / 6)])
+    origin = np.array([1.0, 2.0, math.pi / 2])
+    np.testing.assert_allclose(geometry.to_world(np.array([1.0, 0.0]), origin), [1.0, 3.0], atol=1e-12)
+    np.testing.assert_allclose(geometry.to_world(np.array([[0.0, 1.0]]), origin), [[0.0, 2.0]], atol=1e-12)
+    np.testing.assert_allclose(geometry.to_local(np.array([1.0, 3.0]), origin), [1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(
+        geometry.vectors_to_world(np.array([1.0, 0.0]), math.pi / 2), [0.0, 1.0], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        geometry.vectors_to_local(np.array([0.0, 1.0]), math.pi / 2), [1.0, 0.0], atol=1e-12
+    )
+    # integer inputs are taken as floats
+    assert geometry.to_world([[1, 0]], [0, 0, 0]).dtype == np.float64
+    assert geometry.vectors_to_local([[1, 0]], 0).dtype == np.float64
