@@ -36,8 +36,8 @@ class SimConfig:
     leavers: float = 3.0  # mean number of parked cars that leave during an episode
     pedestrians: float = 5.0  # mean number of pedestrians
     cyclists: float = 0.4  # mean number of cyclists
-    follower_share: float = 0.7  # chance of a vehicle entering/driving right behind the ego
-    ego_interactions: float = 3.0  # mean number of cars backing out / people crossing on the ego's route
+    follower_share: float = 0.9  # chance of a vehicle entering/driving right behind the ego
+    ego_interactions: float = 6.0  # mean number of cars backing out / people crossing on the ego's route
     truck_share: float = 0.06
     reverse_park_share: float = 0.3
     ego_modes: tuple[float, float, float] = (0.55, 0.3, 0.15)  # park, leave, cruise
