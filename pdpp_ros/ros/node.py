@@ -183,6 +183,7 @@ class PredictorNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._inference = threading.Thread(target=self._inference_loop, name="pdpp_inference", daemon=True)
         self._inference.start()
+        self._check_duplicates()  # at start-up (discovery may still be under way) and every period
 
     # -- helpers ---------------------------------------------------------------------------
     def _bump(self, key: str, n: int = 1) -> None:
