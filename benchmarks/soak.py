@@ -215,6 +215,7 @@ def soak(args: argparse.Namespace) -> dict:
         "inputs_rejected": int(last_diag.get("inputs_rejected", 0)),
         "callback_guards": guards,
         "node_died": died,
+        "rss_samples": [(round(t, 1), round(m, 1)) for t, m in rss],
         "log": str(log),
     }
 
