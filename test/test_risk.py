@@ -263,3 +263,34 @@ def test_rows_round_trip_and_empty() -> None:
     assert all(len(v) == 0 for v in IntentionRisk.empty().rows().values())
     with pytest.raises(ValueError, match="scenes"):
         intention_risk(np.zeros((2, 3, 4)), np.ones((2, 3)), np.zeros((1, 3)), [CAR], [[4, 2]])
+
+
+def test_replay_bags_carry_the_risk_of_every_prediction(tmp_path, tiny_model_path, one_torch_thread) -> None:
+    """pdpp-replay's output bag holds one intention_risk message per prediction, stamped like
+    its what-if, with the rows the pipeline computed (endpoints and probabilities equal to the
+    intentions message, the risk equal to a fresh computation from the prediction)."""
+    from node_support import sim_stream
+
+    from pdpp_ros.evaluate.risk import prediction_risk
+    from pdpp_ros.ros import bags, convert, outputs
+    from pdpp_ros.ros.replay import replay
+
+    world_map, frames = sim_stream(seconds=5.0, rate_hz=10.0, seed=3)
+    bag = bags.write_input_bag(tmp_path / "in", frames, world_map)
+    result = replay(bag, tmp_path / "out", tmp_path / "report", tiny_model_path, figures=0, progress=False)
+    topics = [outputs.BY_KEY[k].bag_topic for k in ("intentions", "intention_risk")]
+    got: dict[str, dict[int, object]] = {t: {} for t in topics}
+    for m in bags.read_bag(result.out_bag, topics=topics):
+        got[m.topic][convert.to_nsec(m.msg.header.stamp)] = m.msg
+    risk_msgs, intent_msgs = got[topics[1]], got[topics[0]]
+    assert len(risk_msgs) == len(result.predictions) >= 5 and risk_msgs.keys() == intent_msgs.keys()
+    for pred in result.predictions:
+        key = round(pred.stamp * 1e9)
+        rows = convert.cloud_fields(risk_msgs[key])
+        intents = convert.cloud_fields(intent_msgs[key])
+        np.testing.assert_array_equal(rows["intention"], intents["intention"])
+        for name in ("x", "y", "prob"):
+            np.testing.assert_array_equal(rows[name], intents[name])
+        fresh = prediction_risk(pred, world_map.hard).rows()
+        for name in ("conflict_prob", "min_clearance_m", "first_conflict_t"):
+            np.testing.assert_allclose(rows[name], fresh[name], rtol=1e-6, atol=1e-5, equal_nan=True)
