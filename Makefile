@@ -57,4 +57,4 @@ mutation: venv
 	$(BIN)/python test/mutation_report.py run $(MUTATE)
 
 clean:
-	rm -rf $(VENV) $(TOOLS) build install log *.egg-info
+	rm -rf $(VENV) $(TOOLS) .venv-rosidl build install log *.egg-info

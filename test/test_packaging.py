@@ -73,7 +73,7 @@ def test_ros_wheels_one_distribution_per_file() -> None:
         "ros-jazzy-rmw-fastrtps-cpp==8.4.3",
     ]
     assert kilted and all(p.startswith("ros-") and "jazzy" not in p for p in kilted)
-    for pin in jazzy + kilted + pins("base.txt") + pins("dev.txt") + pins("colcon.txt"):
+    for pin in jazzy + kilted + pins("base.txt") + pins("dev.txt") + pins("colcon.txt") + pins("rosidl.txt"):
         assert re.fullmatch(r"[A-Za-z0-9_.\-]+==[0-9][A-Za-z0-9_.+\-]*", pin), pin
 
 

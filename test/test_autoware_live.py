@@ -1,0 +1,46 @@
+"""The live Autoware output, tested with real messages: autoware_perception_msgs is built from
+the package's .msg text with the PyPI Jazzy rosidl wheels into a scratch overlay
+(test/autoware_overlay.py: its own .venv-rosidl, about three minutes the first time, cached
+after), and a node started with the overlay importable publishes ``~/output/objects``, checked
+against its what-if rows and the bags' rosbags definitions (test/autoware_live_check.py)."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import autoware_overlay
+import pytest
+from node_support import domain_id
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _jazzy_wheels() -> bool:
+    try:
+        importlib.metadata.version("ros-jazzy-rclpy")
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return True
+
+
+@pytest.fixture(scope="module")
+def overlay() -> Path:
+    if not _jazzy_wheels():  # the overlay links against the Jazzy wheels' libraries
+        pytest.skip("the overlay is built from the Jazzy wheels; this environment's rclpy is another")
+    if not (shutil.which("cmake") and (shutil.which("cc") or shutil.which("gcc"))):
+        pytest.skip("cmake and a C compiler are needed to build the message overlay")
+    return autoware_overlay.build_overlay(autoware_overlay.DEFAULT_VENV)
+
+
+@pytest.mark.slow
+def test_node_publishes_predicted_objects_where_the_package_imports(overlay: Path, tmp_path: Path) -> None:
+    env = autoware_overlay.runtime_env(overlay)
+    cmd = [sys.executable, str(REPO / "test" / "autoware_live_check.py")]
+    cmd += ["--domain", str(domain_id(41)), "--work", str(tmp_path)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-6000:]
+    assert out.stdout.strip().splitlines()[-1].startswith("OK: "), out.stdout
