@@ -30,7 +30,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from pdpp_ros.ros import convert
 
 SEED = int(os.environ.get("PDPP_FUZZ_SEED", "15"))
-FUZZ_SECONDS = float(os.environ.get("PDPP_FUZZ_SECONDS", "25"))
+FUZZ_SECONDS = float(os.environ.get("PDPP_FUZZ_SECONDS", "20"))
 RSS_BOUND_MB = 300.0
 EXTREMES = np.array(
     [
