@@ -2,7 +2,7 @@
 topic, interleaved with a valid stream, then check it survived and still works.
 
 Seeded (``PDPP_FUZZ_SEED``, default 15; the seed is in every failure message) and bounded: the
-fuzzing runs for ``PDPP_FUZZ_SECONDS`` (default 25 s) of the test's <= 60 s. Cases drawn:
+fuzzing runs for ``PDPP_FUZZ_SECONDS`` (default 20 s) of the test's <= 60 s. Cases drawn:
 random field tables (names, datatypes, offsets, counts, steps, sizes, endianness), random
 bytes under a valid field table, extreme finite values (1e-308 .. 1e308, FLOAT64 fields so
 they arrive unrounded), huge maps (10^5 points in one marker, thousands of markers, maps over
