@@ -100,16 +100,45 @@ def test_rigid_motion_of_the_world_moves_the_prediction(tiny_model_path: Path) -
     np.testing.assert_allclose(b.scene_prob, a.scene_prob, atol=1e-5)
 
 
-def test_headings_follow_the_motion(tiny_model_path: Path) -> None:
+def contract_headings(
+    xy: np.ndarray, start_xy: np.ndarray, start_yaw: float, kappa: float = 0.4
+) -> np.ndarray:
+    """CONTRACT.md v1.1 "Headings of predicted vehicles", written out step by step for one
+    trajectory (T, 2): the motion direction modulo pi, turning at most kappa * |ds| per step."""
+    out, psi, prev = [], start_yaw, start_xy
+    for p in xy:
+        dx, dy = p[0] - prev[0], p[1] - prev[1]
+        ds = float(np.hypot(dx, dy))
+        delta = (np.arctan2(dy, dx) - psi + np.pi) % (2 * np.pi) - np.pi
+        if delta > np.pi / 2:
+            delta -= np.pi
+        elif delta < -np.pi / 2:
+            delta += np.pi
+        psi = psi + float(np.clip(delta, -kappa * ds, kappa * ds))
+        out.append(psi)
+        prev = p
+    return np.array(out)
+
+
+def test_vehicle_headings_follow_the_kinematic_rule(tiny_model_path: Path) -> None:
     wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=3, seed=3)
     pipe = Pipeline.load(tiny_model_path)
-    pred = pipe.predict_snapshot(feed(pipe, frames)[-1])
-    d = np.diff(pred.scenes, axis=-2)  # (I, S, N, T-1, 2)
-    moving = np.hypot(d[..., 0], d[..., 1]) >= 0.05
-    want = np.arctan2(d[..., 1], d[..., 0])
-    got = pred.yaw[..., 1:]
-    assert moving.any()
-    np.testing.assert_allclose(geometry.wrap_angle(got - want)[moving], 0.0, atol=1e-6)
+    snap = feed(pipe, frames)[-1]
+    pred = pipe.predict_snapshot(snap)
+    now = next(f for f in frames if f.stamp == snap.stamp)
+    row = {int(i): r for r, i in enumerate(now.ids)}
+    checked = 0
+    for k, agent in enumerate(pred.agent_ids):
+        r = row[int(agent)]
+        if int(now.classes[r]) == 3:  # pedestrians face their motion; the rule is for vehicles
+            continue
+        for i in range(pred.scenes.shape[0]):
+            for s in range(pred.scenes.shape[1]):
+                want = contract_headings(pred.scenes[i, s, k], now.xy[r], float(now.yaw[r]))
+                got = pred.yaw[i, s, k]
+                np.testing.assert_allclose(geometry.wrap_angle(got - want), 0.0, atol=1e-4)
+                checked += 1
+    assert checked >= pred.scenes.shape[0] * pred.scenes.shape[1] * 2  # the ego and another vehicle
 
 
 def test_rate_limit_on_stamps_and_time_jump(tiny_model_path: Path) -> None:
@@ -187,7 +216,8 @@ def test_refine_uses_the_models_denoiser(tmp_path: Path) -> None:
     assert not raw.refined and refined.refined
     assert np.isfinite(refined.scenes).all() and refined.scenes.shape == raw.scenes.shape
     assert np.abs(refined.scenes - raw.scenes).max() > 1e-4  # the denoiser moved the scenes
-    np.testing.assert_allclose(refined.intent_xy, raw.intent_xy)  # the intentions are not refined
+    # the intentions are not refined (raw ran on the default onnx graph, refined on eager: 1e-5)
+    np.testing.assert_allclose(refined.intent_xy, raw.intent_xy, atol=1e-5)
 
 
 def test_snapshot_ignores_inputs_newer_than_its_stamp(tiny_model_path: Path) -> None:

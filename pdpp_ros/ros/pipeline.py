@@ -35,7 +35,16 @@ from pdpp_ros.ros.history import (
     TrackRows,
     sanitize_tracks,
 )
-from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, Sample, TiledMap, build_sample, collate
+from pdpp_ros.schema import (
+    AgentClass,
+    AgentTracks,
+    DataConfig,
+    MapPolylines,
+    Sample,
+    TiledMap,
+    build_sample,
+    collate,
+)
 
 
 @dataclass
@@ -362,10 +371,16 @@ class Pipeline:
         # Headings from the motion, starting at each agent's current pose.
         cur_xy = geometry.to_world(sample.past[:, -1, :2].astype(np.float64), origin)  # (N, 2)
         cur_yaw = np.arctan2(sample.past[:, -1, 3], sample.past[:, -1, 2]) + origin[2]  # (N,)
-        ext = np.concatenate(
-            [np.broadcast_to(cur_xy[:, None], scenes.shape[:2] + (n, 1, 2)), scenes], axis=-2
-        )
-        yaw = geometry.heading_from_motion(ext, np.broadcast_to(cur_yaw, scenes.shape[:3]))[..., 1:]
+        # Vehicles turn only as far as they drive (CONTRACT.md v1.1, the metrics' rule);
+        # pedestrians may turn on the spot, so they face their motion.
+        yaw = geometry.kinematic_headings(scenes, cur_xy, cur_yaw)
+        walking = sample.agent_class[:n] == int(AgentClass.PEDESTRIAN)
+        if walking.any():
+            ext = np.concatenate(
+                [np.broadcast_to(cur_xy[:, None], scenes.shape[:2] + (n, 1, 2)), scenes], axis=-2
+            )
+            free = geometry.heading_from_motion(ext, np.broadcast_to(cur_yaw, scenes.shape[:3]))
+            yaw[:, :, walking] = free[:, :, walking, 1:]
         tracks = snap.tracks  # the agents' world velocities at the current step, by id
         row_of = {int(i): r for r, i in enumerate(tracks.ids)}
         rows = np.array([row_of.get(int(i), 0) for i in sample.agent_id], np.int64)
