@@ -11,6 +11,7 @@
     ego_width: 1.9            # m
     model: ""                 # empty: the shipped models/pdpp_sim.pt (PDPP_MODEL overrides)
     device: cpu               # cpu, cuda, cuda:N, mps
+    backend: onnx             # onnx (graph in onnxruntime, CPU) or torch (eager)
     torch_threads: 1          # intra-op threads (0 = torch default)
     max_agents: 16            # ego included, nearest first
     radius_m: 30.0

@@ -136,8 +136,9 @@ PYTHON_KEYS = {
     "torch": None,
     "rosbags": None,
     "mcap": None,
+    "onnxruntime": None,
 }
-PIP_NAMES = {"torch": "torch", "rosbags": "rosbags", "mcap": "mcap"}
+PIP_NAMES = {"torch": "torch", "rosbags": "rosbags", "mcap": "mcap", "onnxruntime": "onnxruntime"}
 
 
 def imported_modules() -> set[str]:

@@ -50,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-counterfactual", action="store_true", help="skip the counterfactual table")
     p.add_argument("--markdown", action="store_true", help="print Markdown tables instead of text")
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--backend",
+        choices=("onnx", "torch"),
+        default="onnx",
+        help="onnx: the model's graph in onnxruntime (CPU; queries and --refine stay eager); torch: eager",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -71,8 +77,8 @@ def eval_main(argv: list[str]) -> int:
         return 2
 
     # Heavy imports only once the arguments are known to be sane.
+    from pdpp_ros.model.backend import load_predictor
     from pdpp_ros.model.checkpoint import CheckpointError
-    from pdpp_ros.model.pdpp import load_model
     from pdpp_ros.schema import ShardDataset, ShardError
 
     try:
@@ -84,7 +90,7 @@ def eval_main(argv: list[str]) -> int:
         print(f"pdpp-eval: {args.data} holds no samples", file=sys.stderr)
         return 2
     try:
-        model = load_model(model_path, device=args.device)
+        model = load_predictor(model_path, args.backend, device=args.device)
     except CheckpointError as exc:
         print(f"pdpp-eval: cannot load the model: {exc}", file=sys.stderr)
         return 2

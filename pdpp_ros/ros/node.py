@@ -112,12 +112,17 @@ def _set_threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def _load_model(path: str, device: str):
-    """A loaded PDPP or the reason it cannot be loaded (torch is imported here, lazily)."""
-    from pdpp_ros.model.pdpp import load_model
+def _load_model(path: str, params: NodeParams):
+    """A loaded PDPP (or its graph, ``backend``: ``onnx``) or the reason it cannot be loaded
+    (torch is imported here, lazily)."""
+    from pdpp_ros.model.backend import load_predictor
 
     try:
-        return load_model(path, device=device), ""
+        # onnx: the graph is built (or read from its cache) in the background; eager until then
+        model = load_predictor(
+            path, params.backend, params.device, params.pipeline.max_agents, background=True
+        )
+        return model, ""
     except Exception as exc:  # a missing file, a corrupt checkpoint, an unknown device: all reported
         return None, f"{type(exc).__name__}: {exc}"
 
@@ -210,7 +215,7 @@ class PredictorNode(Node):
 
     def _load(self, params: NodeParams) -> bool:
         path = params.model or str(default_model_path())
-        model, error = _load_model(path, params.device)
+        model, error = _load_model(path, params)
         self._model_path = path
         if model is None:
             if error != self._model_error:  # log a new reason once; diagnostics repeat it
@@ -222,7 +227,7 @@ class PredictorNode(Node):
         self.pipeline.set_model(model, path)
         if params.pipeline.refine and model.denoiser is None:
             self.get_logger().warning("refine=true but the model has no denoiser: predicting without it")
-        self.get_logger().info(f"model {path} loaded on {params.device}")
+        self.get_logger().info(f"model {path} loaded on {params.device}, backend {params.backend}")
         return True
 
     @_guarded("model_retry")
@@ -535,8 +540,9 @@ class PredictorNode(Node):
             return SetParametersResult(successful=False, reason="; ".join(errors))
         new = NodeParams.from_values(values)
         old = self.params
-        if (new.model, new.device) != (old.model, old.device):
-            model, error = _load_model(new.model or str(default_model_path()), new.device)
+        key = (new.model, new.device, new.backend, new.pipeline.max_agents)
+        if key != (old.model, old.device, old.backend, old.pipeline.max_agents):
+            model, error = _load_model(new.model or str(default_model_path()), new)
             if model is None:
                 # Keep the running model (or none) and the old values: nothing half-applied.
                 return SetParametersResult(successful=False, reason=f"model not loadable: {error}")

@@ -59,6 +59,11 @@ class NodeParams:
         "", "Checkpoint path; empty = the shipped models/pdpp_sim.pt (PDPP_MODEL overrides)."
     )
     device: str = setting("cpu", "Torch device for inference: cpu, cuda, cuda:N or mps.")
+    backend: str = setting(
+        "onnx",
+        "Inference backend: onnx (the model's graph in onnxruntime, CPU; queries and refine stay "
+        "eager) or torch (eager).",
+    )
     torch_threads: int = setting(1, "Torch intra-op threads for inference (0 = torch's default).", 0, 256)
     max_query_poses: int = setting(
         32, "Planner queries with more poses than this are refused (counted).", 1, 1024
@@ -147,4 +152,6 @@ def validate(values: dict[str, Any]) -> list[str]:
             errors.append(f"world_frame: {values['world_frame']!r} is not a frame id")
     if "device" in values and isinstance(values["device"], str) and not _DEVICE.match(values["device"]):
         errors.append(f"device: {values['device']!r} is not one of cpu, cuda, cuda:N, mps")
+    if isinstance(values.get("backend"), str) and values["backend"] not in ("onnx", "torch"):
+        errors.append(f"backend: {values['backend']!r} is not one of onnx, torch")
     return errors

@@ -180,11 +180,21 @@ class Pipeline:
         self.history = TrackHistory(self._history_config(data))
 
     @classmethod
-    def load(cls, path: str | Path, config: PipelineConfig | None = None, device: str = "cpu") -> Pipeline:
-        """A pipeline around ``load_model(path, device)`` (raises the model's ``CheckpointError``)."""
-        from pdpp_ros.model.pdpp import load_model
+    def load(
+        cls,
+        path: str | Path,
+        config: PipelineConfig | None = None,
+        device: str = "cpu",
+        backend: str | None = None,
+    ) -> Pipeline:
+        """A pipeline around ``load_predictor(path, backend, device)``: the eager model
+        (``torch``) or its graph at ``max_agents`` (``onnx``; ``None``: the default backend,
+        see ``pdpp_ros.model.backend``); raises the model's ``CheckpointError``."""
+        from pdpp_ros.model.backend import DEFAULT_BACKEND, load_predictor
 
-        return cls(load_model(path, device=device), config, model_name=str(path))
+        config = config or PipelineConfig()
+        model = load_predictor(path, backend or DEFAULT_BACKEND, device=device, max_agents=config.max_agents)
+        return cls(model, config, model_name=str(path))
 
     def _history_config(self, data: DataConfig) -> HistoryConfig:
         c = self.config

@@ -160,7 +160,7 @@ def snapshots_at(
 def _data_config(model: Path, config: PipelineConfig) -> DataConfig:
     """The time grid of the model the live node runs (its checkpoint's, else the defaults)."""
     try:
-        return Pipeline.load(model, config).data_config
+        return Pipeline.load(model, config, backend="torch").data_config
     except Exception:
         return Pipeline(None, config).data_config
 
@@ -197,8 +197,10 @@ def replay(
     drain_s: float = 3.0,
     progress: bool = True,
     markers: bool = True,
+    backend: str | None = None,
 ) -> ReplayResult:
-    """Run a replay (see the module docstring); raises :class:`ReplayError` or ``bags.BagError``."""
+    """Run a replay (see the module docstring); raises :class:`ReplayError` or ``bags.BagError``.
+    ``backend``: ``torch`` | ``onnx`` (``None``: the default, ``pdpp_ros.model.backend``)."""
     bag, out_bag, report_dir = Path(bag), Path(out_bag), Path(report_dir)
     if out_bag.exists() and not force:
         raise ReplayError(f"{out_bag}: already exists (give --force to replace it)")
@@ -231,7 +233,7 @@ def replay(
         run_s, model_s = time.perf_counter() - t_start, float("nan")
     else:
         try:
-            pipeline = Pipeline.load(model, config)
+            pipeline = Pipeline.load(model, config, backend=backend)
         except Exception as exc:  # CheckpointError and friends, with the file named
             raise ReplayError(f"cannot load the model {model}: {exc}") from exc
         data = pipeline.data_config
@@ -343,6 +345,12 @@ def replay_main(argv: list[str]) -> int:
     p.add_argument(
         "--torch-threads", type=int, default=1, help="torch intra-op threads (the node's default: 1)"
     )
+    p.add_argument(
+        "--backend",
+        choices=("onnx", "torch"),
+        default="onnx",
+        help="offline inference: onnx (the model's graph in onnxruntime) or torch (eager)",
+    )
     args = p.parse_args(argv)
     if args.torch_threads > 0:
         import torch
@@ -373,6 +381,7 @@ def replay_main(argv: list[str]) -> int:
             drain_s=args.drain,
             progress=not args.quiet,
             markers=not args.no_markers,
+            backend=args.backend,
         )
     except (ReplayError, bags.BagError) as exc:
         print(f"pdpp-replay: {exc}", file=sys.stderr)
