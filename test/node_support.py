@@ -186,6 +186,7 @@ class Graph:
             "intentions": [],
             "whatif": [],
             "query_result": [],
+            "intention_risk": [],
             "markers": [],
             "diag": [],
         }
@@ -202,6 +203,7 @@ class Graph:
             ("intentions", PointCloud2, RELIABLE_10),
             ("whatif", PointCloud2, RELIABLE_10),
             ("query_result", PointCloud2, RELIABLE_10),
+            ("intention_risk", PointCloud2, RELIABLE_10),
             ("markers", MarkerArray, RELIABLE_1),
         ):
             n.create_subscription(mtype, f"{NS}/output/{key}", keep(key), qos)

@@ -26,17 +26,15 @@ INPUTS = {
     f"{NS}/input/map": ("visualization_msgs/msg/MarkerArray", "reliable", "transient_local"),
     f"{NS}/input/intention_query": ("geometry_msgs/msg/PoseArray", "reliable", "volatile"),
 }
-# CONTRACT.md, "Outputs" (v1.0 rows; `/diagnostics` is "default" QoS = reliable, volatile)
+# CONTRACT.md, "Outputs" (`/diagnostics` is "default" QoS = reliable, volatile; the Autoware
+# objects are optional, below)
 OUTPUTS = {
     f"{NS}/output/intentions": ("sensor_msgs/msg/PointCloud2", "reliable", "volatile"),
     f"{NS}/output/whatif": ("sensor_msgs/msg/PointCloud2", "reliable", "volatile"),
     f"{NS}/output/query_result": ("sensor_msgs/msg/PointCloud2", "reliable", "volatile"),
     f"{NS}/output/markers": ("visualization_msgs/msg/MarkerArray", "reliable", "volatile"),
     "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", "reliable", "volatile"),
-}
-# CONTRACT.md v1.1 rows not implemented yet (issue 16): strict xfail, so adding them fails
-# here until they move up into OUTPUTS.
-OUTPUTS_V11 = {
+    # v1.1 (issue 16)
     f"{NS}/output/intention_risk": ("sensor_msgs/msg/PointCloud2", "reliable", "volatile"),
     f"{NS}/output/query_risk": ("sensor_msgs/msg/PointCloud2", "reliable", "volatile"),
 }
@@ -174,14 +172,6 @@ def test_output_publishers_follow_the_contract(live, topic: str) -> None:
     assert _qos_names(pub.qos_profile) == (want_rel, want_dur)
 
 
-@pytest.mark.xfail(strict=True, reason="CONTRACT.md v1.1 risk outputs are issue 16")
-@pytest.mark.parametrize("topic", sorted(OUTPUTS_V11))
-def test_v11_risk_publishers(live, topic: str) -> None:
-    probe, _ = live
-    (pub,) = probe.endpoints(topic, "pub")
-    assert (pub.topic_type, *_qos_names(pub.qos_profile)) == OUTPUTS_V11[topic]
-
-
 def test_the_node_has_no_topics_outside_the_contract(live) -> None:
     probe, _ = live
     infra = {"/rosout", "/parameter_events"}
@@ -189,7 +179,7 @@ def test_the_node_has_no_topics_outside_the_contract(live) -> None:
     pubs = {t for t, _ in probe.node.get_publisher_names_and_types_by_node(NODE, "/")} - infra
     assert subs == set(INPUTS)
     optional = {f"{NS}/output/objects"}  # only where autoware_perception_msgs is importable
-    assert set(OUTPUTS) <= pubs <= set(OUTPUTS) | set(OUTPUTS_V11) | optional
+    assert set(OUTPUTS) <= pubs <= set(OUTPUTS) | optional
 
 
 def test_a_map_latched_before_the_node_started_reaches_it(live) -> None:

@@ -181,6 +181,32 @@ def test_markers(run) -> None:
     assert all(x.header.frame_id == "map" for x in m.markers[1:])
     assert spheres[0].color.a == pytest.approx(1.0) and min(x.color.a for x in spheres) < 1.0
     assert len({(round(x.color.r, 3), round(x.color.g, 3), round(x.color.b, 3)) for x in spheres}) == 6
+    # v1.1 risk: a disc (id 2) under each endpoint, red as its intention's conflict_prob, green 1 - it
+    discs = [x for x in m.markers[1:] if x.id == 2]
+    assert len(discs) == 6 and all(x.type == 3 for x in discs)  # CYLINDER
+    stamp = convert.to_nsec(m.markers[1].header.stamp)
+    (risk,) = [r for r in g.received["intention_risk"] if convert.to_nsec(r.header.stamp) == stamp]
+    conflict = convert.cloud_fields(risk)["conflict_prob"]
+    np.testing.assert_allclose([x.color.r for x in discs], conflict, atol=1e-6)
+    np.testing.assert_allclose([x.color.g for x in discs], 1.0 - conflict, atol=1e-6)
+
+
+def test_intention_risk_rows(run) -> None:
+    """v1.1: one risk cloud per prediction, same stamp as its what-if, one row per intention with
+    the intention's endpoint and probability."""
+    g = run["graph"]
+    risk = {convert.to_nsec(m.header.stamp): m for m in g.received["intention_risk"]}
+    intents = {convert.to_nsec(m.header.stamp): m for m in g.received["intentions"]}
+    assert risk.keys() == {convert.to_nsec(m.header.stamp) for m in g.received["whatif"]} == intents.keys()
+    for key, msg in risk.items():
+        rows, ends = convert.cloud_fields(msg), convert.cloud_fields(intents[key])
+        assert msg.header.frame_id == "map" and len(rows["intention"]) == len(ends["intention"]) == 6
+        for name in ("intention", "x", "y", "prob"):
+            np.testing.assert_array_equal(rows[name], ends[name])
+        assert ((rows["conflict_prob"] >= 0) & (rows["conflict_prob"] <= 1 + 1e-6)).all()
+        assert (rows["min_clearance_m"] >= 0).all()
+        hit = rows["conflict_prob"] > 0
+        assert np.isnan(rows["first_conflict_t"][~hit]).all() and (rows["first_conflict_t"][hit] > 0).all()
 
 
 def test_diagnostics(run) -> None:

@@ -74,8 +74,8 @@ def test_prediction_messages_follow_the_table() -> None:
 
 def test_risk_rows_and_their_reader() -> None:
     """The intention-risk cloud (CONTRACT.md v1.1): the prediction's risk rows with the contract's
-    field types, read back by outputs.risk_from_message; the endpoints' marker colours follow
-    conflict_prob; a prediction without risk gives an empty cloud."""
+    field types, read back by outputs.risk_from_message; a disc under each endpoint marker is
+    coloured by conflict_prob; a prediction without risk gives an empty cloud."""
     from pdpp_ros.evaluate.risk import prediction_risk
 
     pred = _prediction()
@@ -90,8 +90,11 @@ def test_risk_rows_and_their_reader() -> None:
     for name in ("intent_xy", "prob", "conflict_prob", "min_clearance_m", "first_conflict_t"):
         assert np.allclose(getattr(back, name), getattr(pred.risk, name), atol=1e-4, equal_nan=True), name
     assert np.allclose(convert.cloud_fields(msg)["z"], 0.0)
-    ends = [m for m in got["markers"].markers if m.id == 0 and m.ns.startswith("intention_")]
-    assert [(round(m.color.r, 3), round(m.color.g, 3)) for m in ends] == [(0.0, 1.0), (0.5, 0.5), (1.0, 0.0)]
+    discs = [m for m in got["markers"].markers if m.id == 2]  # under each endpoint, by conflict_prob
+    assert [m.ns for m in discs] == ["intention_0", "intention_1", "intention_2"]
+    assert [(round(m.color.r, 3), round(m.color.g, 3)) for m in discs] == [(0.0, 1.0), (0.5, 0.5), (1.0, 0.0)]
+    ends = [m for m in got["markers"].markers[1:] if m.id == 0]  # endpoints keep their intention's colour
+    assert len({(round(m.color.r, 3), round(m.color.g, 3), round(m.color.b, 3)) for m in ends}) == 3
     pred.risk = None
     empty = outputs.BY_KEY["intention_risk"].build(pred, pred.stamp, "map")
     assert empty.width == 0 and len(outputs.risk_from_message(empty)) == 0

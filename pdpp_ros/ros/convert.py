@@ -415,8 +415,8 @@ def prediction_markers(
     gets 1). Few markers on purpose: building a Marker costs ~0.1 ms in rclpy.
 
     intent_xy (I, 2); intent_prob (I,) (NaN -> uniform); top_scenes (I, N, T, 2) world.
-    ``conflict_prob`` (I,) (the intention risk), when given, colours each endpoint from green
-    (0) to red (1) instead of by intention.
+    ``conflict_prob`` (I,) (the intention risk), when given, adds a flat disc under each
+    endpoint (id 2, ``CYLINDER``, twice the point size) coloured from green (0) to red (1).
     """
     out = MarkerArray()
     clear = Marker()
@@ -436,9 +436,6 @@ def prediction_markers(
         end.pose.orientation.w = 1.0
         end.scale.x = end.scale.y = end.scale.z = float(point_size)
         end.color = colour
-        if conflict_prob is not None and np.isfinite(conflict_prob[k]):
-            c = float(np.clip(conflict_prob[k], 0.0, 1.0))
-            end.color = ColorRGBA(r=c, g=1.0 - c, b=0.1, a=float(alphas[k]))
         paths = np.asarray(top_scenes[k], np.float64)  # (N, T, 2)
         seg = np.stack([paths[:, :-1], paths[:, 1:]], axis=2).reshape(-1, 2)  # segment end pairs
         line = Marker(header=hdr, ns=ns, id=1, type=Marker.LINE_LIST, action=Marker.ADD)
@@ -447,6 +444,15 @@ def prediction_markers(
         line.color = colour
         line.points = [Point(x=px, y=py, z=0.0) for px, py in seg.tolist()]
         out.markers += [end, line]
+        if conflict_prob is not None and np.isfinite(conflict_prob[k]):
+            c = float(np.clip(conflict_prob[k], 0.0, 1.0))
+            disc = Marker(header=hdr, ns=ns, id=2, type=Marker.CYLINDER, action=Marker.ADD)
+            disc.pose.position.x, disc.pose.position.y = float(x), float(y)
+            disc.pose.orientation.w = 1.0
+            disc.scale.x = disc.scale.y = 2.0 * float(point_size)
+            disc.scale.z = 0.05
+            disc.color = ColorRGBA(r=c, g=1.0 - c, b=0.1, a=float(alphas[k]))
+            out.markers.append(disc)
     return out
 
 
