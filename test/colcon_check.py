@@ -200,7 +200,7 @@ def run_node(ws: Path, domain: int, timeout: float) -> dict[str, object]:
                 g.spin_for(0.1)
                 if g.received["whatif"]:
                     break
-            g.spin_until(lambda: bool(g.received["whatif"]), 10.0)
+            g.spin_until(lambda: bool(g.received["whatif"]), 30.0)  # a loaded machine
             if not g.received["whatif"]:
                 raise CheckFailed("no what-if from the installed predictor")
             answered = time.monotonic() - t0

@@ -41,9 +41,16 @@ OBJECTS_TYPE = "autoware_perception_msgs/msg/PredictedObjects"
 LABELS = {0: 0, 1: 1, 2: 2, 3: 7, 4: 6}  # UNKNOWN, CAR, TRUCK, PEDESTRIAN, BICYCLE
 HEIGHTS_M = {0: 1.5, 1: 1.5, 2: 3.0, 3: 1.7, 4: 1.7}  # nominal box heights by contract class
 BOUNDING_BOX = 0
+AUTOWARE_TYPES = (
+    "PredictedPath",
+    "PredictedObjectKinematics",
+    "Shape",
+    "PredictedObject",
+    "ObjectClassification",
+)
 UUID_NAMESPACE = uuid.uuid5(uuid.NAMESPACE_URL, "pdpp_ros/track")
 
-Factory = Callable[..., Any]  # (msgtype, **fields) -> message
+Factory = Callable[[str], type]  # msgtype -> message class (rclpy or rosbags)
 
 
 def object_uuid(track_id: int) -> bytes:
@@ -95,23 +102,19 @@ def live_available() -> bool:
 
 
 def rclpy_factory() -> Factory:
-    """Messages as rclpy objects (needs the message packages)."""
+    """Message classes of rclpy (needs the message packages)."""
 
-    def new(msgtype: str, **fields: Any) -> Any:
+    @cache
+    def cls(msgtype: str) -> type:
         pkg, _, name = msgtype.split("/")
-        return getattr(importlib.import_module(f"{pkg}.msg"), name)(**fields)
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
 
-    return new
+    return cls
 
 
 def rosbags_factory(store: Any | None = None) -> Factory:
-    """Messages as ``rosbags`` dataclasses of ``store`` (default :func:`typestore`)."""
-    types = (store or typestore()).types
-
-    def new(msgtype: str, **fields: Any) -> Any:
-        return types[msgtype](**fields)
-
-    return new
+    """Message classes (dataclasses) of a ``rosbags`` typestore (default :func:`typestore`)."""
+    return (store or typestore()).types.__getitem__
 
 
 # ----------------------------------------------------------------------------------------------
@@ -170,86 +173,72 @@ def _sec_nsec(stamp: Any) -> tuple[int, int]:
 
 
 def build(data: ObjectsData, stamp: Any, frame_id: str, new: Factory) -> Any:
-    """``PredictedObjects`` from :class:`ObjectsData` through the factory ``new``; ``stamp`` a
-    ``builtin_interfaces/Time`` or seconds. Every field is given (rosbags types have no defaults)."""
-    zero36 = np.zeros(36, np.float64)
+    """``PredictedObjects`` from :class:`ObjectsData` with the message classes of ``new``;
+    ``stamp`` a ``builtin_interfaces/Time`` or seconds. Every field is given (rosbags types have
+    no defaults). About a thousand poses per message: the classes are looked up once."""
+    geo = {n: new(f"geometry_msgs/msg/{n}") for n in ("Point", "Quaternion", "Pose", "Vector3", "Polygon")}
+    Point, Quaternion, Pose, Vector3 = geo["Point"], geo["Quaternion"], geo["Pose"], geo["Vector3"]
+    aw = {n: new(f"autoware_perception_msgs/msg/{n}") for n in AUTOWARE_TYPES}
+    PoseCov = new("geometry_msgs/msg/PoseWithCovariance")
+    TwistCov, Twist = new("geometry_msgs/msg/TwistWithCovariance"), new("geometry_msgs/msg/Twist")
+    AccelCov, Accel = new("geometry_msgs/msg/AccelWithCovariance"), new("geometry_msgs/msg/Accel")
+    UUID = new("unique_identifier_msgs/msg/UUID")
 
     def vec(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> Any:
-        return new("geometry_msgs/msg/Vector3", x=float(x), y=float(y), z=float(z))
+        return Vector3(x=float(x), y=float(y), z=float(z))
 
-    def pose(x: float, y: float, yaw: float) -> Any:
-        q = new("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
-        return new(
-            "geometry_msgs/msg/Pose", position=new("geometry_msgs/msg/Point", x=x, y=y, z=0.0), orientation=q
-        )
+    def poses(xyyaw: np.ndarray) -> list:
+        half = xyyaw[:, 2] / 2
+        rows = np.column_stack([xyyaw[:, :2], np.sin(half), np.cos(half)]).tolist()
+        return [
+            Pose(position=Point(x=x, y=y, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=qz, w=qw))
+            for x, y, qz, qw in rows
+        ]
 
     sec, nsec = _sec_nsec(stamp)
     step_ns = int(round(data.dt * 1e9))
-    time_step = new(
-        "builtin_interfaces/msg/Duration", sec=step_ns // 1_000_000_000, nanosec=step_ns % 1_000_000_000
-    )
+    Duration = new("builtin_interfaces/msg/Duration")
     objects = []
     for i, track_id in enumerate(data.ids.tolist()):
         x, y, yaw, vx, vy = data.state[i].tolist()
         c, s = math.cos(yaw), math.sin(yaw)
-        twist = new(
-            "geometry_msgs/msg/Twist", linear=vec(c * vx + s * vy, -s * vx + c * vy), angular=vec()
-        )  # body frame (x forward), as Autoware's kinematics
-        accel = new("geometry_msgs/msg/Accel", linear=vec(), angular=vec())
+        # The twist in the agent's body frame (x forward), as Autoware's kinematics.
+        twist = Twist(linear=vec(c * vx + s * vy, -s * vx + c * vy), angular=vec())
         paths = [
-            new(
-                "autoware_perception_msgs/msg/PredictedPath",
-                path=[pose(px, py, pyaw) for px, py, pyaw in data.paths[i, k].tolist()],
-                time_step=time_step,
+            aw["PredictedPath"](
+                path=poses(data.paths[i, k]),
+                time_step=Duration(sec=step_ns // 1_000_000_000, nanosec=step_ns % 1_000_000_000),
                 confidence=float(data.confidence[k]),
             )
             for k in range(data.paths.shape[1])
         ]
-        kinematics = new(
-            "autoware_perception_msgs/msg/PredictedObjectKinematics",
-            initial_pose_with_covariance=new(
-                "geometry_msgs/msg/PoseWithCovariance", pose=pose(x, y, yaw), covariance=zero36.copy()
+        kinematics = aw["PredictedObjectKinematics"](
+            initial_pose_with_covariance=PoseCov(
+                pose=poses(data.state[i : i + 1, :3])[0], covariance=np.zeros(36)
             ),
-            initial_twist_with_covariance=new(
-                "geometry_msgs/msg/TwistWithCovariance", twist=twist, covariance=zero36.copy()
-            ),
-            initial_acceleration_with_covariance=new(
-                "geometry_msgs/msg/AccelWithCovariance", accel=accel, covariance=zero36.copy()
+            initial_twist_with_covariance=TwistCov(twist=twist, covariance=np.zeros(36)),
+            initial_acceleration_with_covariance=AccelCov(
+                accel=Accel(linear=vec(), angular=vec()), covariance=np.zeros(36)
             ),
             predicted_paths=paths,
         )
         length, width, height = data.size[i].tolist()
-        shape = new(
-            "autoware_perception_msgs/msg/Shape",
-            type=BOUNDING_BOX,
-            footprint=new("geometry_msgs/msg/Polygon", points=[]),
-            dimensions=vec(length, width, height),
+        shape = aw["Shape"](
+            type=BOUNDING_BOX, footprint=geo["Polygon"](points=[]), dimensions=vec(length, width, height)
         )
         objects.append(
-            new(
-                "autoware_perception_msgs/msg/PredictedObject",
-                object_id=new(
-                    "unique_identifier_msgs/msg/UUID",
-                    uuid=np.frombuffer(object_uuid(track_id), np.uint8).copy(),
-                ),
+            aw["PredictedObject"](
+                object_id=UUID(uuid=np.frombuffer(object_uuid(track_id), np.uint8).copy()),
                 existence_probability=1.0,
-                classification=[
-                    new(
-                        "autoware_perception_msgs/msg/ObjectClassification",
-                        label=int(data.labels[i]),
-                        probability=1.0,
-                    )
-                ],
+                classification=[aw["ObjectClassification"](label=int(data.labels[i]), probability=1.0)],
                 kinematics=kinematics,
                 shape=shape,
             )
         )
-    header = new(
-        "std_msgs/msg/Header",
-        stamp=new("builtin_interfaces/msg/Time", sec=sec, nanosec=nsec),
-        frame_id=frame_id,
+    header = new("std_msgs/msg/Header")(
+        stamp=new("builtin_interfaces/msg/Time")(sec=sec, nanosec=nsec), frame_id=frame_id
     )
-    return new(OBJECTS_TYPE, header=header, objects=objects)
+    return new(OBJECTS_TYPE)(header=header, objects=objects)
 
 
 def objects_message(
