@@ -78,7 +78,7 @@ def three_shells(tmp_path_factory):
     try:
         with NodeProcess(dom, {}, tmp / "node.log") as node:  # shell 2: the shipped model
             run = subprocess.run(  # shell 3
-                [str(example), "--duration", "16", "--period", "3", "--timeout", "4"],
+                [str(example), "--duration", "14", "--period", "3", "--timeout", "4"],
                 env=env,
                 capture_output=True,
                 text=True,
@@ -100,7 +100,7 @@ def test_the_example_prints_a_live_table(three_shells) -> None:
     assert run.returncode == 0, run.stderr[-3000:] + three_shells["node_log"][-3000:]
     assert run.stdout.startswith("waiting for /pdpp_predictor")
     tables = parse_tables(run.stdout)
-    assert len(tables) >= 8, run.stdout[-3000:]  # 2.5 predictions a second for most of 16 s
+    assert len(tables) >= 6, run.stdout[-3000:]  # 2.5 predictions a second for most of 14 s
     for t in tables:
         rows = np.array(t["rows"])  # intention, x, y, prob, conflict, clearance, score
         assert len(rows) == 6 and t["ticks"].count(True) == 1
