@@ -209,3 +209,26 @@ def test_background_build_predicts_eagerly_until_the_graph_is_ready(cache) -> No
     broken = GraphPredictor(model, max_agents=-1, directory=cache, background=True)  # cannot export
     assert not broken.wait(120.0) and broken.error
     assert_parity(first, broken.predict(batch, return_marginals=True))  # stays eager
+
+
+def test_one_sample_collate_equals_collate(sim_samples) -> None:
+    """The node's one-sample batch (``pipeline.collate_one``) is ``collate([sample])``, and
+    padded to the graph's sizes it is ``collate`` padded the same way."""
+    import dataclasses
+
+    from pdpp_ros.ros.pipeline import collate_one
+
+    for sample in sim_samples[:5] + synthetic_samples(3, seed=4):
+        want, got = collate([sample]), collate_one(sample)
+        for f in dataclasses.fields(SceneBatch):
+            a, b = getattr(want, f.name), getattr(got, f.name)
+            assert a.dtype == b.dtype and torch.equal(a, b), f.name
+        padded = collate_one(sample, (16, 96, 64))
+        assert padded.agent_mask.shape == (1, 16) and padded.map_soft.shape[1] == 96
+        assert (
+            int(padded.agent_mask.sum()) == sample.num_agents
+            and not padded.past_mask[0, sample.num_agents :].any()
+        )
+        wide = collate([sample], num_agents=16)
+        for name in ("past", "past_mask", "agent_mask", "agent_class", "agent_size", "agent_id"):
+            assert torch.equal(getattr(wide, name), getattr(padded, name)), name

@@ -294,6 +294,12 @@ class GraphPredictor:
             self._ready.set()
 
     @property
+    def input_sizes(self) -> tuple[int, int, int]:
+        """(agents, soft pieces, hard pieces) of the graph's inputs (smaller batches are padded)."""
+        data = self.model.config.data
+        return self.max_agents, data.max_soft_pieces, data.max_hard_pieces
+
+    @property
     def ready(self) -> bool:
         """The graph is built (or failed to build: see :attr:`error`)."""
         return self._ready.is_set()
@@ -324,8 +330,7 @@ class GraphPredictor:
     ) -> WhatIf:
         """:meth:`PDPP.predict`, on the graph unless ``intents`` / ``refine`` / too many agents."""
         n = int(batch.agent_mask.shape[1])
-        data = self.model.config.data
-        sizes = {"agents": self.max_agents, "soft": data.max_soft_pieces, "hard": data.max_hard_pieces}
+        sizes = dict(zip(("agents", "soft", "hard"), self.input_sizes, strict=True))
         fits = (
             n <= sizes["agents"]
             and batch.map_soft.shape[1] <= sizes["soft"]

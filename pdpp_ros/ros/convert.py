@@ -13,6 +13,7 @@ import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -151,11 +152,19 @@ def cloud_fields(msg: PointCloud2) -> dict[str, np.ndarray]:
     return {name: np.asarray(arr[name]) for name in names}
 
 
+@lru_cache(maxsize=64)
+def _cloud_layout(fields: tuple[tuple[str, str], ...]) -> tuple[np.dtype, tuple[tuple[str, int, int], ...]]:
+    """The packed dtype and (name, offset, datatype) of each field of a cloud layout, worked out
+    once per layout (every message still gets PointFields of its own: receivers may edit them)."""
+    dtype = np.dtype([(name, "<" + t) for name, t in fields])
+    return dtype, tuple((name, dtype.fields[name][1], _NP_TO_FIELD[t]) for name, t in fields)
+
+
 def make_cloud(
     stamp: Time | float, frame_id: str, fields: Sequence[tuple[str, str]], columns: Mapping
 ) -> PointCloud2:
     """A packed ``height = 1`` cloud; ``fields`` are ``(name, numpy type)``, ``columns[name]`` (N,)."""
-    dtype = np.dtype([(name, "<" + t) for name, t in fields])
+    dtype, point_fields = _cloud_layout(tuple(fields))
     n = len(columns[fields[0][0]]) if fields else 0
     arr = np.zeros(n, dtype=dtype)
     for name, _ in fields:
@@ -166,10 +175,7 @@ def make_cloud(
     msg.header = header(stamp, frame_id)
     msg.height = 1
     msg.width = n
-    msg.fields = [
-        PointField(name=name, offset=dtype.fields[name][1], datatype=_NP_TO_FIELD[t], count=1)
-        for name, t in fields
-    ]
+    msg.fields = [PointField(name=nm, offset=off, datatype=dt, count=1) for nm, off, dt in point_fields]
     msg.is_bigendian = False
     msg.point_step = dtype.itemsize
     msg.row_step = dtype.itemsize * n

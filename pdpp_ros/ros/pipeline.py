@@ -26,6 +26,7 @@ import torch
 from pdpp_ros import geometry
 from pdpp_ros.config import setting
 from pdpp_ros.evaluate.risk import IntentionRisk, Segments, hard_segments, prediction_risk
+from pdpp_ros.model.backend import GraphPredictor
 from pdpp_ros.ros.history import (
     EGO_LENGTH_M,
     EGO_WIDTH_M,
@@ -41,6 +42,7 @@ from pdpp_ros.schema import (
     DataConfig,
     MapPolylines,
     Sample,
+    SceneBatch,
     TiledMap,
     build_sample,
     collate,
@@ -84,6 +86,42 @@ class PipelineConfig:
         "per prediction.",
         1,
         10_000_000,
+    )
+
+
+def collate_one(sample: Sample, sizes: tuple[int, int, int] | None = None) -> SceneBatch:
+    """``collate([sample])`` without the general case's work (the node's one sample): every
+    array gains a batch axis (a view), padded only where ``sizes`` (agents, soft pieces, hard
+    pieces: the graph backend's input sizes) asks for more. Counterfactuals: ``collate``."""
+    if sample.cf_goals.shape[0]:
+        return collate([sample], None if sizes is None else sizes[0])
+    n = sample.num_agents
+    na, ps, ph = sizes or (n, sample.map_soft.shape[0], sample.map_hard.shape[0])
+
+    def pad(a: np.ndarray, length: int, fill=0) -> torch.Tensor:
+        if length > a.shape[0]:
+            a = np.concatenate([a, np.full((length - a.shape[0],) + a.shape[1:], fill, a.dtype)])
+        return torch.from_numpy(np.ascontiguousarray(a)[None])
+
+    tf = sample.future.shape[1]
+    return SceneBatch(
+        past=pad(sample.past, na),
+        past_mask=pad(sample.past_mask, na, False),
+        agent_mask=torch.from_numpy((np.arange(max(na, n)) < n)[None]),
+        future=pad(sample.future, na),
+        future_mask=pad(sample.future_mask, na, False),
+        agent_class=pad(sample.agent_class, na),
+        agent_size=pad(sample.agent_size, na),
+        agent_id=pad(sample.agent_id, na, -1),
+        map_soft=pad(sample.map_soft, ps),
+        map_soft_mask=pad(sample.map_soft_mask, ps, False),
+        map_hard=pad(sample.map_hard, ph),
+        map_hard_mask=pad(sample.map_hard_mask, ph, False),
+        origin=torch.from_numpy(np.asarray(sample.origin)[None].copy()),
+        cf_goals=torch.zeros(1, 0, 2),
+        cf_future=torch.zeros(1, 0, max(na, n), tf, 3),
+        cf_future_mask=torch.zeros(1, 0, max(na, n), tf, dtype=torch.bool),
+        cf_valid=torch.zeros(1, 0, dtype=torch.bool),
     )
 
 
@@ -362,12 +400,15 @@ class Pipeline:
             raise RuntimeError("no model loaded")
         cfg = self.config
         sample = self.sample(snap)
-        batch = collate([sample])
         intents = None
         if endpoints_world is not None:
             local = geometry.to_local(np.asarray(endpoints_world, np.float64).reshape(-1, 2), sample.origin)
             intents = torch.as_tensor(local[None], dtype=torch.float32)
         refine = bool(cfg.refine and getattr(model, "denoiser", None) is not None)
+        # The graph backend takes its fixed input sizes: padded here, once, in numpy (queries
+        # and refine run eager, on the unpadded batch).
+        graph = isinstance(model, GraphPredictor) and intents is None and not refine
+        batch = collate_one(sample, model.input_sizes if graph else None)
         t0 = time.perf_counter()
         out = model.predict(batch, intents=intents, refine=refine).numpy()
         model_ms = (time.perf_counter() - t0) * 1e3
