@@ -170,9 +170,10 @@ def test_samples_follow_the_data_protocol():
         assert 1 <= s.cf_goals.shape[0] <= 3
         assert s.num_agents <= cfg.max_agents
         assert s.agent_class[0] == AgentClass.CAR
-        # The ego's own future depends on its goal in most samples; its past never does.
-    moved = [np.abs(s.cf_future[:, 0, -1, :2] - s.future[0, -1, :2]).max() > 1.0 for s in samples]
-    assert np.mean(moved) > 0.3
+        # Every alternative goal moves the ego's endpoint at T_f by more than 1.5 m (METHOD.md,
+        # "Counterfactual supervision"); its past never changes.
+        shift = np.linalg.norm(s.cf_future[:, 0, -1, :2] - s.future[0, -1, :2], axis=-1)
+        assert (shift > SimConfig().cf_min_shift_m).all() and SimConfig().cf_min_shift_m >= 1.5
 
 
 def test_resimulating_the_factual_goal_reproduces_the_factual_future():
