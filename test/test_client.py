@@ -208,5 +208,11 @@ def test_unanswered_query_times_out(live) -> None:
         assert fut.result(timeout_s=0.0) is None  # still pending: not an error
         assert fired.wait(3.0) and fut.done() and fut.result().status == TIMEOUT
         assert not nobody._pending
+        # A callback that raises is logged, not thrown into the executor: it keeps spinning.
+        broken = nobody.query_async([[1.0, 2.0]], timeout_s=0.2)
+        broken.add_done_callback(lambda r: 1 / 0)
+        time.sleep(0.6)
+        assert broken.done() and planner.thread.is_alive()
+        check_answer(planner.client.query(live["ego"][None] + 5.0, timeout_s=8.0), live["ego"][None] + 5.0)
     finally:
         nobody.destroy()

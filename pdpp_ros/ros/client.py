@@ -127,7 +127,7 @@ class QueryFuture:
             if self._result is None:
                 self._callbacks.append(fn)
                 return
-        fn(self._result)
+        self._client._call(fn, self._result)
 
     def _resolve(self, result: QueryResult) -> list[Callable[[QueryResult], Any]]:
         """Set the result (caller holds the client's lock); returns the callbacks to run."""
@@ -281,7 +281,7 @@ class PredictorClient:
             self._updates += 1
             self._changed.notify_all()
         if self._on_update is not None:
-            self._on_update(update)
+            self._call(self._on_update, update)
 
     def _build_update(self, stamp_ns: int, got: dict[str, Any]) -> PlannerUpdate | None:
         if got["whatif"].width == 0:
@@ -330,7 +330,7 @@ class PredictorClient:
         with self._lock:
             callbacks = future._resolve(result)
         for fn in callbacks:
-            fn(result)
+            self._call(fn, result)
 
     def _expire(self, future: QueryFuture) -> None:
         """Resolve ``future`` as a timeout (no-op once it is resolved)."""
@@ -347,7 +347,17 @@ class PredictorClient:
             )
             callbacks = future._resolve(result)
         for fn in callbacks:
-            fn(future._result)
+            self._call(fn, future._result)
+
+    def _call(self, fn: Callable[[Any], Any], arg: Any) -> None:
+        """A user callback; an exception in it is logged, never thrown into the executor (which
+        would stop spinning, and every later query would only time out)."""
+        try:
+            fn(arg)
+        except Exception as exc:
+            self.node.get_logger().error(
+                f"PredictorClient: callback {fn!r} raised {type(exc).__name__}: {exc}"
+            )
 
     def _expire_overdue(self) -> None:
         now = time.monotonic()
