@@ -403,3 +403,109 @@ def test_rotation_and_frames_by_hand() -> None:
     # integer inputs are taken as floats
     assert geometry.to_world([[1, 0]], [0, 0, 0]).dtype == np.float64
     assert geometry.vectors_to_local([[1, 0]], 0).dtype == np.float64
+
+
+# -- contacts and near misses by hand (the boundary cases the random inputs rarely hit) ----------
+
+SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])  # counter-clockwise
+
+
+@pytest.mark.parametrize(
+    ("p1", "p2", "q1", "q2", "want"),
+    [
+        ((0, 0), (0, 1), (0, 0), (1, 0), True),  # L: corners meet at the origin
+        ((1, 0), (1, 1), (0, 0), (1, 0), True),  # L: at q's far end
+        ((0, 1), (0, 0), (1, 0), (0, 0), True),  # L, both reversed
+        ((1, 0), (1, 1), (0, 0), (2, 0), True),  # T: p's end inside q
+        ((0, 0), (2, 0), (1, 0), (1, 1), True),  # T: q's end inside p
+        ((0, 0), (0, 2), (0, 1), (1, 1), True),  # T on a vertical segment
+        ((0, 0), (1, 0), (1, 0), (2, 0), True),  # collinear, end to end
+        ((0, 0), (0, 1), (0, 1), (0, 2), True),  # collinear vertical, end to end
+        ((0, 0), (1, 0), (1.5, 0), (2, 0), False),  # collinear, 0.5 m apart
+        ((0, 0), (0, 1), (0, 1.5), (0, 2), False),  # collinear vertical, 0.5 m apart
+        ((1.5, 0), (2, 0), (0, 0), (1, 0), False),
+        ((0, 1.5), (0, 2), (0, 0), (0, 1), False),
+        ((0.5, 1), (0.5, -1), (0, 0), (1, 0), True),  # a crossing with cross products exactly +-1
+        ((0.5, -1), (0.5, 1), (0, 0), (1, 0), True),
+        ((0, 0), (0.1, 0), (0.05, 0.1), (0.05, -0.1), True),  # a small crossing (|cross| < 1)
+        ((0, 0), (0.1, 0), (0.05, -0.1), (0.05, 0.1), True),
+        ((0, 0), (1, 1), (0, 1), (1, 0), True),  # an X
+        ((0, 0), (1, 0), (0, 0.5), (1, 0.5), False),  # parallel, 0.5 m apart
+        ((0, 0), (1, 0), (2, 1), (2, -1), False),  # q's line crosses p's beyond its end
+    ],
+)
+def test_segments_intersect_by_hand(p1, p2, q1, q2, want) -> None:
+    a, b, c, d = (np.array(v, np.float64) for v in (p1, p2, q1, q2))
+    assert bool(geometry.segments_intersect(a, b, c, d)) is want
+    assert bool(geometry.segments_intersect(c, d, a, b)) is want
+    assert bool(geometry.segments_intersect(b, a, d, c)) is want
+
+
+def test_polygons_intersect_by_hand_and_batched() -> None:
+    shifted = [SQUARE + [dx, dy] for dx, dy in ((1.0, 0.0), (0.0, 1.0), (1.5, 0.0), (0.0, 1.5), (1.0, 1.0))]
+    want = [True, True, False, False, True]  # edge contact, edge contact, 0.5 m gaps, corner contact
+    for poly, w in zip(shifted, want, strict=True):
+        assert bool(geometry.polygons_intersect(SQUARE, poly)) is w
+        assert bool(geometry.polygons_intersect(poly, SQUARE)) is w
+    # a diamond 0.5 m from the square's corner, and one overlapping it
+    diamond = np.array([[0.0, -0.5], [0.5, 0.0], [0.0, 0.5], [-0.5, 0.0]])
+    assert not geometry.polygons_intersect(SQUARE, diamond + [1.9, 1.9])
+    assert geometry.polygons_intersect(SQUARE, diamond + [1.4, 0.5])
+    # broadcasting: a batch of polygons against one, and one against a batch
+    batch = np.stack(shifted)  # (5, 4, 2)
+    np.testing.assert_array_equal(geometry.polygons_intersect(batch, SQUARE), want)
+    np.testing.assert_array_equal(geometry.polygons_intersect(SQUARE, batch), want)
+    grid = geometry.polygons_intersect(batch[:, None], batch[None])  # (5, 5): every pair
+    assert grid.shape == (5, 5) and grid.diagonal().all()
+    assert grid[0, 2] and not grid[2, 3]  # touching at x = 2; (1.5, 0) vs (0, 1.5): apart
+
+
+def test_point_segment_distance_broadcasts_by_hand() -> None:
+    pts = np.array([[0.0, 1.0], [5.0, 0.0], [-3.0, 4.0], [1.0, -2.0]])
+    got = geometry.point_segment_distance(pts, np.array([0.0, 0.0]), np.array([2.0, 0.0]))
+    np.testing.assert_allclose(got, [1.0, 3.0, 5.0, 2.0])
+    # per-point segments
+    a = np.array([[0.0, 0.0], [0.0, 0.0]])
+    b = np.array([[0.0, 2.0], [3.0, 0.0]])
+    np.testing.assert_allclose(
+        geometry.point_segment_distance(np.array([[1.0, 1.0], [1.0, 1.0]]), a, b), [1, 1]
+    )
+    assert geometry.point_segment_distance(np.array([1.0, 1.0]), np.zeros(2), np.zeros(2)) == pytest.approx(
+        2**0.5
+    )
+
+
+def test_polygon_hits_polyline_edge_cases_by_hand() -> None:
+    line = np.array([[5.0, 5.0], [6.0, 5.0]])
+    assert not geometry.polygon_hits_polyline(SQUARE, line, mask=np.array([False, False]))  # all masked
+    assert not geometry.polygon_hits_polyline(SQUARE, np.zeros((0, 2)))
+    assert geometry.polygon_hits_polyline(SQUARE, np.array([[0.5, 0.5]]))  # one point inside
+    assert not geometry.polygon_hits_polyline(SQUARE, np.array([[1.5, 0.5]]))
+    # a single point exactly on an edge touches, for either orientation of the polygon
+    assert geometry.polygon_hits_polyline(SQUARE, np.array([[1.0, 0.5]]))
+    assert geometry.polygon_hits_polyline(SQUARE[::-1], np.array([[1.0, 0.5]]))
+    assert geometry.polygon_hits_polyline(SQUARE[::-1], np.array([[0.5, 0.5]]))
+    # masked points are dropped: the far point alone does not touch
+    two = np.array([[0.5, 0.5], [5.0, 5.0]])
+    assert not geometry.polygon_hits_polyline(SQUARE, two, mask=np.array([False, True]))
+    assert geometry.polygon_hits_polyline(SQUARE, two, mask=np.array([True, False]))
+
+
+def test_float32_inputs_are_computed_in_float64() -> None:
+    """Coordinates as float32 (as messages carry them) still give float64 results."""
+    f = np.float32
+    xy, yaw = np.array([630084.5, 4833438.25], f), f(0.3)
+    assert geometry.to_local(xy, np.array([630000.0, 4833400.0, 0.3], f)).dtype == np.float64
+    assert geometry.to_world(np.array([1.0, 2.0], f), np.array([1.0, 2.0, 0.3], f)).dtype == np.float64
+    assert geometry.vectors_to_local(np.array([1.0, 2.0], f), yaw).dtype == np.float64
+    corners = geometry.box_corners(xy, yaw, f(4.5), f(1.8))
+    assert corners.dtype == np.float64
+    np.testing.assert_allclose(corners.mean(0), xy.astype(np.float64), atol=1e-9)
+    pts = np.array([[0.0, 1.0]], f)
+    assert geometry.point_segment_distance(pts, np.zeros(2, f), np.array([2.0, 0.0], f)).dtype == np.float64
+    assert geometry.resample_polyline(np.array([[0, 0], [1, 0]], f), 0.5).dtype == np.float64
+    assert geometry.heading_from_motion(np.array([[0, 0], [1, 0]], f), f(0.1)).dtype == np.float64
+    assert geometry.polygon_hits_polyline(SQUARE.astype(f), np.array([[0.5, 0.5]], f))
+    assert geometry.polygons_intersect(SQUARE.astype(f), SQUARE.astype(f) + f(1.0))
+    seg = [np.array(v, f) for v in ((0, 0), (1, 0), (1, 0), (2, 0))]
+    assert geometry.segments_intersect(*seg)
