@@ -1,6 +1,7 @@
 """End-to-end latency of the running node against the model alone, on the same inputs.
 
-    .venv/bin/python benchmarks/node_latency.py [--model PATH] [--seconds 30] [--agents 16] [--out FILE.json]
+    .venv/bin/python benchmarks/node_latency.py [--model PATH] [--seconds 20] [--rounds 2]
+        [--backends torch,onnx] [--agents 16] [--out FILE.json]
 
 Starts ``pdpp-predictor`` as its own process (its own ROS domain), publishes tracks and ego
 odometry at 25 Hz with wall-clock stamps, and measures, in this process, the time from the
@@ -9,8 +10,11 @@ serialisation and DDS, both ways). Then it feeds the same inputs to the pipeline
 and times ``PDPP.predict`` alone on every triggered snapshot. Prints percentiles and the
 share of the end-to-end time spent outside the model. Last, the same feed goes to a
 do-nothing rclpy subscriber in another process (``--floor-seconds``): the stamp-to-callback
-time of one hop, the floor that rclpy and DDS put under any node. Goals (issue 5, 2-core CPU):
-p95 end-to-end <= 100 ms; outside the model <= 25 % of the model time.
+time of one hop, the floor that rclpy and DDS put under any node. Each backend (the node's
+``backend`` parameter: ``torch``, ``onnx``) runs ``--rounds`` times, alternating, and the
+in-process pipelines take turns on the same snapshots; the report puts them side by side with
+their ratios. Goals (issue 14, 2-core CPU): p95 end-to-end <= 25 ms; outside the model <= 25 %
+of the model time.
 
 Like the node tests this script talks to a real graph, so it imports rclpy (the package's
 code outside ``pdpp_ros/ros`` does not).
@@ -130,7 +134,14 @@ def bare_subscriber(domain: int, seconds: float, out: Path) -> None:
 
 
 def run_node_benchmark(
-    model: Path, seconds: float, agents: int, rate_hz: float, domain: int, log: Path, bare: bool = False
+    model: Path,
+    seconds: float,
+    agents: int,
+    rate_hz: float,
+    domain: int,
+    log: Path,
+    bare: bool = False,
+    backend: str = "onnx",
 ) -> dict:
     import rclpy
     from nav_msgs.msg import Odometry
@@ -148,7 +159,7 @@ def run_node_benchmark(
         cmd += ["--seconds", str(seconds + 4.0), "--domain", str(domain)]
     else:
         cmd = [str(Path(sys.executable).parent / "pdpp-predictor"), "--ros-args", "-p", f"model:={model}"]
-        cmd += ["-p", "diagnostics_period_s:=0.5", "-p", f"max_agents:={agents}"]
+        cmd += ["-p", "diagnostics_period_s:=0.5", "-p", f"max_agents:={agents}", "-p", f"backend:={backend}"]
     with open(log, "w", encoding="utf-8") as logf:
         proc = subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT)
     ctx = rclpy.Context()
@@ -197,7 +208,7 @@ def run_node_benchmark(
             raise RuntimeError(f"the node did not come up; see {log}")
         pub_map.publish(convert.map_to_markers(world_map, time.time(), "map"))
         t_start = time.time()
-        warm_until = t_start + 2.0  # the first predictions pay for lazy initialisation
+        warm_until = t_start + 3.0  # lazy initialisation; onnx: the graph read from its cache
         period = 1.0 / rate_hz
         k = 0
         while time.time() - t_start < seconds + 2.0:
@@ -256,46 +267,72 @@ def run_node_benchmark(
     }
 
 
-def model_only(model: Path, fed: list, world_map, agents: int, repeats: int) -> dict:
-    """The same inputs through the pipeline in-process: model time, and pipeline time without it."""
+def model_only(model: Path, fed: list, world_map, agents: int, repeats: int, backends: list[str]) -> dict:
+    """The same inputs through the pipeline in-process, one pipeline per backend taking turns on
+    every snapshot: model time, and the whole pipeline time (the model included)."""
     import torch
 
-    from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
-    from pdpp_ros.schema import collate
+    from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig, collate_one
 
     torch.set_num_threads(1)  # as the node (torch_threads = 1)
-    pipe = Pipeline.load(model, PipelineConfig(max_agents=agents))
-    pipe.set_map(world_map)
+    pipes = {b: Pipeline.load(model, PipelineConfig(max_agents=agents), backend=b) for b in backends}
+    feed = Pipeline(None, PipelineConfig(max_agents=agents))
+    feed.set_map(world_map)
+    for pipe in pipes.values():
+        pipe.set_map(world_map)
     snaps = []
     prep_ms: list[float] = []
     for stamp, rows, ego in fed:
         t0 = time.perf_counter()
-        pipe.update_tracks(stamp, rows)
-        snap = pipe.on_ego(stamp, ego)
+        feed.update_tracks(stamp, rows)
+        snap = feed.on_ego(stamp, ego)
         if snap is not None:
-            collate([pipe.sample(snap)])
+            collate_one(feed.sample(snap))
             prep_ms.append((time.perf_counter() - t0) * 1e3)
             snaps.append(snap)
     snaps = snaps[-repeats:]
-    batches = [collate([pipe.sample(s)]) for s in snaps]
-    for b in batches[:3]:
-        pipe.model.predict(b)  # warm-up
-    times = []
-    for b in batches:
-        t0 = time.perf_counter()
-        out = pipe.model.predict(b)
-        times.append((time.perf_counter() - t0) * 1e3)
-    total = []
-    for s in snaps:
-        t0 = time.perf_counter()
-        pipe.predict_snapshot(s)
-        total.append((time.perf_counter() - t0) * 1e3)
+    out: dict = {"prep_ms": prep_ms, "backends": {b: {"model_ms": [], "pipeline_ms": []} for b in backends}}
+    for s in snaps[:3]:
+        for pipe in pipes.values():
+            pipe.predict_snapshot(s)  # warm-up
+    for k, s in enumerate(snaps):
+        order = backends[k % len(backends) :] + backends[: k % len(backends)]
+        for b in order:
+            t0 = time.perf_counter()
+            pred = pipes[b].predict_snapshot(s)
+            out["backends"][b]["pipeline_ms"].append((time.perf_counter() - t0) * 1e3)
+            out["backends"][b]["model_ms"].append(pred.model_ms)
+    out["agents"] = int(pred.num_agents)
+    out["k_intent"] = int(pred.intent_xy.shape[0])
+    return out
+
+
+def _backend_report(runs: list[dict], alone: dict) -> dict:
+    """One backend's figures from its node runs and its in-process pipeline times."""
+    e2e = percentiles([x for r in runs for x in r["e2e_ms"]])
+    paired = percentiles([x for r in runs for x in r["outside_paired_ratio"]])
+    stages = [st for r in runs for st in r["node_stages"]]
     return {
-        "model_ms": times,
-        "pipeline_ms": total,
-        "prep_ms": prep_ms,
-        "agents": int(out.agent_mask.sum()),
-        "k_intent": int(out.intent_xy.shape[1]),
+        "predictions": sum(r["predictions"] for r in runs),
+        "triggers_replaced": sum(r["triggers_replaced"] for r in runs),
+        "end_to_end_ms": e2e,
+        "model_only_ms": percentiles(alone["model_ms"]),
+        "pipeline_ms": percentiles(alone["pipeline_ms"]),
+        "node_reported_model_ms": percentiles([x for r in runs for x in r["node_model_ms"]]),
+        "node_outside_model_ms": percentiles([x for r in runs for x in r["node_outside_ms"]]),
+        "node_outside_over_model": percentiles([x for r in runs for x in r["node_outside_ratio"]]),
+        **{
+            f"node_{k}": percentiles([st[k] for st in stages if k in st])
+            for k in ("input_age_ms", "wait_ms", "predict_ms", "publish_ms")
+        },
+        "outside_paired_ms": percentiles([x for r in runs for x in r["outside_paired_ms"]]),
+        "outside_paired_over_model": paired,
+        "goals": {
+            "p95_e2e_le_25ms": bool(e2e.get("n")) and e2e["p95"] <= 25.0,
+            # Judged per prediction (end-to-end minus that prediction's own model time): the
+            # machine is shared, so model times measured at another moment do not compare.
+            "outside_le_25pct_of_model": bool(paired.get("n")) and paired["p50"] <= 0.25,
+        },
     }
 
 
@@ -304,9 +341,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--model", help="checkpoint (default: the shipped model, else a random default-config one)"
     )
-    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--seconds", type=float, default=20.0, help="per node run")
     ap.add_argument("--agents", type=int, default=16, help="agents per prediction, ego included")
     ap.add_argument("--rate-hz", type=float, default=25.0, help="input rate (tracks and odometry)")
+    ap.add_argument("--backends", default="torch,onnx", help="the node's backend parameter, in turn")
+    ap.add_argument("--rounds", type=int, default=2, help="node runs per backend (alternating)")
     ap.add_argument("--domain", type=int, default=1 + os.getpid() % 100)
     ap.add_argument("--out", type=Path, help="write the figures as JSON here")
     ap.add_argument(
@@ -317,16 +356,30 @@ def main(argv: list[str] | None = None) -> int:
     if args.bare_subscriber:
         bare_subscriber(args.domain, args.seconds, args.bare_subscriber)
         return 0
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     with tempfile.TemporaryDirectory() as tmp:
         model, origin = resolve_model(args.model, Path(tmp))
-        node = run_node_benchmark(
-            model, args.seconds, args.agents, args.rate_hz, args.domain, Path(tmp) / "node.log"
-        )
-        if not node["e2e_ms"]:
-            print((Path(tmp) / "node.log").read_text(encoding="utf-8"), file=sys.stderr)
-            print("no predictions arrived", file=sys.stderr)
-            return 1
-        alone = model_only(model, node["fed"], node["map"], args.agents, repeats=len(node["e2e_ms"]))
+        if "onnx" in backends:  # the graph in its cache first: the node then only reads it
+            from pdpp_ros.model.backend import load_predictor
+
+            load_predictor(model, "onnx", max_agents=args.agents)
+        runs: dict[str, list[dict]] = {b: [] for b in backends}
+        loads = []
+        for r in range(args.rounds):
+            for b in backends if r % 2 == 0 else backends[::-1]:
+                log = Path(tmp) / f"node_{b}_{r}.log"
+                node = run_node_benchmark(
+                    model, args.seconds, args.agents, args.rate_hz, args.domain, log, backend=b
+                )
+                loads.append(os.getloadavg()[0])
+                if not node["e2e_ms"]:
+                    print(log.read_text(encoding="utf-8"), file=sys.stderr)
+                    print(f"no predictions arrived from the {b} node", file=sys.stderr)
+                    return 1
+                runs[b].append(node)
+        last = runs[backends[0]][-1]
+        repeats = min(len(r["e2e_ms"]) for rs in runs.values() for r in rs)
+        alone = model_only(model, last["fed"], last["map"], args.agents, repeats, backends)
         floor = (
             run_node_benchmark(
                 model, args.floor_seconds, args.agents, args.rate_hz, args.domain, Path(tmp) / "b.log", True
@@ -334,80 +387,77 @@ def main(argv: list[str] | None = None) -> int:
             if args.floor_seconds > 0
             else []
         )
-    e2e, mod = percentiles(node["e2e_ms"]), percentiles(alone["model_ms"])
-    node_mod = percentiles(node["node_model_ms"])
-    outside = e2e["p50"] - mod["p50"]
-    paired = percentiles(node["outside_paired_ratio"])
     report = {
         "model": str(model),
         "model_origin": origin,
         "agents": alone["agents"],
         "k_intent": alone["k_intent"],
-        "predictions": node["predictions"],
-        "triggers_replaced": node["triggers_replaced"],
         "cpu_count": os.cpu_count(),
-        "load_avg_1m": os.getloadavg()[0],
-        "end_to_end_ms": e2e,
-        "model_only_ms": mod,
-        "node_reported_model_ms": node_mod,
-        "node_outside_model_ms": percentiles(node["node_outside_ms"]),
-        "node_outside_over_model": percentiles(node["node_outside_ratio"]),
-        **{
-            f"node_{k}": percentiles([st[k] for st in node["node_stages"] if k in st])
-            for k in ("input_age_ms", "wait_ms", "predict_ms", "publish_ms")
-        },
+        "load_avg_1m": loads,
+        "seconds_per_run": args.seconds,
+        "rounds": args.rounds,
         "dds_floor_ms": percentiles(floor),
-        "pipeline_ms": percentiles(alone["pipeline_ms"]),
         "history_and_sample_ms": percentiles(alone["prep_ms"]),
-        "outside_model_ms_p50": outside,
-        "outside_over_model_p50": outside / mod["p50"],
-        "outside_paired_ms": percentiles(node["outside_paired_ms"]),
-        "outside_paired_over_model": paired,
-        "goals": {
-            "p95_e2e_le_100ms": e2e["p95"] <= 100.0,
-            # Judged per prediction (end-to-end minus that prediction's own model time): the
-            # machine is shared, so model times measured at another moment do not compare.
-            "outside_le_25pct_of_model": bool(paired.get("n")) and paired["p50"] <= 0.25,
-        },
+        "backends": {b: _backend_report(runs[b], alone["backends"][b]) for b in backends},
     }
     print(f"model: {model} ({origin}); {report['agents']} agents, K_intent = {report['k_intent']}")
-    print(f"machine: {os.cpu_count()} CPUs, 1-min load average {report['load_avg_1m']:.2f} (shared)")
-    print(f"{'':24s} {'n':>4s} {'p50':>8s} {'p90':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s}  (ms)")
-    for name, key in (
+    print(
+        f"machine: {os.cpu_count()} CPUs, 1-min load average after each run "
+        + ", ".join(f"{x:.2f}" for x in loads)
+        + f" (shared); {args.rounds} x {args.seconds:.0f} s per backend, alternating"
+    )
+    rows = (
         ("end-to-end (DDS)", "end_to_end_ms"),
         ("model only", "model_only_ms"),
         ("model, inside the node", "node_reported_model_ms"),
         ("node, outside the model", "node_outside_model_ms"),
         ("odometry stamp -> node", "node_input_age_ms"),
-        ("  same, bare subscriber", "dds_floor_ms"),
         ("  trigger -> inference", "node_wait_ms"),
         ("  snapshot + prediction", "node_predict_ms"),
         ("  build + publish", "node_publish_ms"),
         ("pipeline (in-process)", "pipeline_ms"),
-        ("history + sample + batch", "history_and_sample_ms"),
-    ):
-        p = report[key]
-        if p.get("n"):
-            cols = " ".join(f"{p[k]:8.2f}" for k in ("p50", "p90", "p95", "p99", "max"))
-            print(f"{name:24s} {p['n']:4d} {cols}")
-    print(
-        f"outside the model, per prediction (end-to-end minus its model time, n={paired.get('n', 0)}): "
-        + (
-            f"p50 {100 * paired['p50']:.0f}%, p90 {100 * paired['p90']:.0f}% of the model time"
-            if paired.get("n")
-            else "-"
-        )
     )
-    print(
-        f"(p50 end-to-end - p50 model-only, measured at different moments: {outside:.2f} ms); "
-        f"goals: p95 <= 100 ms {'met' if report['goals']['p95_e2e_le_100ms'] else 'NOT met'}, "
-        f"outside <= 25% {'met' if report['goals']['outside_le_25pct_of_model'] else 'NOT met'}"
-    )
-    r = report["node_outside_over_model"]
-    if r.get("n"):
+    print(f"{'':26s} {'n':>4s} {'p50':>8s} {'p90':>8s} {'p95':>8s} {'p99':>8s} {'max':>8s}  (ms)")
+    for b in backends:
+        rep = report["backends"][b]
+        print(f"backend {b}: {rep['predictions']} predictions, {rep['triggers_replaced']} triggers replaced")
+        for name, key in rows:
+            p = rep[key]
+            if p.get("n"):
+                cols = " ".join(f"{p[k]:8.2f}" for k in ("p50", "p90", "p95", "p99", "max"))
+                print(f"  {name:24s} {p['n']:4d} {cols}")
+        paired = rep["outside_paired_over_model"]
+        inside = rep["node_outside_over_model"]
+        if paired.get("n"):
+            print(
+                f"  outside the model per prediction (end-to-end minus its model time): "
+                f"p50 {100 * paired['p50']:.0f}%, p90 {100 * paired['p90']:.0f}% of the model time; "
+                f"inside the node (receipt -> publish minus the model): p50 {100 * inside['p50']:.0f}%"
+            )
+        g = rep["goals"]
         print(
-            f"inside the node, paired per prediction (receipt -> publish minus the model): "
-            f"p50 {100 * r['p50']:.0f}%, p90 {100 * r['p90']:.0f}% of the model time"
+            f"  goals: p95 end-to-end <= 25 ms {'met' if g['p95_e2e_le_25ms'] else 'NOT met'}, "
+            f"outside <= 25% of the model {'met' if g['outside_le_25pct_of_model'] else 'NOT met'}"
+        )
+    fl = report["dds_floor_ms"]
+    if fl.get("n"):
+        print(
+            f"rclpy + DDS floor of one hop (bare subscriber): p50 {fl['p50']:.2f} ms, p95 {fl['p95']:.2f} ms"
+        )
+    if len(backends) == 2:
+        a, b = (report["backends"][x] for x in backends)
+        ratios = {
+            f"{key}_{q}": b[key][q] / a[key][q]
+            for key in ("end_to_end_ms", "model_only_ms", "node_reported_model_ms", "pipeline_ms")
+            for q in ("p50", "p95")
+            if a[key].get("n") and b[key].get("n")
+        }
+        report["ratios"] = {"of": f"{backends[1]} / {backends[0]}", **ratios}
+        print(
+            f"{backends[1]} / {backends[0]}: end-to-end p50 {ratios['end_to_end_ms_p50']:.2f}, "
+            f"p95 {ratios['end_to_end_ms_p95']:.2f}; model in the node p50 "
+            f"{ratios['node_reported_model_ms_p50']:.2f}; in-process model p50 "
+            f"{ratios['model_only_ms_p50']:.2f}, pipeline p50 {ratios['pipeline_ms_p50']:.2f}"
         )
     if args.out:
         args.out.write_text(json.dumps(report, indent=2), encoding="utf-8")

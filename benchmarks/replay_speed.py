@@ -5,9 +5,13 @@ output messages the node would publish).
 The bag is written from a DLP scene in the data set's exact JSON layout (the real parking
 map when ``../shared/data/dlp`` is present, else a small synthetic one), 16 agents (the ego and
 15 others within 30 m), 25 Hz, 20 s. The model is the shipped one when it exists, else the
-paper-sized default configuration, randomly initialised (same cost). Goal: >= 20 predictions/s.
+paper-sized default configuration, randomly initialised (same cost). Each backend
+(``pdpp-replay --backend``: torch, onnx) runs ``--rounds`` times, alternating, side by side.
+Goals (issue 14): >= 100 predictions/s predictions only, >= 50/s with scoring and every output
+message built.
 
     .venv/bin/python benchmarks/replay_speed.py [--seconds 20] [--threads 1] [--model CKPT]
+        [--backends torch,onnx] [--rounds 2] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -69,7 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--model", type=Path, help="checkpoint (default: the shipped model, else a default-size one)"
     )
+    p.add_argument("--backends", default="torch,onnx", help="pdpp-replay --backend values, in turn")
+    p.add_argument("--rounds", type=int, default=2, help="runs per backend and kind (alternating)")
+    p.add_argument("--out", type=Path, help="write the figures as JSON here")
     args = p.parse_args(argv)
+
+    import json
+    import os
 
     import torch
 
@@ -80,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     from pdpp_ros.ros.pipeline import Pipeline, PipelineConfig
 
     torch.set_num_threads(args.threads)
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     tmp = Path(tempfile.mkdtemp(prefix="pdpp_replay_bench_"))
     try:
         root = scene(tmp / "dlp", args.seconds)
@@ -100,39 +111,96 @@ def main(argv: list[str] | None = None) -> int:
             label = str(model_path)
         inp = bags.read_input_bag(bag)
         config = PipelineConfig(ego_length=inp.ego_size[0], ego_width=inp.ego_size[1])
-        pipeline = Pipeline.load(model_path, config)
-        replay.run_offline(inp, pipeline, progress=False)  # warm-up (allocator, lazy inits)
-        # Without output messages: the node's own cost when nobody subscribes to the markers.
-        pipeline = Pipeline.load(model_path, config)
-        bare = replay.run_offline(inp, pipeline, progress=False)
-        pipeline = Pipeline.load(model_path, config)
-        run = replay.run_offline(inp, pipeline, progress=True, world_frame="map")  # outputs built too
-        agents = [p.num_agents for _, p in run.pairs]
         gt = replay_score.GroundTruth.from_input_bag(inp)
-        t0 = time.perf_counter()
-        scored = replay_score.scorable(run.pairs, gt, pipeline.data_config, pipeline.sample)
-        replay_score.summarise(scored, pipeline.data_config)
-        score_s = time.perf_counter() - t0
-        n = len(run.pairs)
-        rate = n / run.wall_s
-        outside = 1.0 - run.model_s / run.wall_s
+        models = {b: Pipeline.load(model_path, config, backend=b).model for b in backends}
+        for b in backends:  # warm-up (allocator, lazy inits)
+            replay.run_offline(inp, Pipeline(models[b], config), progress=False)
+        figures = {b: {"bare": [], "full": []} for b in backends}
+        loads = []
+        for r in range(args.rounds):
+            for b in backends if r % 2 == 0 else backends[::-1]:
+                # Predictions only (no output message built, no scoring): the model and the
+                # node's own work, as when nobody subscribes.
+                bare = replay.run_offline(inp, Pipeline(models[b], config), progress=False)
+                # Every output message built (markers included), then scored like pdpp-replay.
+                pipeline = Pipeline(models[b], config)
+                run = replay.run_offline(inp, pipeline, progress=False, world_frame="map")
+                t0 = time.perf_counter()
+                scored = replay_score.scorable(run.pairs, gt, pipeline.data_config, pipeline.sample)
+                replay_score.summarise(scored, pipeline.data_config)
+                score_s = time.perf_counter() - t0
+                loads.append(os.getloadavg()[0])
+                n, nb = len(run.pairs), len(bare.pairs)
+                figures[b]["bare"].append(
+                    {"rate": nb / bare.wall_s, "outside": 1 - bare.model_s / bare.wall_s, "n": nb}
+                )
+                figures[b]["full"].append(
+                    {
+                        "rate": n / (run.wall_s + score_s),
+                        "outside": 1 - run.model_s / run.wall_s,
+                        "model_ms": 1e3 * run.model_s / n,
+                        "messages_s": run.wall_s,
+                        "score_ms": 1e3 * score_s / n,
+                        "scored": len(scored),
+                        "n": n,
+                        "agents": [
+                            min(p.num_agents for _, p in run.pairs),
+                            max(p.num_agents for _, p in run.pairs),
+                        ],
+                    }
+                )
         print(f"model: {label}")
         print(
             f"torch threads: {args.threads}; bag: {args.seconds:.0f} s at 25 Hz, {len(inp.events)} messages"
         )
-        print(f"agents per prediction: min {min(agents)}, max {max(agents)}")
-        print(
-            f"replay: {n} predictions in {run.wall_s:.2f} s = {rate:.1f} predictions/s "
-            f"({1e3 * run.wall_s / n:.1f} ms each, {1e3 * run.model_s / n:.1f} ms in the model); "
-            f"{100 * outside:.1f}% of the time outside the model"
-        )
-        nb = len(bare.pairs)
-        print(
-            f"  without building output messages: {nb / bare.wall_s:.1f} predictions/s, "
-            f"{100 * (1 - bare.model_s / bare.wall_s):.1f}% of the time outside the model"
-        )
-        print(f"scoring (gt, top1, cv): {1e3 * score_s / n:.1f} ms per prediction, {len(scored)} scored")
-        print(f"goal >= 20 predictions/s with 16 agents: {'met' if rate >= 20 else 'NOT met'}")
+        print("1-min load average after each round: " + ", ".join(f"{x:.2f}" for x in loads))
+        report: dict = {"model": label, "load_avg_1m": loads, "backends": {}}
+        for b in backends:
+            bare = float(np.median([x["rate"] for x in figures[b]["bare"]]))
+            full = float(np.median([x["rate"] for x in figures[b]["full"]]))
+            f0 = figures[b]["full"][0]
+            rep = {
+                "predictions_per_s_bare": bare,
+                "predictions_per_s_full_scored": full,
+                "outside_model_bare": float(np.median([x["outside"] for x in figures[b]["bare"]])),
+                "model_ms": float(np.median([x["model_ms"] for x in figures[b]["full"]])),
+                "score_ms_per_prediction": float(np.median([x["score_ms"] for x in figures[b]["full"]])),
+                "runs": figures[b],
+                "goals": {"bare_ge_100_per_s": bare >= 100.0, "full_scored_ge_50_per_s": full >= 50.0},
+            }
+            report["backends"][b] = rep
+            print(
+                f"backend {b}: {f0['n']} predictions per run, agents {f0['agents'][0]}-{f0['agents'][1]}, "
+                f"{f0['scored']} scored; median of {args.rounds} runs:"
+            )
+            print(
+                f"  predictions only: {bare:.1f} predictions/s "
+                f"({100 * rep['outside_model_bare']:.0f}% of the time outside the model, "
+                f"{rep['model_ms']:.1f} ms in the model each)"
+            )
+            print(
+                f"  every output message built + scoring (gt, top1, cv; "
+                f"{rep['score_ms_per_prediction']:.1f} ms each): {full:.1f} predictions/s"
+            )
+            g = rep["goals"]
+            print(
+                f"  goals: >= 100/s predictions only {'met' if g['bare_ge_100_per_s'] else 'NOT met'}; "
+                f">= 50/s with outputs and scoring {'met' if g['full_scored_ge_50_per_s'] else 'NOT met'}"
+            )
+        if len(backends) == 2:
+            a, c = (report["backends"][x] for x in backends)
+            report["ratios"] = {
+                "of": f"{backends[1]} / {backends[0]}",
+                "bare": c["predictions_per_s_bare"] / a["predictions_per_s_bare"],
+                "full_scored": c["predictions_per_s_full_scored"] / a["predictions_per_s_full_scored"],
+            }
+            print(
+                f"{backends[1]} / {backends[0]} throughput: predictions only "
+                f"{report['ratios']['bare']:.2f}x, "
+                f"with outputs and scoring {report['ratios']['full_scored']:.2f}x"
+            )
+        if args.out:
+            args.out.write_text(json.dumps(report, indent=2), encoding="utf-8")
         return 0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
