@@ -509,3 +509,47 @@ def test_float32_inputs_are_computed_in_float64() -> None:
     assert geometry.polygons_intersect(SQUARE.astype(f), SQUARE.astype(f) + f(1.0))
     seg = [np.array(v, f) for v in ((0, 0), (1, 0), (1, 0), (2, 0))]
     assert geometry.segments_intersect(*seg)
+
+
+def test_map_tiles_cut_skip_and_pick_by_hand() -> None:
+    line4 = np.array([[0.0, 0.0], [4.0, 0.0]])  # 5 points at spacing 1
+    bad = [np.zeros((0, 2)), np.array([[np.nan, 0.0], [1.0, 0.0]]), np.zeros((2, 3)), np.zeros((2, 2, 2))]
+    tiles = geometry.MapTiles([*bad, line4], points_per_piece=3, spacing=1.0)  # bad ones first: skipped
+    assert tiles.valid.dtype == bool and tiles.points.shape == (2, 3, 2)
+    np.testing.assert_allclose(tiles.points[:, :, 0], [[0, 1, 2], [2, 3, 4]])  # pieces share an end
+    # 4 points: the second piece is short (its last point invalid)
+    short = geometry.MapTiles([np.array([[0.0, 0.0], [3.0, 0.0]])], points_per_piece=3, spacing=1.0)
+    np.testing.assert_array_equal(short.valid, [[True, True, True], [True, True, False]])
+    # a single point is one piece of one point
+    dot = geometry.MapTiles([np.array([[1.0, 1.0]])], points_per_piece=2, spacing=1.0)
+    np.testing.assert_array_equal(dot.valid, [[True, False]])
+    # tile: pieces within the radius (inclusive), nearest first, in the origin's frame
+    one = geometry.MapTiles([np.array([[-5.0, 2.0], [5.0, 2.0]])], points_per_piece=11, spacing=1.0)
+    pieces, mask = one.tile(np.array([0.0, 0.0, 0.0]), radius=2.0, max_pieces=2)
+    assert mask[0].all() and not mask[1].any()  # its closest point (0, 2) is exactly at 2 m
+    np.testing.assert_allclose(pieces[0, 5], [0.0, 2.0])
+    pieces, mask = one.tile(np.array([0.0, 0.0, math.pi / 2]), radius=2.0, max_pieces=1)
+    np.testing.assert_allclose(pieces[0, 5], [2.0, 0.0], atol=1e-6)  # (0, 2) ahead when facing +y
+    assert not one.tile(np.array([0.0, 0.0, 0.0]), radius=1.99, max_pieces=1)[1].any()
+
+
+@pytest.mark.parametrize(
+    ("line", "origin", "radius", "pieces"),
+    [
+        ([[-5.0, 2.0], [5.0, 2.0]], (0.0, 0.0), 2.0, 1),  # exactly at the radius: kept
+        ([[-5.0, 0.0], [5.0, 0.0]], (0.0, 0.0), 1.0, 1),  # through the origin, small radius
+        ([[-5.0, 0.4], [5.0, 0.4]], (0.0, 0.0), 0.5, 1),  # 0.4 m away, radius under 1 m
+        ([[-5.0, 2.5], [5.0, 2.5]], (0.0, 0.0), 2.0, 0),  # 0.5 m beyond the radius
+    ],
+)
+def test_tile_polylines_quick_reject_keeps_what_is_within_reach(line, origin, radius, pieces) -> None:
+    bad = [np.zeros((0, 2)), np.array([[np.inf, 0.0], [1.0, 0.0]]), np.zeros((3, 3))]
+    _, mask = geometry.tile_polylines(
+        [*bad, np.array(line)],
+        np.array([*origin, 0.0]),
+        radius,
+        max_pieces=4,
+        points_per_piece=11,
+        spacing=1.0,
+    )
+    assert int(mask.any(-1).sum()) == pieces
