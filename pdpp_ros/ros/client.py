@@ -169,7 +169,6 @@ class PredictorClient:
         self._pending: dict[int, QueryFuture] = {}
         self._answers: dict[int, dict[str, Any]] = {}  # stamp ns -> key -> msg of a pending query
         self._last_stamp_ns = 0
-        self._dt: float | None = None
         group = callback_group or ReentrantCallbackGroup()
         self._topics = {k: outputs.BY_KEY[k].live_topic(self.namespace) for k in UPDATE_KEYS + QUERY_KEYS}
         self._subs = [
@@ -287,7 +286,6 @@ class PredictorClient:
         if got["whatif"].width == 0:
             return None
         pred = outputs.prediction_from_messages(got["whatif"], intentions=got["intentions"])
-        self._dt = pred.dt
         risk = outputs.risk_from_message(got["intention_risk"]) if "intention_risk" in got else None
         return PlannerUpdate(stamp_ns * 1e-9, pred, risk, time.monotonic(), stamp_ns)
 
