@@ -83,9 +83,10 @@ def test_parity_on_simulated_snapshots(sim_samples, cache, tmp_path) -> None:
             out = graph.predict(batch, return_marginals=True)
             assert_parity(eager, out)
             worst[name] = max(worst.get(name, 0.0), float((eager.scenes - out.scenes).abs().max()))
-        # a batch of several snapshots (pdpp-eval's case): the batch axis is free
+        # a batch of several snapshots (pdpp-eval's case): a graph of its own batch size
         big = collate(sim_samples[:5])
         assert_parity(model.predict(big, return_marginals=True), graph.predict(big, return_marginals=True))
+        assert set(graph.cache_paths) == {1, 5}
         assert graph.graph_calls == len(sim_samples) + 1 and graph.eager_calls == 0
     print("max abs scene difference per model:", worst)
 
@@ -199,7 +200,7 @@ def test_pipeline_backends_agree(tiny_model_path, cache) -> None:
 
 def test_background_build_predicts_eagerly_until_the_graph_is_ready(cache) -> None:
     model = tiny_model(6)
-    batch = collate(synthetic_samples(2, seed=3))
+    batch = collate(synthetic_samples(1, seed=3))  # the node's batch size
     graph = GraphPredictor(model, max_agents=8, directory=cache, background=True)
     first = graph.predict(batch, return_marginals=True)  # eager or graph, whichever is there
     assert graph.wait(120.0) and graph.ready and not graph.error

@@ -8,12 +8,13 @@ onnxruntime runs the same graph with a fraction of it.
 The graph is :meth:`PDPP.whatif` (encoder, Stage 1 tokens, Stage 2 predictor, loop-free beam
 search, selector, ranking) traced from the model object itself at start-up, so whatever
 network a checkpoint holds is what gets exported: nothing here restates the architecture.
-It is traced at a fixed agent count (``max_agents``) and map-piece counts (the config's
-``max_soft_pieces`` / ``max_hard_pieces``): scenes with fewer are padded, and the masks keep
-padding out of every result (tested); the batch axis is free. Export
-details: stable ``argsort`` maps to ONNX ``TopK`` (whose ties keep index order, as a stable
-sort does), and the transformer fast path is off while tracing (its fused kernel has no ONNX
-form).
+It is traced at fixed sizes: the batch size (one graph per size met, the node's is 1), the
+agent count (``max_agents``) and the map-piece counts (the config's ``max_soft_pieces`` /
+``max_hard_pieces``); scenes with fewer agents or pieces are padded, and the masks keep padding
+out of every result (tested). Fixed shapes let the exporter fold every shape computation away
+(a free batch axis costs ~15 % more per call). Export details: stable ``argsort`` maps to
+ONNX ``TopK`` (whose ties keep index order, as a stable sort does), and the transformer fast
+path is off while tracing (its fused kernel has no ONNX form).
 
 The exported file is cached under :func:`cache_dir` keyed by a hash of the checkpoint's
 weights and config (:func:`model_key`), of the model's source files and of the export shape,
@@ -162,13 +163,12 @@ def example_batch(model: PDPP, max_agents: int, batch_size: int = 1) -> SceneBat
     )
 
 
-def export_onnx(model: PDPP, max_agents: int) -> bytes:
-    """The ONNX graph of ``model.whatif`` at ``max_agents`` agents and the config's map-piece
-    counts (the batch axis free)."""
-    template = example_batch(model, max_agents)
+def export_onnx(model: PDPP, max_agents: int, batch_size: int = 1) -> bytes:
+    """The ONNX graph of ``model.whatif`` for ``batch_size`` samples of ``max_agents`` agents
+    and the config's map-piece counts."""
+    template = example_batch(model, max_agents, batch_size)
     graph = _Graph(model, template)
     args = tuple(getattr(template, name) for name in INPUTS)
-    dynamic = {name: {0: "batch"} for name in INPUTS}  # attention reshapes fix the other axes
     buf = io.BytesIO()
     was_training = model.training
     model.eval()
@@ -186,7 +186,6 @@ def export_onnx(model: PDPP, max_agents: int) -> bytes:
                     dynamo=False,
                     input_names=list(INPUTS),
                     output_names=list(OUTPUTS),
-                    dynamic_axes=dynamic,
                     opset_version=OPSET,
                     do_constant_folding=True,
                 )
@@ -198,7 +197,9 @@ def export_onnx(model: PDPP, max_agents: int) -> bytes:
     return buf.getvalue()
 
 
-def cached_onnx(model: PDPP, max_agents: int, directory: Path | None = None) -> tuple[bytes, Path | None]:
+def cached_onnx(
+    model: PDPP, max_agents: int, directory: Path | None = None, batch_size: int = 1
+) -> tuple[bytes, Path | None]:
     """(graph bytes, the cache file or ``None`` when it could not be written)."""
     import onnxruntime
 
@@ -208,6 +209,7 @@ def cached_onnx(model: PDPP, max_agents: int, directory: Path | None = None) -> 
                 model_key(model),
                 _source_hash(),
                 str(max_agents),
+                str(batch_size),
                 str(OPSET),
                 torch.__version__,
                 onnxruntime.__version__,
@@ -215,13 +217,13 @@ def cached_onnx(model: PDPP, max_agents: int, directory: Path | None = None) -> 
         ).encode()
     ).hexdigest()[:24]
     directory = cache_dir() if directory is None else Path(directory)
-    path = directory / f"pdpp-n{max_agents}-{key}.onnx"  # by content: any file name shares it
+    path = directory / f"pdpp-b{batch_size}-n{max_agents}-{key}.onnx"  # by content, not file name
     if path.is_file():
         try:
             return path.read_bytes(), path
         except OSError:
             pass
-    data = export_onnx(model, max_agents)
+    data = export_onnx(model, max_agents, batch_size)
     try:
         directory.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
@@ -239,11 +241,11 @@ class GraphPredictor:
 
     Drop-in for the model where callers use ``predict``, ``config``, ``denoiser`` and
     ``meta``; ``model`` is the eager model behind it (queries, ``refine``, oversized batches).
-    ``threads``: onnxruntime intra-op threads (default: torch's current setting).
-    ``background``: build the graph (export or cache read) in a thread and predict eagerly
-    until it is ready (the node: start-up and a parameter change stay instant);
-    :meth:`wait` blocks until it is. A failed build leaves the predictor eager, the reason in
-    :attr:`error`.
+    ``threads``: onnxruntime intra-op threads (default: torch's current setting). One graph
+    per batch size, built on first use (the batch size 1 at once); ``background``: build them
+    (export or cache read) in a thread and predict eagerly until they are ready (the node:
+    start-up and a parameter change stay instant); :meth:`wait` blocks until the first one
+    is. A failed build leaves that batch size eager, the reason in :attr:`error`.
     """
 
     backend = "onnx"
@@ -259,23 +261,37 @@ class GraphPredictor:
         self.model = model.eval()
         self.max_agents = int(max_agents or model.config.data.max_agents)
         self.threads = int(threads or torch.get_num_threads())
-        self.cache_path: Path | None = None
-        self.session = None
+        self.directory = directory
+        self.background = background
+        self.cache_paths: dict[int, Path | None] = {}
         self.error = ""
         self.graph_calls = 0
         self.eager_calls = 0
+        self._sessions: dict[int, object] = {}
+        self._failed: set[int] = set()
+        self._building: set[int] = set()
         self._inputs: list[str] = []
+        self._lock = threading.Lock()
         self._ready = threading.Event()
-        if background:
-            threading.Thread(target=self._build, args=(directory,), name="pdpp_graph", daemon=True).start()
-        else:
-            self._build(directory, raise_errors=True)
+        self._start(1)
 
-    def _build(self, directory: Path | None, raise_errors: bool = False) -> None:
+    def _start(self, batch_size: int) -> None:
+        with self._lock:
+            if batch_size in self._building or batch_size in self._sessions or batch_size in self._failed:
+                return
+            self._building.add(batch_size)
+        if self.background:
+            # Not a daemon: an export cut off at interpreter exit aborts the process; exiting
+            # waits for it instead (a cache read is ~0.3 s, a first export a few seconds).
+            threading.Thread(target=self._build, args=(batch_size,), name="pdpp_graph").start()
+        else:
+            self._build(batch_size, raise_errors=True)
+
+    def _build(self, batch_size: int, raise_errors: bool = False) -> None:
         import onnxruntime
 
         try:
-            data, self.cache_path = cached_onnx(self.model, self.max_agents, directory)
+            data, path = cached_onnx(self.model, self.max_agents, self.directory, batch_size)
             opts = onnxruntime.SessionOptions()
             opts.intra_op_num_threads = self.threads
             opts.inter_op_num_threads = 1
@@ -285,13 +301,28 @@ class GraphPredictor:
             opts.log_severity_level = 3
             session = onnxruntime.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
             self._inputs = [i.name for i in session.get_inputs()]  # unused inputs are pruned
-            self.session = session
+            self.cache_paths[batch_size] = path
+            self._sessions[batch_size] = session
         except Exception as exc:
             self.error = f"{type(exc).__name__}: {exc}"
+            self._failed.add(batch_size)
             if raise_errors:
                 raise
         finally:
-            self._ready.set()
+            with self._lock:
+                self._building.discard(batch_size)
+            if batch_size == 1:
+                self._ready.set()
+
+    @property
+    def cache_path(self) -> Path | None:
+        """The cache file of the batch-size-1 graph (``None``: built in memory, or not yet)."""
+        return self.cache_paths.get(1)
+
+    @property
+    def session(self):
+        """The batch-size-1 onnxruntime session (``None`` until built)."""
+        return self._sessions.get(1)
 
     @property
     def input_sizes(self) -> tuple[int, int, int]:
@@ -301,13 +332,13 @@ class GraphPredictor:
 
     @property
     def ready(self) -> bool:
-        """The graph is built (or failed to build: see :attr:`error`)."""
+        """The batch-size-1 graph is built (or failed to build: see :attr:`error`)."""
         return self._ready.is_set()
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Block until the graph is built; ``True`` when it runs predictions."""
+        """Block until the batch-size-1 graph is built; ``True`` when it runs predictions."""
         self._ready.wait(timeout)
-        return self.session is not None
+        return 1 in self._sessions
 
     @property
     def config(self):
@@ -336,8 +367,14 @@ class GraphPredictor:
             and batch.map_soft.shape[1] <= sizes["soft"]
             and batch.map_hard.shape[1] <= sizes["hard"]
         )
-        session = self.session
-        if intents is not None or refine or not fits or session is None:
+        session = None
+        if intents is None and not refine and fits:
+            b = batch.batch_size
+            session = self._sessions.get(b)
+            if session is None and b not in self._failed:
+                self._start(b)  # at once, or in the background (eager meanwhile)
+                session = self._sessions.get(b)
+        if session is None:
             self.eager_calls += 1
             return self.model.predict(
                 batch, intents=intents, refine=refine, return_marginals=return_marginals
