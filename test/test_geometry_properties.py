@@ -432,6 +432,8 @@ SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])  # counter-c
         ((0, 0), (1, 1), (0, 1), (1, 0), True),  # an X
         ((0, 0), (1, 0), (0, 0.5), (1, 0.5), False),  # parallel, 0.5 m apart
         ((0, 0), (1, 0), (2, 1), (2, -1), False),  # q's line crosses p's beyond its end
+        ((0, 5), (1, 5), (-2, 5), (-1, 5), False),  # collinear at y = 5, 1 m apart
+        ((5, 0), (5, 1), (5, -2), (5, -1), False),  # collinear at x = 5, 1 m apart
     ],
 )
 def test_segments_intersect_by_hand(p1, p2, q1, q2, want) -> None:
@@ -458,6 +460,19 @@ def test_polygons_intersect_by_hand_and_batched() -> None:
     grid = geometry.polygons_intersect(batch[:, None], batch[None])  # (5, 5): every pair
     assert grid.shape == (5, 5) and grid.diagonal().all()
     assert grid[0, 2] and not grid[2, 3]  # touching at x = 2; (1.5, 0) vs (0, 1.5): apart
+
+
+def test_triangles_apart_across_a_slanted_edge() -> None:
+    """Triangles have no parallel edges: the one separating axis is seen from one side only."""
+    tri = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    beyond = np.array([[1.0, 1.0], [2.0, 1.0], [1.0, 2.0]])  # 0.71 m past the hypotenuse
+    assert not geometry.polygons_intersect(tri, beyond)
+    assert not geometry.polygons_intersect(beyond, tri)
+    touching = beyond - 0.5  # its corner (0.5, 0.5) on the hypotenuse
+    assert geometry.polygons_intersect(tri, touching) and geometry.polygons_intersect(touching, tri)
+    both = np.stack([beyond, touching])
+    np.testing.assert_array_equal(geometry.polygons_intersect(tri, both), [False, True])
+    np.testing.assert_array_equal(geometry.polygons_intersect(both, tri), [False, True])
 
 
 def test_point_segment_distance_broadcasts_by_hand() -> None:
@@ -489,6 +504,8 @@ def test_polygon_hits_polyline_edge_cases_by_hand() -> None:
     two = np.array([[0.5, 0.5], [5.0, 5.0]])
     assert not geometry.polygon_hits_polyline(SQUARE, two, mask=np.array([False, True]))
     assert geometry.polygon_hits_polyline(SQUARE, two, mask=np.array([True, False]))
+    assert not geometry.polygon_hits_polyline(SQUARE, two, mask=[0, 1])  # 0/1 taken as False/True
+    assert geometry.polygon_hits_polyline(SQUARE, two, mask=[1, 0])
 
 
 def test_float32_inputs_are_computed_in_float64() -> None:
