@@ -341,6 +341,24 @@ def test_finding5_replay_final_names_and_strict_json_when_nothing_is_scored(cli_
     assert sorted(p.name for p in out2.iterdir()) == ["metadata.yaml", "short_out.mcap"]
 
 
+def test_a_map_whose_hard_lines_are_all_far_away_still_predicts(tiny_model_path) -> None:
+    """Found by the fuzz suite: with every hard segment beyond the risk horizon of the ego's
+    paths, the intention risk reduced an empty array and every prediction failed."""
+    from pdpp_ros.ros.pipeline import Pipeline
+    from pdpp_ros.schema import MapPolylines
+
+    _, frames = straight_stream(seconds=4.0, seed=3)
+    pipe = Pipeline.load(tiny_model_path)
+    pipe.set_map(MapPolylines(hard=[np.array([[500.0, 500.0], [520.0, 500.0]])]))
+    for f in frames:
+        pipe.update_tracks(f.stamp, f.others())
+        pipe.update_ego(f.stamp, f.ego_state())
+    pred = pipe.predict()
+    assert pred is not None and np.isfinite(pred.scenes).all()
+    query = pipe.query(None, np.array([[20.0, 1.0]]))
+    assert query is not None and np.isfinite(query.scenes).all()
+
+
 # ------------------------------------------------------------------------------------------
 # Units: the range checks
 

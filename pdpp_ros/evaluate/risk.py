@@ -228,7 +228,8 @@ def _near_segments(
         corners = np.stack(
             [lo, np.stack([lo[:, 0], hi[:, 1]], -1), hi, np.stack([hi[:, 0], lo[:, 1]], -1)], 1
         )
-        reach = segment_distance(corners[:, :, None], a[None, None], b[None, None]).max(1).min(-1)
+        dist = segment_distance(corners[:, :, None], a[None, None], b[None, None]).max(1)
+        reach = dist.min(-1, initial=np.inf)  # no segment left (Q = 0): an empty (G, 0) answer
         gap = np.maximum(np.maximum(lo[:, None] - np.maximum(a, b), np.minimum(a, b) - hi[:, None]), 0.0)
         return np.hypot(gap[..., 0], gap[..., 1]) - bound <= np.minimum(reach, horizon)[:, None] + 1e-9
 
