@@ -9,10 +9,10 @@ they arrive unrounded), huge maps (10^5 points in one marker, thousands of marke
 the piece cap, random namespaces / types / actions), huge queries (10,000 poses, extreme
 endpoints) and bad stamps (negative, nanosec >= 1e9, far future, jumps back).
 
-Afterwards: the node is alive; no callback needed its last-resort guard (every hostile input
-was turned away by a named check, not by an exception); a valid stream and a valid query are
-answered again; no output ever published held a non-finite value; the node's RSS stayed under
-its start-up size + ``RSS_BOUND_MB``.
+Afterwards: the node is alive; no callback needed its last-resort guard and no prediction
+failed (every hostile input was turned away by a named check, not by an exception); a valid
+stream and a valid query are answered again; no output ever published held a non-finite value;
+the node's RSS stayed under its start-up size + ``RSS_BOUND_MB``.
 """
 
 from __future__ import annotations
@@ -275,6 +275,7 @@ def test_fuzz_every_input_of_a_running_node(tmp_path) -> None:
             assert status is not None, SEED
             guarded = {k: v for k, v in status[1].items() if k.endswith("_callback_error")}
             assert not guarded, (SEED, guarded, node.log()[-3000:])
+            assert int(status[1].get("prediction_errors", 0)) == 0, (SEED, node.log()[-3000:])
             assert int(status[1]["inputs_rejected"]) > sent // 4, (SEED, status[1])
             assert_outputs_finite(g, SEED)
             assert rss_max < rss_start + RSS_BOUND_MB, (SEED, rss_start, rss_max)
