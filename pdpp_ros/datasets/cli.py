@@ -24,7 +24,8 @@ from tqdm import tqdm
 
 from pdpp_ros.datasets import dlp, ind
 from pdpp_ros.datasets.recording import DatasetError, Recording, SampleProtocol, Track
-from pdpp_ros.schema import DataConfig, Sample, write_shards
+from pdpp_ros.schema import DataConfig, Sample
+from pdpp_ros.shards import write_shards
 
 DEFAULT_IND_LOCATIONS = (1, 2)  # Bendplatz and Frankenburg, as in the paper
 

@@ -79,7 +79,7 @@ def eval_main(argv: list[str]) -> int:
     # Heavy imports only once the arguments are known to be sane.
     from pdpp_ros.model.backend import load_predictor
     from pdpp_ros.model.checkpoint import CheckpointError
-    from pdpp_ros.schema import ShardDataset, ShardError
+    from pdpp_ros.shards import ShardDataset, ShardError
 
     try:
         dataset = ShardDataset(args.data)
