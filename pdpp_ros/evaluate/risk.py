@@ -3,7 +3,7 @@
 For every intention ``i`` the model gives ``S`` joint scenes with probabilities ``p_is``. In a
 scene the ego (agent 0) *conflicts* when at some predicted step its oriented box overlaps
 another agent (a vehicle's box, or a pedestrian's disc) or a ``hard`` map segment, with the
-metrics' geometry (:mod:`pdpp_ros.evaluate.metrics`: the kinematic headings of v1.1 from
+metrics' geometry (:mod:`pdpp_ros.evaluate.overlap`: the kinematic headings of v1.1 from
 each agent's current pose, its box and disc sizes, SAT tests and tolerance), and with the
 world's hard polylines as they are (not the model's tiles, which stop at ``map_radius_m``).
 Only the ego's pairs count: two other agents overlapping each other is not the ego's risk.
@@ -31,8 +31,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pdpp_ros import geometry
-from pdpp_ros.evaluate import metrics
-from pdpp_ros.evaluate.metrics import MetricConfig
+from pdpp_ros.evaluate.overlap import (
+    MetricConfig,
+    agent_shapes,
+    disc_hits_box,
+    predicted_headings,
+    segment_hits_box,
+)
 
 # Row fields in CONTRACT.md order (x, y, z: the intention's endpoint; z = 0 in the plane).
 RISK_FIELDS = ("intention", "x", "y", "z", "prob", "conflict_prob", "min_clearance_m", "first_conflict_t")
@@ -176,7 +181,7 @@ def _agent_terms(
     if oped.any():
         pxy, radius = oxy[oped], ohl[oped]  # pedestrians: discs, hl = hw = radius
         bxy, byaw = exy[oped], eyaw[oped]
-        hit = metrics.disc_hits_box(pxy, radius, bxy, byaw, ehl, ehw)
+        hit = disc_hits_box(pxy, radius, bxy, byaw, ehl, ehw)
         d = np.maximum(point_box_distance(pxy, bxy, byaw, ehl, ehw) - radius, 0.0)
         overlap[oped], dist[oped] = hit, np.where(hit, 0.0, d)
     return overlap, dist
@@ -192,7 +197,7 @@ def _map_terms(
     """Overlap (C,) bool and distance (C,) of ego box ``kk`` with hard segment ``qq``."""
     xy, yaw, hl, hw = ego[0][kk], ego[1][kk], ego[2], ego[3]
     a, b = seg_a[qq], seg_b[qq]
-    hit = metrics.segment_hits_box(a, b, xy, yaw, hl, hw)
+    hit = segment_hits_box(a, b, xy, yaw, hl, hw)
     corners = _box_corners(xy, yaw, hl, hw)  # (C, 4, 2)
     d = np.minimum(
         np.minimum(point_box_distance(a, xy, yaw, hl, hw), point_box_distance(b, xy, yaw, hl, hw)),
@@ -329,10 +334,10 @@ def intention_risk(
     # Headings exactly as the metrics take them: from the motion, starting at the current pose.
     cur4 = np.concatenate([current[:, :2], np.cos(current[:, 2:3]), np.sin(current[:, 2:3])], -1)
     flat = scenes.reshape(1, n_int * n_scene, n_agent, n_step, 2)
-    headings = metrics.predicted_headings(flat, cur4[None], config.metrics.kappa_max)
+    headings = predicted_headings(flat, cur4[None], config.metrics.kappa_max)
     headings = headings.reshape(n_int, n_scene, n_agent, n_step)
     mask = np.ones((1, n_agent), bool)
-    _, ped, hl, hw, _ = metrics.agent_shapes(agent_class[None], agent_size[None], mask, config.metrics)
+    _, ped, hl, hw, _ = agent_shapes(agent_class[None], agent_size[None], mask, config.metrics)
     ped, hl, hw = ped[0], hl[0], hw[0]
 
     # K = I * S * T ego boxes; the M other agents at the same (intention, scene, step).
