@@ -233,3 +233,21 @@ def test_one_sample_collate_equals_collate(sim_samples) -> None:
         wide = collate([sample], num_agents=16)
         for name in ("past", "past_mask", "agent_mask", "agent_class", "agent_size", "agent_id"):
             assert torch.equal(getattr(wide, name), getattr(padded, name)), name
+
+
+def test_background_export_in_a_child_process(tmp_path) -> None:
+    """The node's way: ``load_predictor(..., background=True)`` exports in a child process
+    (python -m pdpp_ros.model.backend) into an empty cache, then runs the graph."""
+    path = save_tiny_model(tmp_path / "child.pt", seed=7)
+    os.environ["PDPP_CACHE_DIR"] = str(tmp_path / "cache")
+    try:
+        graph = load_predictor(path, "onnx", max_agents=8, background=True)
+        assert graph.wait(300.0), graph.error
+    finally:
+        del os.environ["PDPP_CACHE_DIR"]
+    assert graph.cache_path is not None and graph.cache_path.parent == tmp_path / "cache"
+    batch = collate(synthetic_samples(1, seed=8))
+    assert_parity(
+        graph.model.predict(batch, return_marginals=True), graph.predict(batch, return_marginals=True)
+    )
+    assert graph.graph_calls == 1

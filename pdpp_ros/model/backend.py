@@ -34,6 +34,8 @@ import dataclasses
 import hashlib
 import io
 import os
+import subprocess
+import sys
 import tempfile
 import threading
 import warnings
@@ -198,9 +200,15 @@ def export_onnx(model: PDPP, max_agents: int, batch_size: int = 1) -> bytes:
 
 
 def cached_onnx(
-    model: PDPP, max_agents: int, directory: Path | None = None, batch_size: int = 1
+    model: PDPP,
+    max_agents: int,
+    directory: Path | None = None,
+    batch_size: int = 1,
+    checkpoint: str | Path | None = None,
 ) -> tuple[bytes, Path | None]:
-    """(graph bytes, the cache file or ``None`` when it could not be written)."""
+    """(graph bytes, the cache file or ``None`` when it could not be written). With
+    ``checkpoint`` (the file ``model`` was loaded from) a missing graph is exported by a child
+    process (:func:`export_in_child`), so this process keeps its interpreter to itself."""
     import onnxruntime
 
     key = hashlib.sha256(
@@ -223,7 +231,10 @@ def cached_onnx(
             return path.read_bytes(), path
         except OSError:
             pass
-    data = export_onnx(model, max_agents, batch_size)
+    if checkpoint is not None:
+        data = export_in_child(checkpoint, max_agents, batch_size)
+    else:
+        data = export_onnx(model, max_agents, batch_size)
     try:
         directory.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
@@ -236,6 +247,32 @@ def cached_onnx(
         return data, None  # read-only cache: the graph lives in memory for this process
 
 
+def export_in_child(checkpoint: str | Path, max_agents: int, batch_size: int) -> bytes:
+    """:func:`export_onnx` of the checkpoint in a child process (one torch thread, lower CPU
+    priority): tracing is Python-heavy, and in the node's own process it would hold the GIL
+    the input callbacks need for seconds."""
+    with tempfile.TemporaryDirectory(prefix="pdpp_export_") as tmp:
+        out = Path(tmp) / "graph.onnx"
+        cmd = [sys.executable, "-m", "pdpp_ros.model.backend", str(checkpoint), str(max_agents)]
+        cmd += [str(batch_size), str(out)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        if proc.returncode != 0 or not out.is_file():
+            raise RuntimeError(f"graph export of {checkpoint} failed: {proc.stderr.strip()[-500:]}")
+        return out.read_bytes()
+
+
+def _export_main(argv: list[str]) -> int:
+    """``python -m pdpp_ros.model.backend CKPT MAX_AGENTS BATCH_SIZE OUT`` (for export_in_child)."""
+    checkpoint, max_agents, batch_size, out = argv
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    torch.set_num_threads(1)
+    Path(out).write_bytes(export_onnx(load_model(checkpoint), int(max_agents), int(batch_size)))
+    return 0
+
+
 class GraphPredictor:
     """A :class:`PDPP` whose :meth:`predict` runs the exported graph in onnxruntime.
 
@@ -244,8 +281,9 @@ class GraphPredictor:
     ``threads``: onnxruntime intra-op threads (default: torch's current setting). One graph
     per batch size, built on first use (the batch size 1 at once); ``background``: build them
     (export or cache read) in a thread and predict eagerly until they are ready (the node:
-    start-up and a parameter change stay instant); :meth:`wait` blocks until the first one
-    is. A failed build leaves that batch size eager, the reason in :attr:`error`.
+    start-up and a parameter change stay instant), the export itself in a child process when
+    ``checkpoint`` names the model's file; :meth:`wait` blocks until the first one is. A
+    failed build leaves that batch size eager, the reason in :attr:`error`.
     """
 
     backend = "onnx"
@@ -257,8 +295,10 @@ class GraphPredictor:
         threads: int | None = None,
         directory: Path | None = None,
         background: bool = False,
+        checkpoint: str | Path | None = None,
     ) -> None:
         self.model = model.eval()
+        self.checkpoint = checkpoint  # exported in a child process when building in the background
         self.max_agents = int(max_agents or model.config.data.max_agents)
         self.threads = int(threads or torch.get_num_threads())
         self.directory = directory
@@ -291,7 +331,8 @@ class GraphPredictor:
         import onnxruntime
 
         try:
-            data, path = cached_onnx(self.model, self.max_agents, self.directory, batch_size)
+            child = self.checkpoint if self.background else None
+            data, path = cached_onnx(self.model, self.max_agents, self.directory, batch_size, child)
             opts = onnxruntime.SessionOptions()
             opts.intra_op_num_threads = self.threads
             opts.inter_op_num_threads = 1
@@ -418,13 +459,16 @@ def make_predictor(
     max_agents: int | None = None,
     threads: int | None = None,
     background: bool = False,
+    checkpoint: str | Path | None = None,
 ) -> PDPP | GraphPredictor:
     """``model`` itself for ``torch``; a :class:`GraphPredictor` around it for ``onnx`` (CPU only:
-    a model on another device stays eager)."""
+    a model on another device stays eager). ``checkpoint``: the file ``model`` came from."""
     check_backend(backend)
     if backend == "torch" or next(model.parameters()).device.type != "cpu":
         return model
-    return GraphPredictor(model, max_agents=max_agents, threads=threads, background=background)
+    return GraphPredictor(
+        model, max_agents=max_agents, threads=threads, background=background, checkpoint=checkpoint
+    )
 
 
 def load_predictor(
@@ -437,4 +481,8 @@ def load_predictor(
 ) -> PDPP | GraphPredictor:
     """:func:`load_model` then :func:`make_predictor` (raises ``CheckpointError``, ``ValueError``)."""
     check_backend(backend)
-    return make_predictor(load_model(path, device=device), backend, max_agents, threads, background)
+    return make_predictor(load_model(path, device=device), backend, max_agents, threads, background, path)
+
+
+if __name__ == "__main__":
+    sys.exit(_export_main(sys.argv[1:]))
