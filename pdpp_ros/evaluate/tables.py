@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+from pdpp_ros.evaluate.whatif import WHATIF_KEYS
+
 ORACLE = ("minADE", "minFDE", "minMR", "minOR", "mAP", "mAP_hit")
 FINAL = ("fADE", "fFDE", "fMR", "fOR")
 TABLE_I_GROUPS = (("oracle (min over K_scene)", ORACLE), ("final (top scene)", FINAL))
@@ -261,22 +263,6 @@ def ladder_table(
     return format_table(rows, columns, style=style, first_header=first_header, digits=digits, sections=titles)
 
 
-WHATIF_COLUMNS = (
-    "pairs",
-    "reacting_pair_share",
-    "reacting_agent_share",
-    "RE",
-    "RE0",
-    "RE_ratio",
-    "SS",
-    "cos",
-    "cf_minADE_kcf",
-    "cf_minADE_kfac",
-    "cf_minADE_kcf_reacting",
-    "cf_minADE_kfac_reacting",
-)
-
-
 def whatif_table(
     rows: Mapping[str, Mapping[str, float]],
     style: str = "markdown",
@@ -290,14 +276,14 @@ def whatif_table(
     the non-ego minADE against the counterfactual future under k_cf and k_fac (all pairs, then
     pairs with a reacting agent)."""
     groups = [
-        ("data", WHATIF_COLUMNS[:3]),
-        ("reaction", WHATIF_COLUMNS[3:8]),
-        ("cf minADE, all pairs", WHATIF_COLUMNS[8:10]),
-        ("cf minADE, reacting pairs", WHATIF_COLUMNS[10:]),
+        ("data", WHATIF_KEYS[:3]),
+        ("reaction", WHATIF_KEYS[3:8]),
+        ("cf minADE, all pairs", WHATIF_KEYS[8:10]),
+        ("cf minADE, reacting pairs", WHATIF_KEYS[10:]),
     ]
     return format_table(
         named_rows(rows, ("pdpp",), names),
-        WHATIF_COLUMNS,
+        WHATIF_KEYS,
         style=style,
         groups=groups,
         digits=digits,
