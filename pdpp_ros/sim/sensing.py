@@ -214,6 +214,15 @@ def speed_targets(world: World, act: np.ndarray, obs: np.ndarray):
         # Beside a vehicle that stands (it may move again), stay where you are.
         hold = ~close & (_group_min(d, qi, n_act) < kin.step_aside_range_m)
         aside[hold] = st.lat[act][hold]
+        # Never step into a vehicle: where the sideways target comes within a body's reach of
+        # a box (now), stay where you are.
+        tx = a_x[qi] - a_hy[qi] * aside[qi]
+        ty = a_y[qi] + a_hx[qi] * aside[qi]
+        dx, dy = tx - ox[qj], ty - oy[qj]
+        ex = np.maximum(np.abs(dx * ohx[qj] + dy * ohy[qj]) - o_hl[qj], 0.0)
+        ey = np.maximum(np.abs(dy * ohx[qj] - dx * ohy[qj]) - o_hw[qj], 0.0)
+        blocked = _group_min(np.hypot(ex, ey), qi, n_act) < kin.ped_radius + kin.ped_margin
+        aside[blocked] = st.lat[act][blocked]
     return v_target, hard_room, aside
 
 

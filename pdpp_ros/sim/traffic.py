@@ -281,8 +281,7 @@ def _add_movers(t: _Traffic) -> None:
     for _ in range(n_movers):
         start = planner.random_lane(rng)
         here = lot.aisles[start.aisle].point(start.x)
-        others = [sp.path.xy[0] for sp in t.specs if sp.appear_at <= 0.0 and not sp.is_pedestrian]
-        if min((np.hypot(*(here - p)) for p in others), default=np.inf) < 12.0:
+        if not _clear_start(t, here):
             continue  # keep clear of the vehicles already there
         cls = t.vehicle_class()
         if rng.random() < 0.6 and cls == AgentClass.CAR:
@@ -296,6 +295,12 @@ def _add_movers(t: _Traffic) -> None:
         else:
             via = planner.random_lane(rng)
             t.add(cls, planner.to_exit(start, via=(via.aisle, via.x)), start_speed=2.0)
+
+
+def _clear_start(t: _Traffic, here: np.ndarray, gap: float = 12.0) -> bool:
+    """Whether ``here`` is ``gap`` metres from every vehicle present at t = 0 (its start)."""
+    others = [sp.path.xy[0] for sp in t.specs if sp.appear_at <= 0.0 and not sp.is_pedestrian]
+    return min((float(np.hypot(*(here - p))) for p in others), default=np.inf) >= gap
 
 
 def _add_arrivals(t: _Traffic, duration: float) -> None:
@@ -338,6 +343,8 @@ def _add_cyclists(t: _Traffic, duration: float) -> None:
         via = planner.random_lane(rng)
         appear = float(rng.uniform(0, duration * 0.7)) if start is planner.enter else 0.0
         path = planner.to_exit(start, via=(via.aisle, via.x))
+        if appear <= 0.0 and path is not None and not _clear_start(t, path.xy[0]):
+            continue  # like the vehicles already driving: not on top of one
         t.add(AgentClass.CYCLIST, path, appear=appear, start_speed=2.0)
 
 
