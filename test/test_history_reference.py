@@ -223,3 +223,14 @@ def test_sanitize_tracks_drops_and_counts_each_reason(field, value, reason) -> N
     assert kept.classes.tolist() == [1, 0]
     clean, none = sanitize_tracks(_rows([4, 5], [[0.0, 0.0], [1.0, 1.0]], classes=[0, 4]), ego_id=0)
     assert not none and clean.ids.tolist() == [4, 5]
+
+
+def test_ego_steps_counts_the_valid_ego_grid_steps() -> None:
+    hist = TrackHistory(HistoryConfig())
+    assert hist.ego_steps(10.0) == 0
+    for t in (10.0, 10.4, 10.8):
+        hist.add_ego(t, EgoState(t, 0.0, 0.0, 1.0, 0.0))
+    assert hist.ego_steps(10.8) == 3  # 10.0, 10.4, 10.8; 9.6 is before the first
+    assert hist.ego_steps(11.2) == 4  # 11.2 is 0.4 s after the last one: held (hold_s 0.5)
+    assert hist.ego_steps(11.4) == 3  # 0.6 s after: not held; 11.0 held, 10.6, 10.2 interpolated
+    assert hist.ego_steps(11.0) == 3  # 11.0 held, 10.6, 10.2 interpolated; 9.8 before the first
