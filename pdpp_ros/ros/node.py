@@ -15,7 +15,6 @@ inference 5-10x slower on a 2-core machine (``benchmarks/node_latency.py``, issu
 
 from __future__ import annotations
 
-import functools
 import signal
 import sys
 import threading
@@ -38,25 +37,12 @@ from visualization_msgs.msg import MarkerArray
 from pdpp_ros.paths import default_model_path
 from pdpp_ros.ros import convert, outputs
 from pdpp_ros.ros import limits as lim
+from pdpp_ros.ros.diagnostics import INFO_EVENTS, Health, tolerance_ms
+from pdpp_ros.ros.guards import check_duplicates, guarded
 from pdpp_ros.ros.params import SPECS, NodeParams, validate
 from pdpp_ros.ros.pipeline import MapTooLarge, Pipeline, Prediction
 
 NODE_NAME = "pdpp_predictor"
-# Counted events that are not rejected inputs (normal operation, or decisions of the node).
-INFO_EVENTS = frozenset(
-    {
-        "tracks_empty",
-        "rows_ego_ignored",
-        "time_jump_back",
-        "triggers_replaced",
-        "triggers_dropped",
-        "odometry_before_tracks",
-        "received_tracks",
-        "received_ego",
-        "received_map",
-        "received_queries",
-    }
-)
 QUERY_BACKLOG = 10  # queries waiting for the inference thread (the query topic's QoS depth)
 # rclpy profiles of the contract's QoS (outputs: the table in pdpp_ros.ros.outputs).
 RELIABLE_10 = outputs.RELIABLE_10.rclpy()
@@ -66,29 +52,6 @@ LATCHED_1 = outputs.LATCHED_1.rclpy()
 
 class ParameterError(ValueError):
     """Start-up parameters that cannot be used."""
-
-
-def _guarded(name: str, refuse: bool = False):
-    """Every callback through this: an exception is caught, counted as ``<name>_callback_error``
-    and logged (throttled), so no input can take the node down; numpy's floating-point warnings
-    are silenced inside (absurd values are counted by the range and output checks instead)."""
-
-    def wrap(fn):
-        @functools.wraps(fn)
-        def guarded(self, *args):
-            try:
-                with np.errstate(all="ignore"):
-                    return fn(self, *args)
-            except Exception as exc:
-                if self.context.ok():
-                    self._count(f"{name}_callback_error", f"{type(exc).__name__}: {str(exc)[:300]}")
-                if refuse:
-                    return SetParametersResult(successful=False, reason=f"{type(exc).__name__}: {exc}")
-                return None
-
-        return guarded
-
-    return wrap
 
 
 def _descriptor(spec) -> ParameterDescriptor:
@@ -154,17 +117,7 @@ class PredictorNode(Node):
         self._stopping = False
         self._model_error = ""
         self._model_path = ""
-        self._latency_ms = float("nan")
-        self._model_ms = float("nan")
-        # Autoware-style processing time: the last triggered prediction's (prediction + outputs)
-        # against processing_time_tolerance_ms, and how many in a row were over it.
-        self._processing_ms = float("nan")
-        self._overruns = 0
-        self._timing: dict[str, float] = {}
-        self._last_stamp = ""  # stamp of the last published prediction
-        self._agents = 0
-        self._rejected_at_last_diag = 0
-        self._duplicates = 0  # other nodes in the graph with this node's name and namespace
+        self.health = Health()  # what the diagnostics report (pdpp_ros.ros.diagnostics)
 
         # No default QoS-event handlers on the outputs: each is a waitable the executor polls on
         # every wake-up, and a subscriber with incompatible QoS is warned on its own side; the
@@ -230,7 +183,7 @@ class PredictorNode(Node):
         self.get_logger().info(f"model {path} loaded on {params.device}, backend {params.backend}")
         return True
 
-    @_guarded("model_retry")
+    @guarded("model_retry")
     def _retry_model(self) -> None:
         if self.pipeline.model is None:
             self._load(self.params)
@@ -251,24 +204,10 @@ class PredictorNode(Node):
         return False
 
     def _check_duplicates(self) -> None:
-        """Graph query: other nodes with this name and namespace (both would answer on the
-        same topics); a change is logged, the count goes into the diagnostics (WARN)."""
-        name, ns = self.get_name(), self.get_namespace()
-        same = sum(1 for n, s in self.get_node_names_and_namespaces() if n == name and s == ns)
-        others = max(same - 1, 0)
-        if others != self._duplicates:
-            fqn = ns.rstrip("/") + "/" + name
-            if others:
-                self.get_logger().warning(
-                    f"duplicate_node_name: {others} other node(s) named {fqn} in the graph; "
-                    "their outputs interleave with ours (rename one: --ros-args -r __node:=NAME)"
-                )
-            else:
-                self.get_logger().info(f"no other node named {fqn} in the graph any more")
-        self._duplicates = others
+        self.health.duplicates = check_duplicates(self, self.health.duplicates)
 
     # -- inputs ----------------------------------------------------------------------------
-    @_guarded("tracks")
+    @guarded("tracks")
     def _on_tracks(self, msg: PointCloud2) -> None:
         self._bump("received_tracks")
         if not self._frame_ok(msg.header.frame_id, "tracks"):
@@ -290,7 +229,7 @@ class PredictorNode(Node):
             if reason not in INFO_EVENTS:
                 self._warn(reason, f"{n} tracks rows dropped")
 
-    @_guarded("ego")
+    @guarded("ego")
     def _on_ego(self, msg: Odometry) -> None:
         received = time.perf_counter()
         age_ms = (self.get_clock().now().nanoseconds - convert.to_nsec(msg.header.stamp)) * 1e-6
@@ -313,7 +252,7 @@ class PredictorNode(Node):
             self._pending = (stamp, msg.header.stamp, received, age_ms)
             self._wake.notify()
 
-    @_guarded("map")
+    @guarded("map")
     def _on_map(self, msg: MarkerArray) -> None:
         self._bump("received_map")
         update = convert.markers_to_map(msg, self.params.world_frame, self.params.limits)
@@ -374,21 +313,9 @@ class PredictorNode(Node):
         for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=essential, **chosen):
             self.pubs[topic.key].publish(msg)
         done = time.perf_counter()
-        # Where the time went, for the diagnostics: waiting for the inference thread, the
-        # prediction (model inside it), building and publishing the clouds.
-        self._timing = {
-            "input_age_ms": age_ms,  # stamp -> receipt (transport and upstream delay)
-            "wait_ms": (started - received) * 1e3,
-            "predict_ms": (predicted - started) * 1e3,
-            "publish_ms": (done - predicted) * 1e3,
-        }
-        self._latency_ms = (done - received) * 1e3
-        self._processing_ms = (done - started) * 1e3
-        self._overruns = 0 if self._processing_ms <= self._tolerance_ms() else self._overruns + 1
-        self._last_stamp = f"{stamp.sec}.{stamp.nanosec:09d}"
+        self.health.record(received, started, predicted, done, age_ms, tolerance_ms(self.params), stamp)
         self._publish_markers(pred, stamp)
-        self._model_ms = pred.model_ms
-        self._agents = pred.num_agents
+        self.health.model_ms, self.health.agents = pred.model_ms, pred.num_agents
         self._bump("predictions")
 
     def _publish_markers(self, pred: Prediction, stamp) -> None:
@@ -415,7 +342,7 @@ class PredictorNode(Node):
         no_risk = {name: [] for name, _ in convert.RISK_CLOUD_FIELDS}
         self.pubs["query_risk"].publish(convert.risk_to_cloud(stamp, frame, no_risk))
 
-    @_guarded("query")
+    @guarded("query")
     def _on_query(self, msg: PoseArray) -> None:
         """Check and convert the query here; the prediction runs in the inference thread."""
         self._bump("received_queries")
@@ -462,75 +389,24 @@ class PredictorNode(Node):
         self._bump("queries")
 
     # -- diagnostics -----------------------------------------------------------------------
-    def _tolerance_ms(self) -> float:
-        """processing_time_tolerance_ms, or 1000 / max_rate_hz where it is 0 (the default)."""
-        p = self.params
-        return p.processing_time_tolerance_ms or 1000.0 / p.pipeline.max_rate_hz
-
     def counters(self) -> Counter:
         with self._events_lock:
             events = Counter(self.events)
         return events + self.pipeline.counters
 
-    @_guarded("diagnostics")
+    @guarded("diagnostics")
     def _publish_diagnostics(self) -> None:
         self._check_duplicates()
-        counters = self.counters()
-        rejected = sum(
-            n for k, n in counters.items() if k not in INFO_EVENTS and k not in ("predictions", "queries")
+        p = self.pipeline
+        level, message, values = self.health.report(
+            self.counters(), self.params, p.model is not None, self._model_error, self._model_path, p.has_map
         )
-        tolerance, overruns = self._tolerance_ms(), self._overruns
-        if self.pipeline.model is None:
-            level, message = "ERROR", f"no model ({self._model_error})"
-        elif overruns >= self.params.consecutive_overruns_error:
-            level, message = (
-                "ERROR",
-                f"{overruns} predictions in a row over processing_time_tolerance_ms={tolerance:.1f}",
-            )
-        elif self._duplicates:
-            level, message = "WARN", f"{self._duplicates} other node(s) with this name in the graph"
-        elif not self.pipeline.has_map:
-            level, message = "WARN", "no map received yet; predicting without one"
-        elif overruns:
-            level, message = (
-                "WARN",
-                f"prediction took {self._processing_ms:.1f} ms, over processing_time_tolerance_ms="
-                f"{tolerance:.1f}",
-            )
-        elif rejected > self._rejected_at_last_diag:
-            level, message = (
-                "WARN",
-                f"{rejected - self._rejected_at_last_diag} inputs rejected since the last report",
-            )
-        else:
-            level, message = "OK", "predicting"
-        self._rejected_at_last_diag = rejected
-        values: dict[str, Any] = {
-            "latency_ms": f"{self._latency_ms:.2f}",
-            "processing_time_ms": f"{self._processing_ms:.2f}",
-            "is_processing_in_time": "false" if overruns else "true",
-            "processing_time_tolerance_ms": f"{tolerance:.2f}",
-            "consecutive_overruns": overruns,
-            "model_ms": f"{self._model_ms:.2f}",
-            **{k: f"{v:.2f}" for k, v in self._timing.items()},
-            "last_prediction_stamp": self._last_stamp,
-            "agents": self._agents,
-            "inputs_rejected": rejected,
-            "model": self._model_path,
-            "model_status": "loaded" if self.pipeline.model is not None else f"error: {self._model_error}",
-            "map": "received" if self.pipeline.has_map else "missing",
-            "predictions": counters.get("predictions", 0),
-            "queries": counters.get("queries", 0),
-            "duplicate_nodes": self._duplicates,
-        }
-        for key in sorted(counters):
-            values.setdefault(key, counters[key])
         self.pubs["diagnostics"].publish(
             convert.diagnostics(self.get_clock().now().to_msg(), NODE_NAME, level, message, values)
         )
 
     # -- parameters ------------------------------------------------------------------------
-    @_guarded("parameters", refuse=True)
+    @guarded("parameters", refuse=True)
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole change first; apply it only when every value is usable."""
         values = {s.name: self.get_parameter(s.name).value for s in SPECS}
