@@ -117,12 +117,13 @@ def test_distillation_pulls_the_student_to_the_refined_teacher(setup):
     ckd = CKD(cfg, den).install(trainer)
     batch = data.batch(np.arange(4))
     kd = [_kd_now(trainer, ckd, batch)]
-    for _ in range(6):
+    for _ in range(10):
         _step(trainer, batch)
         kd.append(_kd_now(trainer, ckd, batch))
-    # Adam's first step knocks the student off the teacher; the distillation then pulls it back.
-    assert kd[-1] < 0.5 * max(kd[1:3])
-    assert kd[-1] < kd[-2] < kd[-3]
+    # Adam's first step knocks the student off the teacher; the distillation then pulls it back
+    # (not step by step: Adam's momentum overshoots now and then, so the trend is tested).
+    assert kd[-1] < 0.1 * kd[1]
+    assert np.mean(kd[-3:]) < 0.5 * np.mean(kd[2:5])
 
 
 def test_unguided_teacher_has_every_potential_off():
@@ -150,6 +151,16 @@ def test_counterfactual_token_sources():
     assert len({tuple(p) for p in xy[:, 0].tolist()}) == 3
     xy, ok = counterfactual_tokens(tokens, gt, CKDConfig(token_source="gt_noise", gt_noise_m=2.0), gen)
     assert ok.all() and 1.0 < float(xy[:, 0].norm(dim=-1).mean()) < 4.0
+    # Tokens with a simulated future (counterfactual supervision covers them) are never drawn.
+    exclude = torch.zeros(64, 4, dtype=torch.bool)
+    exclude[:, 1] = True
+    xy, ok = counterfactual_tokens(tokens, gt, CKDConfig(token_source="ranking", rank_top=2), gen, exclude)
+    assert ok.all() and {tuple(p) for p in xy[:, 0].tolist()} == {(0.0, 10.0), (-10.0, 0.0)}
+    exclude[:32] = True  # the first half has no token left: invalid there, drawn in the rest
+    for source in ("ranking", "random"):
+        xy, ok = counterfactual_tokens(tokens, gt, CKDConfig(token_source=source), gen, exclude)
+        assert not ok[:32].any() and ok[32:].all()
+        assert (10.0, 0.0) not in {tuple(p) for p in xy[32:, 0].tolist()}
     single = IntentTokens(ends[:, :1], logits[:, :1])
     _, ok = counterfactual_tokens(single, gt, CKDConfig(), gen)
     assert not ok.any()  # K_intent = 1: no counterfactual token, the CF branch does nothing

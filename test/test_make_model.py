@@ -20,7 +20,7 @@ def test_make_model_ships_a_refinable_ckd_model_and_resumes(tmp_path, capsys) ->
     args = TINY + ["--work", str(work), "--out", str(out), "--ckd", "--workers", "1"]
     assert make_model.main(args) == 0
     payload = load_checkpoint(out)
-    assert payload["meta"]["objective"] == "ckd" and "--ckd" in payload["meta"]["shipped_by"]
+    assert payload["meta"]["objective"] == "full" and "--ckd" in payload["meta"]["shipped_by"]
     assert payload["denoiser_config"] is not None
     assert set(payload["meta"]["timing_s_this_invocation"]) == {"data", "stage1", "denoiser", "stage2"}
     model = load_model(out)
@@ -46,3 +46,28 @@ def test_make_model_refuses_ckd_without_a_denoiser(tmp_path, capsys) -> None:
         make_model.main(TINY[:-3] + ["--denoiser-epochs", "0", "--ckd", "--work", str(tmp_path)])
     assert exc.value.code == 2
     assert "--denoiser-epochs" in capsys.readouterr().err
+
+
+def test_make_model_init_from_a_trained_model_shares_its_stage2_encoder(tmp_path) -> None:
+    """--init-from: the source's Stage 2 encoder becomes the one shared, frozen encoder; Stage 1
+    re-fits only the tokenizer on it; the source's denoiser is reused, not retrained."""
+    from pdpp_ros.paths import PACKAGE_ROOT
+
+    src_path = PACKAGE_ROOT.parent / "models" / "pdpp_sim.pt"
+    src = load_model(src_path)
+    work, out = tmp_path / "work", tmp_path / "m.pt"
+    args = TINY + ["--work", str(work), "--out", str(out), "--workers", "1", "--init-from", str(src_path)]
+    assert make_model.main(args) == 0
+    shipped = load_model(out)
+    assert shipped.scene_encoder is None and shipped.config.share_encoder
+    assert shipped.config.predictor.candidates == "diverse"
+    src_enc = (src.scene_encoder or src.encoder).state_dict()
+    for k, v in shipped.encoder.state_dict().items():
+        assert torch.equal(v, src_enc[k]), k
+    assert any(
+        not torch.equal(v, src.tokenizer.state_dict()[k]) for k, v in shipped.tokenizer.state_dict().items()
+    )
+    for k, v in shipped.denoiser.state_dict().items():
+        assert torch.equal(v, src.denoiser.state_dict()[k]), k
+    payload = load_checkpoint(out)
+    assert payload["meta"]["init_from"] == str(src_path) and payload["meta"]["objective"] == "full"

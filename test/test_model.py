@@ -214,3 +214,72 @@ def test_sixteen_agents_six_intentions_predict_fast():
     assert out.scenes.shape[1] == 6
     # the fastest of 15 runs: other processes share these 2 cores, the best run shows the model's own cost
     assert min(times) < 0.1, f"predict took {min(times) * 1e3:.1f} ms (median {np.median(times) * 1e3:.1f})"
+
+
+def test_diverse_candidates_switch_ambiguous_agents_together_and_stay_distinct():
+    from pdpp_ros.model.predictor import diverse_candidates
+
+    # 5 agents, 4 modes; agents 0-2 have a close second mode, agent 3 a far-fetched one,
+    # agent 4 is padding; every mode of agent 2 ends at the same spot (nothing new to offer).
+    probs = torch.tensor(
+        [[0.5, 0.4, 0.05, 0.05], [0.45, 0.35, 0.15, 0.05], [0.6, 0.3, 0.05, 0.05], [0.97, 0.01, 0.01, 0.01]]
+    )
+    log_probs = torch.cat([probs, torch.full((1, 4), 0.25)]).log()[None]
+    ends = torch.arange(4.0)[None, None, :, None].expand(1, 5, 4, 2) * 3.0
+    ends = ends.clone()
+    ends[0, 2] = 0.0
+    mask = torch.tensor([[True, True, True, True, False]])
+    beam_modes, beam_scores = beam_search(log_probs, mask, top_r=3, num_beams=6)
+    modes, scores = diverse_candidates(log_probs, ends, mask, beam_modes, beam_scores, 1.5, 1.0)
+    assert modes.shape == (1, 6, 5) and torch.isfinite(scores).all()
+    assert torch.equal(modes[0, 0], beam_modes[0, 0])  # scene 0 is the top combination
+    assert modes[0, 1, :4].tolist() == [1, 1, 0, 0]  # both ambiguous agents switch at once
+    # then the next new mode of each agent that has one within 1.5 nats (agent 1 only)
+    assert modes[0, 2, :4].tolist() == [0, 2, 0, 0]
+    assert (modes[0, :, 4] == 0).all()  # padding keeps mode 0
+    assert len({tuple(m) for m in modes[0, :, :4].tolist()}) == 6  # pairwise distinct, beam-filled
+    for j in range(6):  # scores are the chosen modes' summed log-probabilities
+        want = sum(float(log_probs[0, i, modes[0, j, i]]) for i in range(4))
+        np.testing.assert_allclose(float(scores[0, j]), want, atol=1e-5)
+    # Across a model's scenes, a diverse scene differs from the top one in more agents.
+    torch.manual_seed(0)
+    beam = PDPP.from_config(ModelConfig()).eval()
+    div_cfg = ModelConfig()
+    div_cfg.predictor.candidates = "diverse"
+    div = PDPP.from_config(div_cfg).eval()
+    div.load_state_dict(beam.state_dict())
+    batch = collate(synthetic_samples(16, seed=5))
+
+    def differing(m: PDPP) -> float:
+        pred = m.predictor(m.encode(batch), batch.future[:, :1, -1, :2])
+        changed = (pred.scene_modes[:, :, 1:] != pred.scene_modes[:, :, :1]) & batch.agent_mask[:, None, None]
+        return float(changed.sum(-1).float().mean())
+
+    assert differing(div) > differing(beam)
+
+
+def test_one_shared_encoder_and_old_two_encoder_checkpoints_still_load(tmp_path):
+    from pdpp_ros.model.checkpoint import load_checkpoint, save_checkpoint
+    from pdpp_ros.model.pdpp import load_model
+
+    assert ModelConfig().share_encoder and PDPP.from_config().scene_encoder is None
+    two = PDPP.from_config(ModelConfig(share_encoder=False))
+    assert two.scene_encoder is not None and "scene_encoder" in two.stage2_modules()
+    path = two.save(tmp_path / "two.pt")
+    assert load_model(path).scene_encoder is not None
+    # A checkpoint whose stored config predates the field (no share_encoder key) but carries
+    # the second encoder's weights is read as a two-encoder model.
+    payload = torch.load(path, weights_only=True)
+    del payload["config"]["share_encoder"]
+    torch.save(payload, tmp_path / "old.pt")
+    old = load_model(tmp_path / "old.pt")
+    assert old.scene_encoder is not None and not old.config.share_encoder
+    batch = collate(synthetic_samples(3, seed=1))
+    np.testing.assert_allclose(old.predict(batch).scenes.numpy(), two.eval().predict(batch).scenes.numpy())
+    # ... while a shared-encoder config with leftover weights fails with a clear message.
+    shared = PDPP.from_config()
+    state = {**shared.state_dict(), "scene_encoder.ego_embed": torch.zeros(64)}
+    save_checkpoint(tmp_path / "bad.pt", state, ModelConfig(share_encoder=True), kind="model")
+    assert load_checkpoint(tmp_path / "bad.pt")["config"].share_encoder
+    with pytest.raises(ValueError, match="weights do not fit"):
+        load_model(tmp_path / "bad.pt")

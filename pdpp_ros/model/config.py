@@ -58,23 +58,46 @@ class PredictorConfig:
     gate_beta: float = 0.5
     gate_r_path_m: float = 4.0
     gate_r_end_m: float = 6.0
+    # Candidate building (a scene differs from another in the agents whose mode it switches):
+    # "beam": the exact top-K_scene joint combinations by summed log-probability (they differ
+    # from the top scene in about one agent); "diverse": scene 0 is the top combination, scene s
+    # switches every agent whose best mode not yet used by it in scenes < s (endpoint further
+    # than ``diverse_min_m`` from those) is within ``diverse_margin`` nats of its best mode;
+    # duplicates are replaced by the beam's candidates.
+    # token_gate: the conditioned agent feature is a token-free one plus a gated token-dependent
+    # residual, x_k,i = x0_i + g_k,i * d_k,i with g = sigmoid(MLP) started near 0, so an agent the
+    # ego's intention does not concern can keep one prediction for every token (False: the
+    # paper's FiLM + exposure gate alone, and every checkpoint made before issue 12). The ego's
+    # gate is 1: its future is what the token is about.
+    token_gate: bool = False
+    token_gate_bias: float = -3.0  # initial logit of g (sigmoid(-3) = 0.05)
+    candidates: str = "beam"
+    diverse_margin: float = 1.5  # nats: switch when the alternative is >= exp(-1.5) = 0.22 x as likely
+    diverse_min_m: float = 1.0  # an alternative mode must end this far from the agent's used ones
+
+    def __post_init__(self) -> None:
+        if self.candidates not in ("beam", "diverse"):
+            raise ValueError(
+                f"PredictorConfig.candidates must be 'beam' or 'diverse', got {self.candidates!r}"
+            )
 
 
 @dataclass
 class ModelConfig:
     """Everything needed to rebuild a :class:`pdpp_ros.model.pdpp.PDPP` (carried by checkpoints).
 
-    ``share_encoder``: when True, Stage 2 reuses the frozen Stage 1 encoder (one encoder, as
-    cheap as possible); when False (default) Stage 2 trains its own copy of the encoder,
-    initialised from Stage 1, so the frozen tokenizer keeps the features it was trained on
-    while the joint predictor gets features trained for every agent.
+    ``share_encoder``: True (default, the paper): one scene encoder, trained in Stage 1 and
+    frozen in Stage 2 together with the tokenizer, feeds both stages, so Stage 2 sees exactly
+    the tokens Stage 1 was trained with and inference encodes the scene once. False: Stage 2
+    trains its own copy of the encoder (initialised from Stage 1); checkpoints made before
+    issue 12 (``models/pdpp_sim.pt`` up to then) are built that way and still load.
     """
 
     data: DataConfig = field(default_factory=DataConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
-    share_encoder: bool = False
+    share_encoder: bool = True
 
 
 @dataclass
@@ -102,6 +125,14 @@ class Stage2LossConfig:
     selector_weight: float = 1.0
     smooth_l1_beta_m: float = 1.0
     ego_weight: float = 1.0  # extra weight of the ego's marginal term (1 = same as the others)
+    # Counterfactual supervision (METHOD.md, "Counterfactual supervision"): every (sample,
+    # alternative goal) pair with a simulated future is an L_SUP sample under k_cf, the Stage 1
+    # token nearest the ego's counterfactual endpoint at T_f, against that future.
+    cf_weight: float = 0.0  # lambda_cfs (0: off, the paper's objective)
+    cf_same_token_weight: float = 0.0  # pairs whose k_cf == k_fac (they teach nothing new)
+    cf_react_weight: float = 2.0  # pairs where a non-ego agent reacts (> cf_react_m)
+    cf_react_m: float = 0.5  # a reaction: max_t |y_cf - y_fac| of a non-ego agent above this
+    cf_max_pairs: int = 0  # at most this many pairs per sample per step (0: all of them)
 
 
 @dataclass

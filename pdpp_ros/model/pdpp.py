@@ -199,7 +199,11 @@ class PDPP(nn.Module):
     @classmethod
     def from_checkpoint(cls, payload: dict[str, Any]) -> PDPP:
         """Rebuild from a :func:`load_checkpoint` payload (weights must fit the config exactly)."""
-        model = cls(payload["config"])
+        config = payload["config"]
+        if config.share_encoder and any(k.startswith("scene_encoder.") for k in payload["state_dict"]):
+            # a two-encoder checkpoint whose config predates the share_encoder field
+            config.share_encoder = False
+        model = cls(config)
         denoiser_config = payload.get("denoiser_config")
         if denoiser_config is not None:
             try:

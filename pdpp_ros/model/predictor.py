@@ -65,6 +65,59 @@ def segment_distance(points: Tensor, seg_a: Tensor, seg_b: Tensor) -> Tensor:
     return (points - closest).norm(dim=-1)
 
 
+def diverse_candidates(
+    log_probs: Tensor,
+    endpoints: Tensor,
+    agent_mask: Tensor,
+    beam_modes: Tensor,
+    beam_scores: Tensor,
+    margin: float,
+    min_dist_m: float,
+) -> tuple[Tensor, Tensor]:
+    """Joint candidates that differ in many agents at once (``PredictorConfig.candidates = "diverse"``).
+
+    log_probs (B, N, M), endpoints (B, N, M, 2) of the marginals, agent_mask (B, N), and the
+    beam's ``beam_modes`` (B, S, N) / ``beam_scores`` (B, S). Scene 0 is the top combination.
+    Scene s switches every real agent whose best mode *new to it* (ending more than
+    ``min_dist_m`` from the endpoints of the modes it took in scenes < s) is within ``margin``
+    nats of its best mode, the others keep their best mode. Scenes equal to an earlier one are
+    dropped and the beam's candidates fill the freed places (in their order), so the result has
+    S pairwise distinct candidates where the beam has them. Scores are summed log-probabilities
+    (``-inf`` for missing candidates). A loop over the S scenes only; no gradient.
+    """
+    b, n, m = log_probs.shape
+    s = beam_modes.shape[1]
+    mask = agent_mask
+    top_lp, top = log_probs.max(-1)  # (B, N)
+    near = (endpoints[:, :, :, None] - endpoints[:, :, None]).norm(dim=-1) < min_dist_m  # (B, N, M, M)
+    used = nn.functional.one_hot(top, m).bool()  # (B, N, M)
+    scenes = [top]
+    for _ in range(1, s):
+        novel = ~(near & used[:, :, None]).any(-1)  # (B, N, M): far from every used mode
+        lp = log_probs.masked_fill(~novel, float("-inf"))
+        alt_lp, alt = lp.max(-1)
+        switch = mask & (alt_lp >= top_lp - margin)
+        scenes.append(torch.where(switch, alt, top))
+        used = used | (nn.functional.one_hot(alt, m).bool() & switch[..., None])
+    div = torch.stack(scenes, 1)  # (B, S, N)
+    div = torch.where(mask[:, None], div, torch.zeros_like(div))
+    div_scores = torch.where(
+        mask[:, None], log_probs.gather(2, div.transpose(1, 2)).transpose(1, 2), 0.0
+    ).sum(-1)
+    cand = torch.cat([div, beam_modes], 1)  # (B, 2S, N)
+    scores = torch.cat([div_scores, beam_scores], 1)
+    same = (cand[:, :, None] == cand[:, None]).all(-1)  # (B, 2S, 2S)
+    earlier = torch.ones(2 * s, 2 * s, dtype=torch.bool, device=cand.device).tril(-1)
+    keep = ~(same & earlier).any(-1) & torch.isfinite(scores)  # (B, 2S)
+    pos = torch.arange(2 * s, device=cand.device)
+    order = torch.where(keep, pos, pos + 2 * s).argsort(-1)[:, :s]  # kept ones first, in order
+    modes = cand.gather(1, order[..., None].expand(b, s, n))
+    out = scores.gather(1, order).masked_fill(~keep.gather(1, order), float("-inf"))
+    invalid = ~torch.isfinite(out)
+    modes = torch.where(invalid[..., None], modes[:, :1].expand_as(modes), modes)
+    return modes, out
+
+
 class ExposureGate(nn.Module):
     """e_i = sigma(alpha [R_path - d_line(p_i, l_k)]_+ + beta [R_end - |p_i - g_k|]_+), then a small
     gating network turns e_i into a per-channel gate on the agent's conditioned feature.
@@ -120,6 +173,14 @@ class ConditionalJointPredictor(nn.Module):
         self.gate = ExposureGate(cfg, ctx_dim)
         # +5: token relative to the agent (its own frame), d_line, d_end and e_i
         self.project = mlp([ctx_dim + 5, cfg.hidden, cfg.hidden], final_activation=True)
+        if cfg.token_gate:  # token-free feature x0 and the gate g of the token's residual
+            self.project_free = mlp([ctx_dim, cfg.hidden, cfg.hidden], final_activation=True)
+            self.token_gate = nn.Sequential(
+                nn.Linear(cfg.hidden + 5, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 1)
+            )
+            nn.init.constant_(self.token_gate[-1].bias, cfg.token_gate_bias)
+        else:
+            self.project_free = self.token_gate = None
         layer = nn.TransformerEncoderLayer(
             cfg.hidden, 4, dim_feedforward=2 * cfg.hidden, dropout=enc.dropout, batch_first=True
         )
@@ -134,6 +195,14 @@ class ConditionalJointPredictor(nn.Module):
         )
         self.global_proj = mlp([d + cfg.token_dim, cfg.selector_hidden], final_activation=True)
         self.selector = SceneSelector(f, cfg.selector_hidden, cfg.selector_hidden)
+
+    def _interact(self, x: Tensor, mask: Tensor) -> Tensor:
+        """The Transformer over the conditioned agents of each intention: (B, I, N, H) -> same."""
+        if self.interaction is None:
+            return x
+        b, i, n, _ = x.shape
+        flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
+        return self.interaction(x.reshape(b * i, n, -1), src_key_padding_mask=~flat_mask).reshape(b, i, n, -1)
 
     def forward(self, ctx: SceneContext, intents: Tensor) -> JointPrediction:
         if intents.dim() != 3 or intents.shape[-1] != 2 or intents.shape[0] != ctx.context.shape[0]:
@@ -172,11 +241,15 @@ class ConditionalJointPredictor(nn.Module):
             dim=-1,
         )
         x = self.project(torch.cat([u, geo, exposure[..., None]], dim=-1))  # (B, I, N, H)
-        if self.interaction is not None:
-            flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
-            x = self.interaction(x.reshape(b * i, n, -1), src_key_padding_mask=~flat_mask).reshape(
-                b, i, n, -1
-            )
+        x = self._interact(x, mask)
+        if self.token_gate is not None:
+            # x = x0 + g (x_k - x0): the token-free feature x0 (its own pass through the same
+            # interaction layer) plus the gated change the token makes, per agent; the ego's g is 1.
+            x0 = self._interact(self.project_free(h), mask)  # (B, 1, N, H)
+            geo_e = torch.cat([geo, exposure[..., None]], dim=-1)
+            g = torch.sigmoid(self.token_gate(torch.cat([x, geo_e], dim=-1)))  # (B, I, N, 1)
+            g = torch.cat([torch.ones_like(g[:, :, :1]), g[:, :, 1:]], dim=2)
+            x = x0 + g * (x - x0)
         x = x * mask[:, None, :, None]
 
         m, t, f = cfg.num_modes, self.future_steps, cfg.mode_feature_dim
@@ -198,6 +271,11 @@ class ConditionalJointPredictor(nn.Module):
         log_probs = marginal_logits.detach().log_softmax(-1).reshape(b * i, n, m)
         flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
         modes, beam_scores = beam_search(log_probs, flat_mask, cfg.beam_top_r, cfg.num_scenes)
+        if cfg.candidates == "diverse":
+            ends = marginals.detach()[..., -1, :].reshape(b * i, n, m, 2)
+            modes, beam_scores = diverse_candidates(
+                log_probs, ends, flat_mask, modes, beam_scores, cfg.diverse_margin, cfg.diverse_min_m
+            )
         sc = cfg.num_scenes
         modes = modes.reshape(b, i, sc, n)
         beam_scores = beam_scores.reshape(b, i, sc)

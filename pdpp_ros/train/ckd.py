@@ -85,13 +85,19 @@ class CKDConfig:
 
 
 def counterfactual_tokens(
-    tokens: IntentTokens, gt_index: Tensor, cfg: CKDConfig, generator: torch.Generator
+    tokens: IntentTokens,
+    gt_index: Tensor,
+    cfg: CKDConfig,
+    generator: torch.Generator,
+    exclude: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """One counterfactual ego endpoint per sample: (intents (B, 1, 2), valid (B,) bool).
 
     ``ranking``: uniformly among the ``rank_top`` most likely tokens other than k*;
     ``random``: uniformly among all tokens other than k*; ``gt_noise``: ĝ_k* plus Gaussian
-    noise. ``valid`` is False where the bank has no other token (K_intent = 1).
+    noise. ``exclude`` (B, K_intent) bool: tokens not to draw (those with a simulated future,
+    which counterfactual supervision covers). ``valid`` is False where no token is left
+    (K_intent = 1, or every other token excluded).
     """
     ends, probs = tokens.endpoints.detach(), tokens.probs().detach()
     b, k = probs.shape
@@ -103,14 +109,18 @@ def counterfactual_tokens(
         return ends[rows, gt_index][:, None], torch.zeros(b, dtype=torch.bool, device=ends.device)
     others = torch.ones(b, k, dtype=torch.bool, device=ends.device)
     others[rows, gt_index] = False
+    if exclude is not None:
+        others &= ~exclude.to(ends.device)
     if cfg.token_source == "ranking":
         score = probs.masked_fill(~others, -1.0)
+        avail = others.sum(-1).clamp(min=1, max=cfg.rank_top)  # (B,) tokens to draw among
         top = score.topk(min(cfg.rank_top, k - 1), dim=-1).indices  # (B, r)
-        pick = top[rows, torch.randint(top.shape[1], (b,), generator=generator).to(ends.device)]
+        u = torch.rand(b, generator=generator).to(ends.device)
+        pick = top[rows, (u * avail).long().clamp(max=top.shape[1] - 1)]
     else:
-        w = others.float()
+        w = others.float() + (~others.any(-1, keepdim=True)).float()  # a row with none: any, invalid
         pick = torch.multinomial(w.cpu(), 1, generator=generator)[:, 0].to(ends.device)
-    return ends[rows, pick][:, None], torch.ones(b, dtype=torch.bool, device=ends.device)
+    return ends[rows, pick][:, None], others[rows, pick]
 
 
 def scenes_with_modes(pred: JointPrediction, modes: Tensor) -> Tensor:
@@ -209,7 +219,8 @@ class CKD:
 
     def _kd_loss(self, trainer, step, scene: PotentialScene) -> tuple[Tensor, dict[str, float]]:
         cfg, batch = self.cfg, step.batch
-        intents, valid = counterfactual_tokens(step.tokens, step.gt_index, cfg, self.generator)
+        exclude = step.simulated_tokens() if step.cf_index is not None else None
+        intents, valid = counterfactual_tokens(step.tokens, step.gt_index, cfg, self.generator, exclude)
         if not bool(valid.any()):
             return step.sup_loss.new_zeros(()), {}
         teach = self._teacher_predict(trainer, step, intents)

@@ -52,6 +52,13 @@ def stage2_parser() -> argparse.ArgumentParser:
     """The stage 2 parser; extensions add their options to it (see the module docstring)."""
     p = _common_parser("pdpp-train stage2", "Train the conditional joint predictor (tokenizer frozen).")
     p.add_argument("--tokenizer", required=True, help="Stage 1 checkpoint (its encoder and tokenizer)")
+    g = p.add_argument_group("counterfactual supervision (data with simulated counterfactual futures)")
+    g.add_argument("--cf-weight", type=float, default=None, help="λ_cfs (default 0: off)")
+    g.add_argument("--cf-react-weight", type=float, default=None, help="weight of reacting pairs")
+    g.add_argument("--cf-same-token-weight", type=float, default=None, help="weight of pairs with k_cf = k*")
+    g.add_argument(
+        "--candidates", choices=("beam", "diverse"), default=None, help="how the joint candidates are built"
+    )
     return p
 
 
@@ -104,7 +111,12 @@ def build_stage2_trainer(args: argparse.Namespace):
     cfg = train_config_from_args(args)
     train, val = _datasets(args)
     model = load_stage1_into(args.tokenizer)
+    if args.candidates is not None:
+        model.config.predictor.candidates = args.candidates
     cfg.model = model.config
+    for name in ("cf_weight", "cf_react_weight", "cf_same_token_weight"):
+        if getattr(args, name) is not None:
+            setattr(cfg.stage2, name, getattr(args, name))
     trainer = Stage2Trainer(
         model,
         cfg,

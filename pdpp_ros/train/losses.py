@@ -78,51 +78,58 @@ def displacement(traj: Tensor, future: Tensor, future_mask: Tensor) -> tuple[Ten
 
 
 def stage2_supervised_loss(
-    pred: JointPrediction, future: Tensor, future_mask: Tensor, cfg: Stage2LossConfig
+    pred: JointPrediction,
+    future: Tensor,
+    future_mask: Tensor,
+    cfg: Stage2LossConfig,
+    pair_weight: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
-    """L_SUP on a prediction for I intentions that all share the sample's ground truth.
+    """L_SUP on a prediction for I intentions.
 
     pred: :class:`JointPrediction` with marginals (B, I, N, M, T, 2), scenes (B, I, S, N, T, 2);
-    future (B, N, T, >=2) ground truth positions (ego frame), future_mask (B, N, T).
-    Returns ``lambda_raw * L_SUP`` and its parts.
+    future (B, N, T, >=2) ground truth positions (ego frame) shared by the I intentions, or
+    (B, I, N, T, >=2) one per intention (counterfactual futures); future_mask (B, N, T) or
+    (B, I, N, T) likewise. pair_weight (B, I): a weight per (sample, intention) (default 1;
+    0 leaves a pair out). Returns ``lambda_raw * L_SUP`` and its parts.
     """
-    gt = future[..., :2].float()
-    fmask = future_mask & pred.agent_mask[..., None]
-    agent_valid = fmask.any(-1)  # (B, N)
+    b, i, n, m, t, _ = pred.marginals.shape
+    if future.dim() == 4:
+        future, future_mask = future[:, None], future_mask[:, None]
+    gt = future[..., :2].float().expand(b, i, n, t, 2)
+    fmask = (future_mask & pred.agent_mask[:, None, :, None]).expand(b, i, n, t)
+    agent_valid = fmask.any(-1)  # (B, I, N)
+    pw = torch.ones(b, i, device=gt.device) if pair_weight is None else pair_weight.to(gt.dtype)
 
     # Marginals: WTA on the mode with the lowest ADE, per agent.
-    ade_m, _ = displacement(pred.marginals, gt[:, None, :, None], fmask[:, None, :, None])  # (B, I, N, M)
+    ade_m, _ = displacement(pred.marginals, gt[:, :, :, None], fmask[:, :, :, None])  # (B, I, N, M)
     best = ade_m.argmin(dim=-1)  # (B, I, N)
-    b, i, n, m, t, _ = pred.marginals.shape
     idx = best[..., None, None, None].expand(b, i, n, 1, t, 2)
     chosen = pred.marginals.gather(3, idx)[:, :, :, 0]  # (B, I, N, T, 2)
-    step_err = F.smooth_l1_loss(
-        chosen, gt[:, None].expand_as(chosen), reduction="none", beta=cfg.smooth_l1_beta_m
-    ).sum(-1)
-    step_mask = fmask[:, None].expand(b, i, n, t)
+    step_err = F.smooth_l1_loss(chosen, gt, reduction="none", beta=cfg.smooth_l1_beta_m).sum(-1)
     weight = torch.ones(n, device=gt.device)
     weight[0] = cfg.ego_weight
-    reg = (step_err * step_mask * weight[:, None]).sum() / (step_mask * weight[:, None]).sum().clamp(min=1.0)
+    step_w = fmask * weight[:, None] * pw[:, :, None, None]
+    reg = (step_err * step_w).sum() / step_w.sum().clamp(min=1e-6)
     cls_all = F.cross_entropy(pred.marginal_logits.reshape(-1, m), best.reshape(-1), reduction="none")
-    agent_w = (agent_valid[:, None].expand(b, i, n) * weight).reshape(-1)
-    cls = (cls_all * agent_w).sum() / agent_w.sum().clamp(min=1.0)
+    agent_w = (agent_valid * weight * pw[:, :, None]).reshape(-1)
+    cls = (cls_all * agent_w).sum() / agent_w.sum().clamp(min=1e-6)
 
     # Selector: cross-entropy towards the candidate with the lowest joint ADE.
-    ade_s, fde_s = displacement(pred.scenes, gt[:, None, None], fmask[:, None, None])  # (B, I, S, N)
-    av = agent_valid[:, None, None].to(ade_s.dtype)
+    ade_s, fde_s = displacement(pred.scenes, gt[:, :, None], fmask[:, :, None])  # (B, I, S, N)
+    av = agent_valid[:, :, None].to(ade_s.dtype)
     joint_ade = (ade_s * av).sum(-1) / av.sum(-1).clamp(min=1.0)  # (B, I, S)
     joint_fde = (fde_s * av).sum(-1) / av.sum(-1).clamp(min=1.0)
     valid_scene = torch.isfinite(pred.scene_logits)
     target = joint_ade.masked_fill(~valid_scene, float("inf")).argmin(-1)  # (B, I)
-    sample_valid = agent_valid.any(-1)[:, None].expand(b, i).reshape(-1)
+    sv = agent_valid.any(-1)  # (B, I)
     sel_all = F.cross_entropy(
         pred.scene_logits.reshape(-1, pred.scene_logits.shape[-1]), target.reshape(-1), reduction="none"
-    )
-    sel = _masked_mean(sel_all, sample_valid)
+    ).reshape(b, i)
+    sel_w = sv * pw
+    sel = (sel_all * sel_w).sum() / sel_w.sum().clamp(min=1e-6)
 
     sup = cfg.marginal_reg_weight * reg + cfg.marginal_cls_weight * cls + cfg.selector_weight * sel
     loss = cfg.raw_weight * sup
-    sv = sample_valid.reshape(b, i)
     logs = {
         "loss": _item(loss),
         "marg_reg": _item(reg),

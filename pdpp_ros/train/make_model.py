@@ -2,23 +2,26 @@
 
 Steps, each skipped when its output already exists (so an interrupted run continues):
 
-1. simulate the training set (``--train-samples``, seed 1) and the held-out validation set
-   (``--val-samples``, seed 2, K = 3 counterfactual goals per sample) into ``--work``;
-2. Stage 1 (encoder + tokenizer), resumed from ``WORK/stage1.last.pt`` when present;
+1. the training set (``--train-samples``, seed 1, ``--train-counterfactuals`` alternative ego
+   goals per sample) and the held-out validation set (``--val-samples``, seed 2) are simulated
+   into ``--work``, or taken from ``--train-data`` / ``--val-data``;
+2. Stage 1 (the shared scene encoder + the tokenizer), resumed from ``WORK/stage1.last.pt``;
 3. the safety-guided denoiser, pretrained on true joint futures with the Stage 1 encoder
    frozen (``--denoiser-epochs``; 0 skips it and ships a model without refinement);
-4. Stage 2 (conditional joint predictor, tokenizer frozen), likewise resumed; with ``--ckd``
-   the full ParkDiffusion++ objective (the L_GT consistency and collision terms, and
-   counterfactual distillation from an EMA teacher refined by the denoiser), without it the
-   supervised objective (the ablations' "+JS" row, which the shipped model is today);
+4. Stage 2 (the conditional joint predictor; the shared encoder and the tokenizer frozen),
+   likewise resumed, with the full objective by default: L_SUP under k*, the SGD terms
+   (λ_cons consistency, λ_safe CoL), counterfactual distillation from an EMA teacher refined by
+   the denoiser (``--ckd``) for tokens without a simulated future, and counterfactual
+   supervision (``--cf-weight``): every (sample, alternative goal) pair under k_cf against its
+   simulated future; ``--no-ckd --cf-weight 0`` is the ablations' "+JS" row;
 5. copy the best Stage 2 checkpoint (weights, config, metadata, the denoiser; no optimiser
    state) and its curves to ``--out`` (default ``models/pdpp_sim.pt`` and
    ``models/pdpp_sim_curves.png``).
 
-The epoch budget is a command-line choice (``--epochs1``, ``--epochs2``); the defaults
-(6 + 6 epochs) train in about 10 minutes on an idle 2-core CPU, after about 7 minutes of
-simulation. The paper trains 20 epochs per stage at lr 1e-4; a short budget uses a larger
-learning rate (``--lr``) and says so in the checkpoint's metadata.
+Budgets (``--budget``): ``cpu`` (default; what ``make model`` runs on a 2-core CPU: see
+``models/README.md`` for each stage's time) and ``paper`` (the paper's 20 + 20 epochs at
+lr 1e-4, meant for a GPU: ``--device cuda``). ``--epochs1``, ``--epochs2``, ``--lr`` override a
+budget's values; the checkpoint's metadata records what ran.
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ from pdpp_ros.paths import PACKAGE_ROOT
 from pdpp_ros.schema import ShardDataset, ShardError, read_manifest
 from pdpp_ros.train.loop import last_path
 
+# name: (Stage 1 epochs, Stage 2 epochs, lr, denoiser epochs)
+BUDGETS = {"cpu": (6, 4, 1e-3, 3), "paper": (20, 20, 1e-4, 20)}
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -50,22 +56,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-seed", type=int, default=1)
     p.add_argument("--val-seed", type=int, default=2)
     p.add_argument("--val-counterfactuals", type=int, default=3)
-    p.add_argument("--workers", type=int, default=2, help="simulator processes")
-    p.add_argument("--epochs1", type=int, default=6, help="Stage 1 epochs (the paper: 20)")
-    p.add_argument("--epochs2", type=int, default=6, help="Stage 2 epochs (the paper: 20)")
     p.add_argument(
-        "--lr", type=float, default=1e-3, help="AdamW learning rate (the paper: 1e-4 for 20 epochs)"
+        "--train-counterfactuals",
+        type=int,
+        default=3,
+        help="alternative ego goals simulated per training sample (counterfactual supervision)",
     )
+    p.add_argument("--train-data", default=None, help="use this shard directory instead of simulating")
+    p.add_argument("--val-data", default=None, help="use this shard directory instead of simulating")
+    p.add_argument("--workers", type=int, default=2, help="simulator processes")
+    p.add_argument("--budget", choices=tuple(BUDGETS), default="cpu", help="epochs and lr preset")
+    p.add_argument("--epochs1", type=int, default=None, help="Stage 1 epochs (cpu: 6, paper: 20)")
+    p.add_argument("--epochs2", type=int, default=None, help="Stage 2 epochs (cpu: 4, paper: 20)")
+    p.add_argument("--lr", type=float, default=None, help="AdamW learning rate (cpu: 1e-3, paper: 1e-4)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--max-val-samples", type=int, default=1000, help="validation samples per epoch")
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument(
-        "--denoiser-epochs", type=int, default=4, help="denoiser pretraining epochs (0: no denoiser)"
+        "--denoiser-epochs", type=int, default=None, help="denoiser pretraining epochs (0: no denoiser)"
     )
     p.add_argument(
         "--ckd",
-        action="store_true",
-        help="Stage 2 with SGD + counterfactual distillation (uses the denoiser)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="Stage 2 with the SGD terms + counterfactual distillation (uses the denoiser)",
+    )
+    p.add_argument(
+        "--cf-weight",
+        type=float,
+        default=1.0,
+        help="λ_cfs of counterfactual supervision (0: off)",
+    )
+    p.add_argument("--cf-react-weight", type=float, default=2.0, help="weight of pairs where an agent reacts")
+    p.add_argument("--cf-same-token-weight", type=float, default=0.0, help="weight of pairs with k_cf = k*")
+    p.add_argument(
+        "--candidates",
+        choices=("beam", "diverse"),
+        default="diverse",
+        help="how the K_scene joint candidates are built (PredictorConfig.candidates)",
+    )
+    p.add_argument(
+        "--target-scenes",
+        type=int,
+        default=2,
+        help="CKD denoiser targets for this many random scenes per batch (0 = all, the paper)",
+    )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        help="start from a trained model: its Stage 2 scene encoder becomes the shared encoder "
+        "(frozen), Stage 1 trains only the tokenizer on it, its predictor and denoiser are the "
+        "starting points of Stage 2 and the denoiser (see init_from_model)",
     )
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
@@ -119,6 +160,52 @@ def ensure_denoiser(path: Path, stage1: Path, train, val, args: argparse.Namespa
     return den
 
 
+def init_from_model(src: Path, work: Path, candidates: str) -> Path:
+    """``WORK/init.pt``: a shared-encoder model from the trained checkpoint ``src``.
+
+    The shared encoder is ``src``'s Stage 2 scene encoder (its only encoder when it already
+    shares one), so ``src``'s predictor keeps the features it was trained on; the tokenizer
+    starts as ``src``'s and is re-fitted on that encoder by Stage 1 (encoder frozen). ``src``'s
+    denoiser (self-contained: it carries its own encoder) is written to ``WORK/denoiser.pt``
+    unless one is there.
+    """
+    from pdpp_ros.model.pdpp import PDPP
+    from pdpp_ros.train.denoiser import save_denoiser
+
+    payload = load_checkpoint(src)
+    old = PDPP.from_checkpoint(payload)
+    cfg = old.config
+    cfg.share_encoder = True
+    cfg.predictor.candidates = candidates
+    model = PDPP(cfg)
+    model.encoder.load_state_dict((old.scene_encoder or old.encoder).state_dict())
+    model.tokenizer.load_state_dict(old.tokenizer.state_dict())
+    model.predictor.load_state_dict(old.predictor.state_dict())
+    out = work / "init.pt"
+    model.save(out, kind="stage1", meta={"init_from": str(src), "init_from_meta": payload["meta"]})
+    if old.denoiser is not None and not (work / "denoiser.pt").exists():
+        save_denoiser(work / "denoiser.pt", old.denoiser, cfg, {"init_from": str(src)})
+    return out
+
+
+def resolve_budget(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill ``epochs1``, ``epochs2``, ``lr``, ``denoiser_epochs`` left unset from ``--budget``."""
+    e1, e2, lr, den = BUDGETS[args.budget]
+    args.epochs1 = e1 if args.epochs1 is None else args.epochs1
+    args.epochs2 = e2 if args.epochs2 is None else args.epochs2
+    args.lr = lr if args.lr is None else args.lr
+    args.denoiser_epochs = den if args.denoiser_epochs is None else args.denoiser_epochs
+    return args
+
+
+def objective_name(args: argparse.Namespace) -> str:
+    """ "full" (SGD + CKD + CFS), "ckd" (SGD + CKD), "cfs" (CFS only) or "js" (L_SUP only)."""
+    cfs = args.cf_weight > 0
+    if args.ckd:
+        return "full" if cfs else "ckd"
+    return "cfs" if cfs else "js"
+
+
 def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg = TrainConfig()
     cfg.optim.epochs = epochs
@@ -126,6 +213,10 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.optim.batch_size = args.batch_size
     cfg.seed = args.seed
     cfg.max_val_samples = args.max_val_samples
+    cfg.model.predictor.candidates = args.candidates
+    cfg.stage2.cf_weight = args.cf_weight
+    cfg.stage2.cf_react_weight = args.cf_react_weight
+    cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
     return cfg
 
 
@@ -148,7 +239,7 @@ def pick_best(stage2: Path, key: str = "val_min_ade") -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = resolve_budget(build_parser().parse_args(argv))
     if args.ckd and args.denoiser_epochs <= 0:
         build_parser().error("--ckd distils from a denoiser-refined teacher: give --denoiser-epochs > 0")
     from pdpp_ros.model.pdpp import PDPP
@@ -158,17 +249,27 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-    train_dir, val_dir = work / "sim_train", work / "sim_val"
+    train_dir = Path(args.train_data) if args.train_data else work / "sim_train"
+    val_dir = Path(args.val_data) if args.val_data else work / "sim_val"
     t_start = time.perf_counter()
-    ensure_dataset(train_dir, args.train_samples, args.train_seed, 0, args.workers, progress)
-    ensure_dataset(val_dir, args.val_samples, args.val_seed, args.val_counterfactuals, args.workers, progress)
+    if not args.train_data:
+        ensure_dataset(
+            train_dir, args.train_samples, args.train_seed, args.train_counterfactuals, args.workers, progress
+        )
+    if not args.val_data:
+        ensure_dataset(
+            val_dir, args.val_samples, args.val_seed, args.val_counterfactuals, args.workers, progress
+        )
     t_data = time.perf_counter() - t_start
     train, val = ShardDataset(train_dir), ShardDataset(val_dir)
+    objective = objective_name(args)
     common_meta = {
         "made_by": "python -m pdpp_ros.train.make_model "
         + " ".join(argv if argv is not None else sys.argv[1:]),
+        "budget": args.budget,
         "train_seed": args.train_seed,
         "val_seed": args.val_seed,
+        "train_counterfactuals": args.train_counterfactuals,
         "val_counterfactuals": args.val_counterfactuals,
     }
 
@@ -176,8 +277,16 @@ def main(argv: list[str] | None = None) -> int:
     cfg1 = _train_config(args, args.epochs1)
     cfg1.model.data = train.config
     t0 = time.perf_counter()
+    if args.init_from:
+        start = PDPP.from_checkpoint(
+            load_checkpoint(init_from_model(Path(args.init_from), work, args.candidates))
+        )
+        cfg1.model = start.config
+        common_meta["init_from"] = str(args.init_from)
+    else:
+        start = PDPP.from_config(cfg1.model)
     Stage1Trainer(
-        PDPP.from_config(cfg1.model),
+        start,
         cfg1,
         train,
         stage1,
@@ -186,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         resume=True,
         show_progress=progress,
         meta=common_meta,
+        train_encoder=not args.init_from,
     ).fit()
     t_stage1 = time.perf_counter() - t0
 
@@ -196,21 +306,22 @@ def main(argv: list[str] | None = None) -> int:
         denoiser = ensure_denoiser(work / "denoiser.pt", stage1, train, val, args, progress)
         t_denoiser = time.perf_counter() - t0
 
-    stage2 = work / ("stage2_ckd.pt" if args.ckd else "stage2.pt")
+    stage2 = work / {"js": "stage2.pt", "ckd": "stage2_ckd.pt"}.get(objective, f"stage2_{objective}.pt")
     cfg2 = _train_config(args, args.epochs2)
     model = load_stage1_into(str(stage1))
+    model.config.predictor.candidates = args.candidates
     cfg2.model = model.config
     if args.ckd:  # the teacher's refinement; a supervised Stage 2 gets the denoiser at shipping
         model.attach_denoiser(denoiser, denoiser.config_dict())
     t0 = time.perf_counter()
-    meta = {**common_meta, "tokenizer_checkpoint": str(stage1), "objective": "ckd" if args.ckd else "js"}
+    meta = {**common_meta, "tokenizer_checkpoint": str(stage1), "objective": objective}
     trainer = Stage2Trainer(
         model, cfg2, train, stage2, val, args.device, resume=True, show_progress=progress, meta=meta
     )
     if args.ckd:
         from pdpp_ros.train.ckd import CKD, CKDConfig
 
-        CKD(CKDConfig(seed=args.seed), denoiser).install(trainer)
+        CKD(CKDConfig(seed=args.seed, target_scenes=args.target_scenes), denoiser).install(trainer)
     trainer.fit()
     t_stage2 = time.perf_counter() - t0
 

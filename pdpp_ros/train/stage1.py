@@ -15,10 +15,20 @@ class Stage1Trainer(Trainer):
 
     stage = "stage1"
 
+    def __init__(self, *args, train_encoder: bool = True, **kwargs) -> None:
+        # train_encoder=False: the scene encoder stays as it is (e.g. one taken from a trained
+        # model) and only the tokenizer learns on its features.
+        self.train_encoder = train_encoder
+        super().__init__(*args, **kwargs)
+
     def trainable_modules(self) -> nn.ModuleDict:
         for p in self.model.parameters():
             p.requires_grad_(False)
-        mods = nn.ModuleDict({"encoder": self.model.encoder, "tokenizer": self.model.tokenizer})
+        mods = nn.ModuleDict(
+            {"encoder": self.model.encoder, "tokenizer": self.model.tokenizer}
+            if self.train_encoder
+            else {"tokenizer": self.model.tokenizer}
+        )
         for p in mods.parameters():
             p.requires_grad_(True)
         return mods

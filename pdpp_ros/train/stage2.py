@@ -51,6 +51,70 @@ class Stage2Step:
     prediction: JointPrediction
     sup_loss: Tensor
     sup_logs: dict[str, float]
+    # Counterfactual supervision (K = the batch's counterfactual goals; empty when off):
+    # cf_index (B, K) k_cf, cf_weight (B, K) each pair's weight (0: no simulated future, or
+    # skipped), cf_has (B, K) the pair has a simulated future, cf_react (B, K) a non-ego agent
+    # reacts in it.
+    cf_index: Tensor | None = None
+    cf_weight: Tensor | None = None
+    cf_has: Tensor | None = None
+    cf_react: Tensor | None = None
+
+    def simulated_tokens(self) -> Tensor:
+        """(B, K_intent) bool: tokens with a simulated future in this batch (k* and every k_cf),
+        the ones CKD leaves to supervision."""
+        b, k = self.tokens.logits.shape
+        out = torch.zeros(b, k, dtype=torch.bool, device=self.gt_index.device)
+        out[torch.arange(b, device=out.device), self.gt_index] = True
+        if self.cf_index is not None and self.cf_index.numel():
+            rows = torch.arange(b, device=out.device)[:, None].expand_as(self.cf_index)
+            out[rows[self.cf_has], self.cf_index[self.cf_has]] = True
+        return out
+
+
+def select_intents(pred: JointPrediction, index: slice) -> JointPrediction:
+    """The intentions ``index`` of a prediction (every field sliced on its intention axis)."""
+    names = ("marginals", "marginal_logits", "mode_features", "exposure", "scene_modes")
+    names += ("beam_scores", "scene_logits", "scenes")
+    fields = {name: getattr(pred, name)[:, index] for name in names}
+    return JointPrediction(agent_mask=pred.agent_mask, **fields)
+
+
+def last_valid_xy(future: Tensor, mask: Tensor) -> Tensor:
+    """(..., 2) position at the last valid step of future (..., T, >=2) with mask (..., T); 0 where none."""
+    steps = torch.arange(mask.shape[-1], device=mask.device).expand_as(mask)
+    last = torch.where(mask, steps, torch.full_like(steps, -1)).max(-1).values.clamp(min=0)
+    xy = future[..., :2].gather(-2, last[..., None, None].expand(*last.shape, 1, 2))[..., 0, :]
+    return torch.where(mask.any(-1, keepdim=True), xy, torch.zeros_like(xy))
+
+
+def counterfactual_pairs(
+    batch: SceneBatch, tokens: IntentTokens, gt_index: Tensor, cfg
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """k_cf (B, K), pair weight (B, K), has-future (B, K) and reacting (B, K) of the batch's
+    counterfactual pairs, for :class:`~pdpp_ros.model.config.Stage2LossConfig` ``cfg``.
+
+    k_cf is the token nearest the ego's counterfactual endpoint at T_f (as the what-if metrics
+    take it); a pair reacts when a real non-ego agent's counterfactual future departs from
+    its factual one by more than ``cf_react_m`` at a step where both are known. Weights:
+    ``cf_same_token_weight`` where k_cf == k*, else ``cf_react_weight`` for reacting pairs and
+    1 otherwise; 0 where the pair has no simulated ego future.
+    """
+    cf_mask = batch.cf_future_mask  # (B, K, N, T)
+    has = batch.cf_valid & cf_mask[:, :, 0].any(-1)
+    ends = last_valid_xy(batch.cf_future[:, :, 0], cf_mask[:, :, 0])  # (B, K, 2)
+    d = (tokens.endpoints[:, None] - ends[:, :, None]).norm(dim=-1)  # (B, K, K_intent)
+    k_cf = d.argmin(-1)
+    both = cf_mask & batch.future_mask[:, None] & batch.agent_mask[:, None, :, None]
+    both[:, :, 0] = False  # the ego's change is the intervention, not a reaction
+    shift = (batch.cf_future[..., :2] - batch.future[:, None, ..., :2]).norm(dim=-1)
+    react = (shift * both).amax(dim=(-1, -2)) > cfg.cf_react_m
+    same = k_cf == gt_index[:, None]
+    ones = torch.ones_like(d[..., 0])
+    weight = torch.where(
+        same, cfg.cf_same_token_weight * ones, torch.where(react, cfg.cf_react_weight * ones, ones)
+    )
+    return k_cf, weight * has, has, react & has
 
 
 LossHook = Callable[["Stage2Trainer", Stage2Step], tuple[Tensor, dict[str, float]]]
@@ -91,9 +155,31 @@ class Stage2Trainer(Trainer):
                 :, None
             ]
         ctx = intent_ctx if model.scene_encoder is None else model.encode(batch)
-        pred = model.decode(ctx, intents)
-        loss, logs = stage2_supervised_loss(pred, batch.future, batch.future_mask, self.config.stage2)
-        return Stage2Step(batch, intent_ctx, ctx, tokens, gt_index, intents, pred, loss, logs)
+        cfg = self.config.stage2
+        use_cf = cfg.cf_weight > 0 and batch.cf_valid.numel() > 0 and bool(batch.cf_valid.any())
+        if not use_cf:
+            pred = model.decode(ctx, intents)
+            loss, logs = stage2_supervised_loss(pred, batch.future, batch.future_mask, cfg)
+            return Stage2Step(batch, intent_ctx, ctx, tokens, gt_index, intents, pred, loss, logs)
+        # Counterfactual supervision: the factual token and every pair's k_cf in one decode.
+        with torch.no_grad():
+            k_cf, weight, has, react = counterfactual_pairs(batch, tokens, gt_index, cfg)
+            rows = torch.arange(batch.batch_size, device=k_cf.device)[:, None]
+            cf_intents = tokens.endpoints[rows, k_cf]  # (B, K, 2)
+        full = model.decode(ctx, torch.cat([intents, cf_intents], dim=1))
+        pred = select_intents(full, slice(0, 1))
+        loss, logs = stage2_supervised_loss(pred, batch.future, batch.future_mask, cfg)
+        if bool((weight > 0).any()):
+            cf_loss, cf_logs = stage2_supervised_loss(
+                select_intents(full, slice(1, None)), batch.cf_future, batch.cf_future_mask, cfg, weight
+            )
+            loss = loss + cfg.cf_weight * cf_loss
+            logs.update({f"cf_{k}": v for k, v in cf_logs.items()})
+        logs["cf_pairs"] = float((weight > 0).sum())
+        logs["cf_reacting"] = float((react & (weight > 0)).sum())
+        return Stage2Step(
+            batch, intent_ctx, ctx, tokens, gt_index, intents, pred, loss, logs, k_cf, weight, has, react
+        )
 
     def compute_loss(self, batch: SceneBatch) -> tuple[Tensor, dict[str, float]]:
         step = self.supervised_step(batch)
