@@ -234,3 +234,27 @@ def test_ego_steps_counts_the_valid_ego_grid_steps() -> None:
     assert hist.ego_steps(11.2) == 4  # 11.2 is 0.4 s after the last one: held (hold_s 0.5)
     assert hist.ego_steps(11.4) == 3  # 0.6 s after: not held; 11.0 held, 10.6, 10.2 interpolated
     assert hist.ego_steps(11.0) == 3  # 11.0 held, 10.6, 10.2 interpolated; 9.8 before the first
+
+
+def test_what_a_history_asked_early_or_late_gives_by_hand() -> None:
+    hist = TrackHistory(HistoryConfig())
+    for k in range(8):  # x = t but a velocity of 0: held states show which rule made them
+        t = 10.0 + 0.4 * k
+        hist.add_ego(t, EgoState(t, 0.0, 0.0, 0.0, 0.0))
+        hist.add_tracks(t, _rows([5, 6], [[t, 3.0], [t, 10.0]]))
+    # before the first observation: no ego history, nothing counted
+    assert hist.tracks_at(9.0) is None and hist.ego_steps(9.0) == 0
+    # between observations 12.0 and 12.4: held from 12.0 (zero velocity), not interpolated
+    got = hist.tracks_at(12.2)
+    assert got.mask[0, -1] and got.xy[0, -1, 0] == pytest.approx(12.0)
+    assert got.xy[1, -1, 0] == pytest.approx(12.0)
+    # the last ego observation 0.6 s before the stamp: not held that far, no prediction
+    assert hist.tracks_at(12.8 + 0.6) is None
+    assert hist.tracks_at(12.8 + 0.4) is not None
+    # the ids, classes and sizes have integer and float types
+    got = hist.tracks_at(12.8)
+    assert got.ids.dtype == np.int64 and got.classes.dtype == np.int64 and got.sizes.dtype == np.float64
+    assert got.ids.tolist() == [0, 5, 6]
+    # the radius is inclusive: agent 6 is exactly 10 m away
+    assert hist.tracks_at(12.8, radius_m=10.0).ids.tolist() == [0, 5, 6]
+    assert hist.tracks_at(12.8, radius_m=9.99).ids.tolist() == [0, 5]
