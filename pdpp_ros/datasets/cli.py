@@ -281,21 +281,33 @@ READERS: dict[str, Reader] = {
 # The commands
 
 
+def _parse(
+    prog: str, description: str, argv: list[str], *add_args: Callable[[argparse.ArgumentParser], None]
+) -> argparse.Namespace:
+    """A command's options: the shared ones, then the reader's."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    for add in add_args:
+        add(p)
+    return p.parse_args(argv)
+
+
+def _failed(prog: str, exc: Exception) -> int:
+    """A reader's error (a missing file, a malformed recording): one line, exit code 2."""
+    print(f"{prog}: {exc}", file=sys.stderr)
+    return 2
+
+
 def data_main(name: str, argv: list[str]) -> int:
     """``pdpp-data NAME``: the reader's recordings -> train/ and val/ shard folders."""
     reader, prog = READERS[name], f"pdpp-data {name}"
-    p = argparse.ArgumentParser(prog=prog, description=reader.data_description)
-    _protocol_args(p)
-    reader.add_data_args(p)
-    args = p.parse_args(argv)
+    args = _parse(prog, reader.data_description, argv, _protocol_args, reader.add_data_args)
     try:
         splits = reader.splits(args)
         config = DataConfig(max_agents=args.max_agents)
         n_train = _write_split("train", splits.train, splits.read, args.out, config, args, splits.meta)
         n_val = _write_split("val", splits.val, splits.read, args.out, config, args, splits.meta)
     except reader.errors as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return 2
+        return _failed(prog, exc)
     print(f"{prog}: {n_train} train / {n_val} val samples")
     return 0
 
@@ -303,16 +315,12 @@ def data_main(name: str, argv: list[str]) -> int:
 def bag_main(name: str, argv: list[str]) -> int:
     """``pdpp-bag NAME``: one recording (a window of it) -> a contract input bag."""
     reader, prog = READERS[name], f"pdpp-bag {name}"
-    p = argparse.ArgumentParser(prog=prog, description=reader.bag_description)
-    _bag_args(p)
-    reader.add_bag_args(p)
-    args = p.parse_args(argv)
+    args = _parse(prog, reader.bag_description, argv, _bag_args, reader.add_bag_args)
     try:
         rec, ego, offset = reader.open_bag(args)
         return _write_recording_bag(rec, ego, args, offset, prog)
     except reader.errors as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return 2
+        return _failed(prog, exc)
 
 
 # The console-script entry points (pdpp_ros/cli.py names them).
