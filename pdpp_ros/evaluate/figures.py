@@ -110,6 +110,14 @@ def _draw_future(
         first = False
 
 
+def _star(ax, xy, color, size: float, lw: float, zorder: int, label: str | None = None) -> None:
+    """A goal or an endpoint: a star with a black rim."""
+    named = {} if label is None else {"label": label}
+    ax.scatter(
+        [xy[0]], [xy[1]], marker="*", s=size, color=color, edgecolor="k", lw=lw, zorder=zorder, **named
+    )
+
+
 def _frame(ax, sample: Sample, extent: float | None) -> None:
     if extent is None:
         pts = [sample.past[sample.past_mask][:, :2]]
@@ -149,21 +157,10 @@ def draw_sample(
                 lw=1.2,
                 label=f"future if the ego goes to goal {k + 1}",
             )
-            gx, gy = sample.cf_goals[k]
-            ax.scatter([gx], [gy], marker="*", s=160, color=color, edgecolor="k", lw=0.5, zorder=6)
+            _star(ax, sample.cf_goals[k], color, 160, 0.5, 6)
         end = sample.ego_endpoint
         if np.isfinite(end).all():
-            ax.scatter(
-                [end[0]],
-                [end[1]],
-                marker="*",
-                s=160,
-                color=EGO_COLOR,
-                edgecolor="k",
-                lw=0.5,
-                zorder=6,
-                label="ego's true endpoint",
-            )
+            _star(ax, end, EGO_COLOR, 160, 0.5, 6, label="ego's true endpoint")
         _draw_agents(ax, sample)
         _frame(ax, sample, extent)
         counts = np.bincount(sample.agent_class, minlength=len(AgentClass))
@@ -225,17 +222,7 @@ def draw_whatif(
             if agent_mask is not None:
                 pmask &= agent_mask[: len(pred), None]
             _draw_future(ax, sample, pred, pmask, ls="--", lw=1.5, label="predicted top scene")
-            ax.scatter(
-                [intent_xy[k, 0]],
-                [intent_xy[k, 1]],
-                marker="*",
-                s=220,
-                color="gold",
-                edgecolor="k",
-                lw=0.6,
-                zorder=7,
-                label="intention",
-            )
+            _star(ax, intent_xy[k], "gold", 220, 0.6, 7, label="intention")
             _draw_agents(ax, sample)
             _frame(ax, sample, extent)
             prob = intent_prob[k] if k < len(intent_prob) else np.nan
