@@ -53,25 +53,21 @@ def _single(target: str, argv: Sequence[str] | None) -> int:
     return int(_load(target)(list(sys.argv[1:] if argv is None else argv)) or 0)
 
 
-def data_main(argv: Sequence[str] | None = None) -> int:
-    return _dispatch("pdpp-data", argv)
+def _entry(command: str, target: str | None = None) -> Callable[[Sequence[str] | None], int]:
+    """The console script ``command``: its subcommands (:data:`SUBCOMMANDS`), or the one
+    ``module:function`` it runs."""
+
+    def main(argv: Sequence[str] | None = None) -> int:
+        return _dispatch(command, argv) if target is None else _single(target, argv)
+
+    main.__name__ = main.__qualname__ = command.replace("pdpp-", "") + "_main"
+    return main
 
 
-def bag_main(argv: Sequence[str] | None = None) -> int:
-    return _dispatch("pdpp-bag", argv)
-
-
-def train_main(argv: Sequence[str] | None = None) -> int:
-    return _dispatch("pdpp-train", argv)
-
-
-def eval_main(argv: Sequence[str] | None = None) -> int:
-    return _single("pdpp_ros.evaluate.cli:eval_main", argv)
-
-
-def replay_main(argv: Sequence[str] | None = None) -> int:
-    return _single("pdpp_ros.ros.replay:replay_main", argv)
-
-
-def predictor_main(argv: Sequence[str] | None = None) -> int:
-    return _single("pdpp_ros.ros.node:main", argv)
+# The entry points setup.py names (argv None: sys.argv[1:]; each returns the exit code).
+data_main = _entry("pdpp-data")
+bag_main = _entry("pdpp-bag")
+train_main = _entry("pdpp-train")
+eval_main = _entry("pdpp-eval", "pdpp_ros.evaluate.cli:eval_main")
+replay_main = _entry("pdpp-replay", "pdpp_ros.ros.replay:replay_main")
+predictor_main = _entry("pdpp-predictor", "pdpp_ros.ros.node:main")
