@@ -115,6 +115,18 @@ class Segments:
     b: np.ndarray
 
 
+@dataclass
+class Others:
+    """The M other agents at the instants of K ego boxes: xy (K, M, 2), yaw (K, M); half
+    length, half width and whether a pedestrian, (M,) each (a pedestrian is a disc of radius hl)."""
+
+    xy: np.ndarray
+    yaw: np.ndarray
+    hl: np.ndarray
+    hw: np.ndarray
+    ped: np.ndarray
+
+
 def hard_segments(polylines: Sequence[np.ndarray]) -> Segments:
     """The segments of ``hard`` polylines (L_i, 2): consecutive points, a single point as a
     degenerate segment (a point obstacle); non-finite or malformed polylines dropped."""
@@ -148,21 +160,15 @@ def _box_corners(xy: np.ndarray, yaw: np.ndarray, hl: np.ndarray, hw: np.ndarray
 
 
 def _agent_terms(
-    ego: tuple[np.ndarray, np.ndarray, float, float],
-    xy: np.ndarray,
-    yaw: np.ndarray,
-    hl: np.ndarray,
-    hw: np.ndarray,
-    ped: np.ndarray,
-    kk: np.ndarray,
-    mm: np.ndarray,
+    ego: tuple[np.ndarray, np.ndarray, float, float], others: Others, kk: np.ndarray, mm: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Overlap and distance of ego box ``kk`` with other agent ``mm`` (C candidate pairs).
 
-    ego = (xy (K, 2), yaw (K,), hl, hw); xy (K, M, 2), yaw (K, M); hl, hw, ped (M,).
-    Returns overlap (C,) bool and distance (C,) (0 where they overlap)."""
+    ego = (xy (K, 2), yaw (K,), hl, hw). Returns overlap (C,) bool and distance (C,) (0 where
+    they overlap)."""
     exy, eyaw, ehl, ehw = ego[0][kk], ego[1][kk], ego[2], ego[3]
-    oxy, oyaw, ohl, ohw, oped = xy[kk, mm], yaw[kk, mm], hl[mm], hw[mm], ped[mm]
+    o = others
+    oxy, oyaw, ohl, ohw, oped = o.xy[kk, mm], o.yaw[kk, mm], o.hl[mm], o.hw[mm], o.ped[mm]
     overlap = np.zeros(len(kk), bool)
     dist = np.zeros(len(kk))
     veh = ~oped
@@ -249,11 +255,7 @@ def _near_segments(
 
 def ego_conflicts(
     ego: tuple[np.ndarray, np.ndarray, float, float],
-    xy: np.ndarray,
-    yaw: np.ndarray,
-    hl: np.ndarray,
-    hw: np.ndarray,
-    ped: np.ndarray,
+    others: Others,
     segments: Segments,
     horizon: float,
     steps: int = 1,
@@ -261,9 +263,8 @@ def ego_conflicts(
     """Whether each of K ego boxes overlaps another agent or a hard segment, and its distance
     to the nearest of them (capped at ``horizon``).
 
-    ego = (xy (K, 2), yaw (K,), half length, half width), in paths of ``steps`` boxes; the M
-    other agents at the same instants: xy (K, M, 2), yaw (K, M), hl, hw, ped (M,) (a pedestrian
-    is a disc of radius hl). A box's distance to anything lies within its bounding radius of its
+    ego = (xy (K, 2), yaw (K,), half length, half width), in paths of ``steps`` boxes; ``others``
+    at the same instants. A box's distance to anything lies within its bounding radius of its
     centre's distance and never above that centre distance, so only pairs whose lower bound
     beats the box's nearest centre distance get the exact test; every overlapping pair is among
     them. Returns overlap (K,) bool and clearance (K,).
@@ -271,9 +272,9 @@ def ego_conflicts(
     exy = ego[0]
     k = len(exy)
     bound = float(np.hypot(ego[2], ego[3]))
-    rel = xy - exy[:, None]
+    rel = others.xy - exy[:, None]
     centre_a = np.hypot(rel[..., 0], rel[..., 1])  # (K, M)
-    lower_a = centre_a - bound - np.hypot(hl, hw)
+    lower_a = centre_a - bound - np.hypot(others.hl, others.hw)
     upper = np.full(k, float(horizon))
     if centre_a.shape[1]:
         upper = np.minimum(upper, centre_a.min(-1))
@@ -288,7 +289,7 @@ def ego_conflicts(
     clearance = np.full(k, float(horizon))
     kk, mm = np.nonzero(lower_a <= upper[:, None] + 1e-9)
     if len(kk):
-        hit, d = _agent_terms(ego, xy, yaw, hl, hw, ped, kk, mm)
+        hit, d = _agent_terms(ego, others, kk, mm)
         np.logical_or.at(overlap, kk, hit)
         np.minimum.at(clearance, kk, d)
     if len(kq[0]):
@@ -345,9 +346,8 @@ def intention_risk(
     k = n_int * n_scene * n_step
     oxy = scenes[:, :, 1:].transpose(0, 1, 3, 2, 4).reshape(k, n_agent - 1, 2)
     oyaw = headings[:, :, 1:].transpose(0, 1, 3, 2).reshape(k, n_agent - 1)
-    overlap, clearance = ego_conflicts(
-        ego, oxy, oyaw, hl[1:], hw[1:], ped[1:], segments, config.clearance_horizon_m, n_step
-    )
+    others = Others(oxy, oyaw, hl[1:], hw[1:], ped[1:])
+    overlap, clearance = ego_conflicts(ego, others, segments, config.clearance_horizon_m, n_step)
     overlap = overlap.reshape(n_int, n_scene, n_step)
     clearance = clearance.reshape(n_int, n_scene, n_step)
     scene_conflict = overlap.any(-1)
