@@ -21,6 +21,7 @@ from pathlib import Path
 
 MODULES = (
     "pdpp_ros.evaluate.metrics",
+    "pdpp_ros.evaluate.overlap",
     "pdpp_ros.geometry",
     "pdpp_ros.ros.history",
     "pdpp_ros.ros.convert",
