@@ -258,3 +258,42 @@ def test_what_a_history_asked_early_or_late_gives_by_hand() -> None:
     # the radius is inclusive: agent 6 is exactly 10 m away
     assert hist.tracks_at(12.8, radius_m=10.0).ids.tolist() == [0, 5, 6]
     assert hist.tracks_at(12.8, radius_m=9.99).ids.tolist() == [0, 5]
+
+
+def test_boundaries_of_the_stale_gap_and_hold_rules_by_hand() -> None:
+    cfg = HistoryConfig()  # stale 2.0 s, max gap 1.0 s, hold 0.5 s: all inclusive
+    hist = TrackHistory(cfg)
+    hist.add_tracks(10.0, _rows([5], [[1.0, 0.0]]))
+    hist.add_ego(10.0, EgoState(0.0, 0.0, 0.0, 0.0, 0.0))
+    hist.add_ego(11.0, EgoState(1.0, 0.0, 0.0, 0.0, 0.0))  # exactly max_gap_s after the first
+    hist.add_ego(12.0, EgoState(2.0, 0.0, 0.0, 0.0, 0.0))  # agent 5 unseen exactly stale_timeout_s
+    assert 5 in hist.agents
+    got = hist.tracks_at(12.0)
+    assert got.mask[0, -4:].all()  # 10.8 and 11.6: interpolated across gaps of exactly 1.0 s
+    np.testing.assert_allclose(got.xy[0, -4:, 0], [0.8, 1.2, 1.6, 2.0])
+    assert got.mask[0, -1] and hist.tracks_at(12.5).mask[0, -1]  # held exactly hold_s
+    hist.add_ego(12.0 + 1e-6, EgoState(2.0, 0.0, 0.0, 0.0, 0.0))
+    assert 5 not in hist.agents  # now unseen for longer than stale_timeout_s
+    # two non-finite ego states are two counts
+    assert not hist.add_ego(13.0, EgoState(math.nan, 0.0, 0.0, 0.0, 0.0))
+    assert not hist.add_ego(13.1, EgoState(0.0, math.inf, 0.0, 0.0, 0.0))
+    assert hist.counters["ego_nonfinite"] == 2
+
+
+def test_agents_first_seen_after_the_stamp_are_not_in_its_history() -> None:
+    hist = TrackHistory(HistoryConfig())
+    for k in range(5):
+        t = 10.0 + 0.4 * k
+        hist.add_ego(t, EgoState(0.0, 0.0, 0.0, 0.0, 0.0))
+        hist.add_tracks(
+            t, _rows([5] + ([7] if k >= 3 else []), [[1.0, 0.0]] + ([[2.0, 0.0]] if k >= 3 else []))
+        )
+    assert hist.tracks_at(11.6).ids.tolist() == [0, 5, 7]
+    assert hist.tracks_at(11.0).ids.tolist() == [0, 5]  # agent 7 first seen at 11.2
+
+
+def test_max_tracked_without_an_ego_uses_the_rows_mean_position() -> None:
+    hist = TrackHistory(HistoryConfig(max_tracked=1))
+    # mean (13.3, 100): the nearest row is (10, 100)
+    hist.add_tracks(10.0, _rows([1, 2, 3], [[0.0, 100.0], [10.0, 100.0], [30.0, 100.0]]))
+    assert sorted(hist.agents) == [2]
