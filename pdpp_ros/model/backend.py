@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pdpp_ros.model.pdpp import PDPP, load_model
+from pdpp_ros.model.pdpp import PDPP, Intents, load_model
 from pdpp_ros.schema import SceneBatch, WhatIf
 
 BACKENDS = ("torch", "onnx")
@@ -394,11 +394,7 @@ class GraphPredictor:
         return self.model.meta
 
     def predict(
-        self,
-        batch: SceneBatch,
-        intents: Tensor | None = None,
-        refine: bool = False,
-        return_marginals: bool = False,
+        self, batch: SceneBatch, intents: Intents = None, refine: bool = False, return_marginals: bool = False
     ) -> WhatIf:
         """:meth:`PDPP.predict`, on the graph unless ``intents`` / ``refine`` / too many agents."""
         n = int(batch.agent_mask.shape[1])

@@ -30,6 +30,9 @@ from pdpp_ros.model.predictor import ConditionalJointPredictor, JointPrediction
 from pdpp_ros.model.tokenizer import IntentTokenizer, IntentTokens
 from pdpp_ros.schema import STATE_DIM, SceneBatch, WhatIf
 
+#: ``predict``'s explicit intentions: (B, I, 2) ego-frame endpoints, or None for the model's own tokens.
+Intents = Tensor | None
+
 
 class PDPP(nn.Module):
     """Encoder(s), Stage 1 tokenizer, Stage 2 predictor and optionally a (frozen) denoiser.
@@ -108,11 +111,7 @@ class PDPP(nn.Module):
 
     # -- inference -------------------------------------------------------------------------
     def predict(
-        self,
-        batch: SceneBatch,
-        intents: Tensor | None = None,
-        refine: bool = False,
-        return_marginals: bool = False,
+        self, batch: SceneBatch, intents: Intents = None, refine: bool = False, return_marginals: bool = False
     ) -> WhatIf:
         """What-if prediction for a batch, deterministic, in eval mode and without gradients.
 
@@ -138,11 +137,7 @@ class PDPP(nn.Module):
                 self.train()
 
     def whatif(
-        self,
-        batch: SceneBatch,
-        intents: Tensor | None = None,
-        refine: bool = False,
-        return_marginals: bool = False,
+        self, batch: SceneBatch, intents: Intents = None, refine: bool = False, return_marginals: bool = False
     ) -> WhatIf:
         """The computation of :meth:`predict` without its checks and mode switches (eval mode,
         no gradients): what ``pdpp_ros.model.backend`` traces into a graph. Call :meth:`predict`."""
