@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from pdpp_ros.config import load_yaml
 from pdpp_ros.model.checkpoint import CheckpointError
@@ -83,6 +84,11 @@ def _datasets(args: argparse.Namespace) -> tuple[ShardDataset, ShardDataset | No
     return train, val
 
 
+def _trainer_options(args: argparse.Namespace, val: ShardDataset | None) -> dict[str, Any]:
+    """The options both stages' trainers take from the command line."""
+    return dict(val_data=val, device=args.device, resume=args.resume, show_progress=not args.no_progress)
+
+
 def run_stage1(args: argparse.Namespace) -> Path:
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.train.stage1 import Stage1Trainer
@@ -90,16 +96,7 @@ def run_stage1(args: argparse.Namespace) -> Path:
     cfg = train_config_from_args(args)
     train, val = _datasets(args)
     cfg.model.data = train.config
-    trainer = Stage1Trainer(
-        PDPP.from_config(cfg.model),
-        cfg,
-        train,
-        args.out,
-        val_data=val,
-        device=args.device,
-        resume=args.resume,
-        show_progress=not args.no_progress,
-    )
+    trainer = Stage1Trainer(PDPP.from_config(cfg.model), cfg, train, args.out, **_trainer_options(args, val))
     trainer.fit()
     return Path(args.out)
 
@@ -117,17 +114,8 @@ def build_stage2_trainer(args: argparse.Namespace):
     for name in ("cf_weight", "cf_react_weight", "cf_same_token_weight"):
         if getattr(args, name) is not None:
             setattr(cfg.stage2, name, getattr(args, name))
-    trainer = Stage2Trainer(
-        model,
-        cfg,
-        train,
-        args.out,
-        val_data=val,
-        device=args.device,
-        resume=args.resume,
-        show_progress=not args.no_progress,
-        meta={"tokenizer_checkpoint": str(args.tokenizer)},
-    )
+    meta = {"tokenizer_checkpoint": str(args.tokenizer)}
+    trainer = Stage2Trainer(model, cfg, train, args.out, meta=meta, **_trainer_options(args, val))
     ckd.setup_stage2(trainer, args)
     return trainer
 
