@@ -19,8 +19,9 @@ from pdpp_ros.model.predictor import JointPrediction
 from pdpp_ros.model.tokenizer import IntentTokens
 
 
-def _item(value: Tensor) -> float:
-    return float(value.detach())
+def _logs(**values: Tensor) -> dict[str, float]:
+    """A loss's named terms as plain floats, for the training log."""
+    return {name: float(value.detach()) for name, value in values.items()}
 
 
 def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
@@ -49,13 +50,8 @@ def stage1_loss(
         div = torch.zeros_like(reg)
     reg_m, cls_m, div_m = _masked_mean(reg, valid), _masked_mean(cls, valid), _masked_mean(div, valid)
     loss = cfg.xy_weight * reg_m + cfg.cls_weight * cls_m + cfg.div_weight * div_m
-    logs = {
-        "loss": _item(loss),
-        "xy": _item(reg_m),
-        "cls": _item(cls_m),
-        "div": _item(div_m),
-        "min_fde": _item(_masked_mean(dist.min(-1).values, valid)),
-    }
+    min_fde = _masked_mean(dist.min(-1).values, valid)
+    logs = _logs(loss=loss, xy=reg_m, cls=cls_m, div=div_m, min_fde=min_fde)
     return loss, logs
 
 
@@ -130,14 +126,8 @@ def stage2_supervised_loss(
 
     sup = cfg.marginal_reg_weight * reg + cfg.marginal_cls_weight * cls + cfg.selector_weight * sel
     loss = cfg.raw_weight * sup
-    logs = {
-        "loss": _item(loss),
-        "marg_reg": _item(reg),
-        "marg_cls": _item(cls),
-        "selector": _item(sel),
-        "min_ade": _item(_masked_mean(joint_ade.min(-1).values, sv)),
-        "min_fde": _item(_masked_mean(joint_fde.min(-1).values, sv)),
-    }
+    min_ade, min_fde = (_masked_mean(d.min(-1).values, sv) for d in (joint_ade, joint_fde))
+    logs = _logs(loss=loss, marg_reg=reg, marg_cls=cls, selector=sel, min_ade=min_ade, min_fde=min_fde)
     return loss, logs
 
 
