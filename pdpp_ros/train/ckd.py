@@ -249,18 +249,12 @@ def add_stage2_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     d = CKDConfig()
     g = parser.add_argument_group("safety-guided denoiser and counterfactual distillation")
     g.add_argument("--denoiser", default=None, help="pretrained denoiser checkpoint (SGD and teachers)")
-    g.add_argument(
-        "--sgd",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="λ_cons consistency + λ_safe CoL on the GT branch (default: on with --denoiser)",
+    switches = (
+        ("--sgd", "λ_cons consistency + λ_safe CoL on the GT branch (default: on with --denoiser)"),
+        ("--ckd", "the counterfactual branch (default: on with --denoiser); --no-ckd = teacher none"),
     )
-    g.add_argument(
-        "--ckd",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="the counterfactual branch (default: on with --denoiser); --no-ckd = teacher none",
-    )
+    for flag, text in switches:
+        g.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=text)
     g.add_argument("--teacher", choices=TEACHERS, default=None, help=f"teacher (default {d.teacher})")
     g.add_argument("--p-cf", type=float, default=d.p_cf, help="probability of the CF branch per batch")
     g.add_argument("--ema-tau", type=float, default=d.ema_tau, help="EMA decay τ of the teacher")
