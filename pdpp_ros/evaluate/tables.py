@@ -83,6 +83,8 @@ SINGLE_SCENE_ROWS = ("cv",)
 CF_ORDER = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
 
 Row = tuple[str, Mapping[str, float]]
+#: The rows a table is built from, by key: ``{row key: {metric: value}}``.
+RowsByKey = Mapping[str, Mapping[str, float]]
 
 
 def _cell(value: float | int | None, digits: int) -> str:
@@ -188,9 +190,7 @@ def format_table(
     return "\n".join(lines)
 
 
-def named_rows(
-    rows: Mapping[str, Mapping[str, float]], order: Sequence[str], names: Mapping[str, str] | None = None
-) -> list[Row]:
+def named_rows(rows: RowsByKey, order: Sequence[str], names: Mapping[str, str] | None = None) -> list[Row]:
     """Rows by key in ``order`` (missing keys skipped, extra keys appended), labelled by ``names``."""
     names = {**ROW_NAMES, **(names or {})}
     keys = [k for k in order if k in rows] + [k for k in rows if k not in order]
@@ -198,7 +198,7 @@ def named_rows(
 
 
 def table_one(
-    rows: Mapping[str, Mapping[str, float]],
+    rows: RowsByKey,
     style: str = "markdown",
     names: Mapping[str, str] | None = None,
     samples: bool = True,
@@ -221,10 +221,7 @@ def _reference(rows: Mapping[str, object], names: Mapping[str, str] | None) -> l
 
 
 def counterfactual_table(
-    rows: Mapping[str, Mapping[str, float]],
-    style: str = "markdown",
-    names: Mapping[str, str] | None = None,
-    digits: int = 3,
+    rows: RowsByKey, style: str = "markdown", names: Mapping[str, str] | None = None, digits: int = 3
 ) -> str:
     """Counterfactual rows: scenes scored against the alternative goal's simulated future."""
     columns = list(CF_COLUMNS) + ["samples"]
@@ -264,10 +261,7 @@ def ladder_table(
 
 
 def whatif_table(
-    rows: Mapping[str, Mapping[str, float]],
-    style: str = "markdown",
-    names: Mapping[str, str] | None = None,
-    digits: int = 3,
+    rows: RowsByKey, style: str = "markdown", names: Mapping[str, str] | None = None, digits: int = 3
 ) -> str:
     """The what-if metrics (CONTRACT.md v1.1, :mod:`pdpp_ros.evaluate.whatif`), one row per
     predictor ``{row: whatif block}``: the data's figures (pairs, shares of reacting pairs and
