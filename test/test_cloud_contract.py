@@ -1,0 +1,63 @@
+"""``cloud_fields`` on PointCloud2 messages built byte by byte (no project writer): fields found
+by name at their offsets, FLOAT32 or FLOAT64, several rows (``height > 1``) with row padding,
+unknown, repeated and unnamed fields ignored, and each malformed layout refused as
+``cloud_malformed`` with a message that says why."""
+
+import struct
+
+import numpy as np
+import pytest
+from sensor_msgs.msg import PointCloud2, PointField
+
+from pdpp_ros.ros.convert import ConvertError, cloud_fields
+
+F32, F64, U32, U8 = PointField.FLOAT32, PointField.FLOAT64, PointField.UINT32, PointField.UINT8
+
+
+def _cloud(fields, point_step, row_step, height, width, data: bytes) -> PointCloud2:
+    msg = PointCloud2()
+    msg.height, msg.width = height, width
+    msg.fields = [PointField(name=n, offset=o, datatype=t, count=1) for n, o, t in fields]
+    msg.point_step, msg.row_step = point_step, row_step
+    msg.is_bigendian = False
+    msg.data = data
+    return msg
+
+
+def test_two_rows_with_padding_mixed_types_and_ignored_fields() -> None:
+    # point: x FLOAT32 @0, y FLOAT64 @4, id UINT32 @12 (16 bytes); rows of 2 points + 8 pad bytes
+    fields = [("junk", 20, 99), ("x", 0, F32), ("", 12, U32), ("y", 4, F64), ("id", 12, U32), ("x", 8, F32)]
+    rows = []
+    values = [[(1.5, -2.25, 7), (3.0, 4.5, 8)], [(-1.0, 0.125, 9), (2.0, 1e6, 10)]]
+    for row in values:
+        rows.append(b"".join(struct.pack("<fdI", *p) for p in row) + b"\xee" * 8)
+    got = cloud_fields(_cloud(fields, 16, 40, 2, 2, b"".join(rows)))
+    assert sorted(got) == ["id", "x", "y"]  # unknown type, empty name and the repeated x: ignored
+    np.testing.assert_array_equal(got["x"], np.array([1.5, 3.0, -1.0, 2.0], np.float32))
+    np.testing.assert_array_equal(got["y"], [-2.25, 4.5, 0.125, 1e6])
+    np.testing.assert_array_equal(got["id"], [7, 8, 9, 10])
+    assert (got["x"].dtype, got["y"].dtype, got["id"].dtype) == (np.float32, np.float64, np.uint32)
+
+
+def test_one_byte_points_and_an_empty_cloud_keep_their_types() -> None:
+    got = cloud_fields(_cloud([("class", 0, U8)], 1, 3, 1, 3, bytes([3, 1, 4])))
+    np.testing.assert_array_equal(got["class"], [3, 1, 4])
+    empty = cloud_fields(_cloud([("id", 0, U32), ("x", 4, F32)], 8, 0, 1, 0, b""))
+    assert empty["id"].dtype == np.uint32 and empty["x"].dtype == np.float32 and len(empty["id"]) == 0
+
+
+@pytest.mark.parametrize(
+    ("fields", "point_step", "row_step", "height", "width", "size", "words"),
+    [
+        ([("x", 2, F32)], 4, 4, 1, 1, 4, "'x' lies outside point_step=4"),  # 2 + 4 > 4
+        ([("x", 0, F32)], 0, 0, 1, 1, 4, "point_step=0"),
+        ([("x", 0, F32)], 4, 4, 1, 2, 8, "row_step=4 cannot hold"),  # 2 points need 8
+        ([("x", 0, F32)], 4, 8, 2, 2, 12, "12 bytes, 16 expected"),
+    ],
+)
+def test_malformed_layouts_are_refused_with_the_reason(
+    fields, point_step, row_step, height, width, size, words
+):
+    with pytest.raises(ConvertError, match=words) as err:
+        cloud_fields(_cloud(fields, point_step, row_step, height, width, b"\x00" * size))
+    assert err.value.reason == "cloud_malformed"
