@@ -19,6 +19,7 @@ from pdpp_ros.model.beam import beam_search
 from pdpp_ros.model.config import EncoderConfig, PredictorConfig
 from pdpp_ros.model.encoder import SceneContext, mlp
 from pdpp_ros.model.selector import SceneSelector
+from pdpp_ros.model.tokenizer import best_first
 
 
 @dataclass
@@ -43,16 +44,15 @@ class JointPrediction:
     scenes: Tensor
     agent_mask: Tensor
 
-    def scene_probs(self) -> Tensor:
-        return self.scene_logits.softmax(-1)
-
     def ranked(self) -> tuple[Tensor, Tensor]:
         """(scenes (B, I, S, N, T, 2), probs (B, I, S)) sorted by selector probability, best first."""
-        probs = self.scene_probs()
-        order = probs.argsort(dim=-1, descending=True, stable=True)
+        probs, order = best_first(self.scene_logits)
         shape = order.shape + self.scenes.shape[3:]
         idx = order.reshape(*order.shape, 1, 1, 1).expand(shape)
         return self.scenes.gather(2, idx), probs.gather(2, order)
+
+    def scene_probs(self) -> Tensor:
+        return self.scene_logits.softmax(-1)
 
 
 def segment_distance(points: Tensor, seg_a: Tensor, seg_b: Tensor) -> Tensor:

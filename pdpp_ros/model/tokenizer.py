@@ -15,6 +15,13 @@ from pdpp_ros.model.config import EncoderConfig, TokenizerConfig
 from pdpp_ros.model.encoder import SceneContext, mlp
 
 
+def best_first(logits: Tensor) -> tuple[Tensor, Tensor]:
+    """(probabilities, order) of ``logits`` over the last dim: the softmax and the indices that
+    sort it most likely first (stable: ties keep their original order)."""
+    probs = logits.softmax(-1)
+    return probs, probs.argsort(dim=-1, descending=True, stable=True)
+
+
 @dataclass
 class IntentTokens:
     """endpoints (B, K, 2) ego-frame metres; logits (B, K). Order is the mode bank's, not sorted."""
@@ -27,8 +34,7 @@ class IntentTokens:
 
     def sorted(self) -> tuple[Tensor, Tensor]:
         """(endpoints (B, K, 2), probs (B, K)), most likely first."""
-        probs = self.probs()
-        order = probs.argsort(dim=-1, descending=True, stable=True)
+        probs, order = best_first(self.logits)
         return self.endpoints.gather(1, order[..., None].expand(-1, -1, 2)), probs.gather(1, order)
 
     def nearest(self, target: Tensor) -> Tensor:
