@@ -61,3 +61,39 @@ def test_malformed_layouts_are_refused_with_the_reason(
     with pytest.raises(ConvertError, match=words) as err:
         cloud_fields(_cloud(fields, point_step, row_step, height, width, b"\x00" * size))
     assert err.value.reason == "cloud_malformed"
+
+
+def test_query_poses_by_hand() -> None:
+    import math
+
+    from geometry_msgs.msg import Pose, PoseArray
+
+    from pdpp_ros.ros.convert import poses_to_endpoints
+    from pdpp_ros.ros.limits import InputLimits
+
+    def query(frame: str, pts) -> PoseArray:
+        msg = PoseArray()
+        msg.header.frame_id = frame
+        for x, y in pts:
+            p = Pose()
+            p.position.x, p.position.y = x, y
+            p.orientation.z = 1.0  # ignored
+            msg.poses.append(p)
+        return msg
+
+    got = poses_to_endpoints(query("", [(1.0, 2.0), (-3.0, 4.5)]), "map")  # no frame: the world's
+    np.testing.assert_array_equal(got, [[1.0, 2.0], [-3.0, 4.5]])
+    assert got.dtype == np.float64
+    assert poses_to_endpoints(query("map", [(1.0, 2.0)]), "map").shape == (1, 2)
+    cases = [
+        (query("odom", [(1.0, 2.0)]), None, "query_wrong_frame", "query in frame 'odom', want 'map'"),
+        (query("map", []), None, "query_empty", "query has no poses"),
+        (query("map", [(math.nan, 0.0)]), None, "query_nonfinite", "query has NaN or infinite poses"),
+        (query("map", [(5.0, 0.0)]), InputLimits(max_abs_position_m=4.0), "query_out_of_range", "4 m"),
+    ]
+    for msg, limits, reason, words in cases:
+        with pytest.raises(ConvertError) as err:
+            poses_to_endpoints(msg, "map", limits)
+        assert err.value.reason == reason and words in str(err.value)
+    within = poses_to_endpoints(query("map", [(4.0, -4.0)]), "map", InputLimits(max_abs_position_m=4.0))
+    np.testing.assert_array_equal(within, [[4.0, -4.0]])
