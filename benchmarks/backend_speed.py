@@ -203,7 +203,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{ratios[0]:11.2f} {ratios[1]:10.2f}"
         )
     print(f"outside the model: the intention risk (evaluate/risk.py) p50 {np.median(risk_ms):.2f} ms")
-    goal = report["ways"]["onnx"]["wall_ratio_to_eager_before"] <= 0.5
+    risk = float(np.median(risk_ms))
+    without = (report["ways"]["onnx"]["thread_wall_ms"]["p50"] - risk) / (base[0] - risk)
+    report["wall_ratio_without_risk"] = without
+    print(f"onnx / eager-before without the risk's time (its p50 taken off both): {without:.2f}")
+    goal = bool(report["ways"]["onnx"]["wall_ratio_to_eager_before"] <= 0.5)
     report["goal_onnx_le_half_of_eager_before"] = goal
     print(f"goal: onnx inference-thread time <= 1/2 of eager-before: {'met' if goal else 'NOT met'}")
     if args.out:

@@ -187,6 +187,27 @@ def main(argv: list[str] | None = None) -> int:
                 f"  goals: >= 100/s predictions only {'met' if g['bare_ge_100_per_s'] else 'NOT met'}; "
                 f">= 50/s with outputs and scoring {'met' if g['full_scored_ge_50_per_s'] else 'NOT met'}"
             )
+        # Where the time outside the model goes: the intention risk and each output's builder,
+        # timed again on the last run's predictions.
+        from pdpp_ros.evaluate.risk import hard_segments, prediction_risk
+        from pdpp_ros.ros import outputs as out_table
+
+        preds = [p for _, p in run.pairs[:20]]
+        segments = hard_segments(inp.maps[-1][1].hard) if inp.maps else hard_segments([])
+        cost = {"intention_risk": []}
+        for pred in preds:
+            t0 = time.perf_counter()
+            prediction_risk(pred, segments)
+            cost["intention_risk"].append(1e3 * (time.perf_counter() - t0))
+            for row in out_table.OUTPUTS:
+                if row.on == "trigger" and row.build is not None:
+                    t0 = time.perf_counter()
+                    row.build(pred, pred.stamp, "map")
+                    cost.setdefault(f"output {row.key}", []).append(1e3 * (time.perf_counter() - t0))
+        report["cost_ms_p50"] = {k: float(np.median(v)) for k, v in cost.items()}
+        print(
+            "per prediction, p50: " + ", ".join(f"{k} {v:.1f} ms" for k, v in report["cost_ms_p50"].items())
+        )
         if len(backends) == 2:
             a, c = (report["backends"][x] for x in backends)
             report["ratios"] = {
