@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -53,6 +54,24 @@ def from_dict(cls: type[T], data: dict[str, Any] | None) -> T:
 
 def save_yaml(config: Any, path: str | Path) -> None:
     Path(path).write_text(yaml.safe_dump(to_dict(config), sort_keys=False), encoding="utf-8")
+
+
+def parse_file(
+    path: Path,
+    parse: Callable[[str], Any],
+    error: type[Exception],
+    missing: str,
+    unreadable: str,
+    *errors: type[Exception],
+) -> Any:
+    """``parse`` of the UTF-8 text at ``path``. A missing file raises ``error("<path>: <missing>")``;
+    one that cannot be read (``OSError``) or parsed (``errors``) ``error("<path>: <unreadable>: <why>")``."""
+    try:
+        return parse(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise error(f"{path}: {missing}") from exc
+    except (OSError, *errors) as exc:
+        raise error(f"{path}: {unreadable}: {exc}") from exc
 
 
 def load_yaml(cls: type[T], path: str | Path) -> T:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pdpp_ros.config import from_dict, to_dict
+from pdpp_ros.config import from_dict, parse_file, to_dict
 from pdpp_ros.schema import SCHEMA_VERSION, DataConfig, Sample, SceneBatch, collate
 
 MANIFEST = "manifest.json"
@@ -75,12 +75,8 @@ def write_shards(
 
 def read_manifest(data_dir: str | Path) -> dict[str, Any]:
     path = Path(data_dir) / MANIFEST
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise ShardError(f"{path}: no manifest (is {data_dir} a pdpp_ros dataset?)") from exc
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ShardError(f"{path}: unreadable manifest: {exc}") from exc
+    missing = f"no manifest (is {data_dir} a pdpp_ros dataset?)"
+    manifest = parse_file(path, json.loads, ShardError, missing, "unreadable manifest", json.JSONDecodeError)
     if manifest.get("schema_version") != SCHEMA_VERSION:
         raise ShardError(
             f"{path}: schema version {manifest.get('schema_version')!r}, this code reads {SCHEMA_VERSION}"

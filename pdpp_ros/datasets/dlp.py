@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from pdpp_ros.config import parse_file
 from pdpp_ros.datasets.recording import DatasetError, Recording, Track, closed_box
 from pdpp_ros.schema import AgentClass, MapPolylines
 
@@ -115,12 +116,8 @@ def _grid_spots(bounds: np.ndarray, rows: int, cols: int) -> np.ndarray:
 def read_parking_map(path: str | Path) -> ParkingMap:
     """Parse ``parking_map.yml`` (``MAP_SIZE``, ``PARKING_AREAS``, ``WAYPOINTS``)."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise DatasetError(f"{path}: parking map missing (give --parking-map PATH)") from exc
-    except (OSError, yaml.YAMLError) as exc:
-        raise DatasetError(f"{path}: not a readable parking map: {exc}") from exc
+    missing, unreadable = "parking map missing (give --parking-map PATH)", "not a readable parking map"
+    data = parse_file(path, yaml.safe_load, DatasetError, missing, unreadable, yaml.YAMLError)
     where = str(path)
     size = _field(data, "MAP_SIZE", where)
     try:
