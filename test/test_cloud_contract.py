@@ -97,3 +97,54 @@ def test_query_poses_by_hand() -> None:
         assert err.value.reason == reason and words in str(err.value)
     within = poses_to_endpoints(query("map", [(4.0, -4.0)]), "map", InputLimits(max_abs_position_m=4.0))
     np.testing.assert_array_equal(within, [[4.0, -4.0]])
+
+
+def test_map_markers_by_hand() -> None:
+    from geometry_msgs.msg import Point
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from pdpp_ros.ros.convert import markers_to_map
+    from pdpp_ros.ros.limits import InputLimits
+
+    def mk(ns="hard", kind=Marker.LINE_STRIP, action=Marker.ADD, frame="map", pts=((0, 0), (1, 0))):
+        m = Marker()
+        m.header.frame_id, m.ns, m.type, m.action = frame, ns, kind, action
+        m.points = [Point(x=float(x), y=float(y), z=0.0) for x, y in pts]
+        return m
+
+    far = ((0, 0), (50, 0))
+    msg = MarkerArray(
+        markers=[
+            mk(action=Marker.DELETE),
+            mk(action=Marker.DELETE),
+            mk(ns="labels"),
+            mk(ns="labels"),
+            mk(kind=Marker.POINTS),
+            mk(kind=Marker.POINTS),
+            mk(frame="odom"),
+            mk(frame="odom"),
+            mk(pts=((0, 0),)),
+            mk(pts=((0, 0),)),
+            mk(pts=far),
+            mk(pts=far),
+            mk(ns="soft", kind=Marker.LINE_LIST, frame="", pts=((0, 0), (1, 0), (2, 0), (2, 1), (9, 9))),
+            mk(pts=((0, 0), (1, 1), (2, 0))),
+        ]
+    )
+    up = markers_to_map(msg, "map", InputLimits(max_abs_position_m=100.0, max_map_segment_m=20.0))
+    reasons = {k: v for k, v in up.ignored.items()}
+    assert reasons == {
+        "map_marker_action": 2,
+        "map_marker_namespace": 2,
+        "map_marker_type": 2,
+        "map_marker_frame": 2,
+        "map_marker_points": 2,
+        "map_segment_too_long": 2,
+    }, reasons
+    # LINE_LIST: point pairs are segments (the odd last point is dropped)
+    assert [s.tolist() for s in up.world_map.soft] == [[[0, 0], [1, 0]], [[2, 0], [2, 1]]]
+    assert [s.tolist() for s in up.world_map.hard] == [[[0, 0], [1, 1], [2, 0]]]
+    # without limits the long marker is kept; a DELETEALL clears what came before it
+    assert len(markers_to_map(msg, "map").world_map.hard) == 3
+    cleared = markers_to_map(MarkerArray(markers=[mk(), mk(action=Marker.DELETEALL), mk(ns="soft")]), "map")
+    assert len(cleared.world_map.hard) == 0 and len(cleared.world_map.soft) == 1
