@@ -37,7 +37,7 @@ from pdpp_ros.model.checkpoint import load_checkpoint
 from pdpp_ros.model.config import TrainConfig
 from pdpp_ros.paths import PACKAGE_ROOT
 from pdpp_ros.schema import ShardDataset, ShardError, read_manifest
-from pdpp_ros.train.loop import last_path
+from pdpp_ros.train.loop import curves_path, last_path
 
 # name: (Stage 1 epochs, Stage 2 epochs, lr, denoiser epochs)
 BUDGETS = {"cpu": (6, 4, 1e-3, 3), "paper": (20, 20, 1e-4, 20)}
@@ -69,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs1", type=int, default=None, help="Stage 1 epochs (cpu: 6, paper: 20)")
     p.add_argument("--epochs2", type=int, default=None, help="Stage 2 epochs (cpu: 4, paper: 20)")
     p.add_argument("--lr", type=float, default=None, help="AdamW learning rate (cpu: 1e-3, paper: 1e-4)")
+    p.add_argument("--lr1", type=float, default=None, help="Stage 1 learning rate (default: --lr)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--max-val-samples", type=int, default=1000, help="validation samples per epoch")
     p.add_argument("--seed", type=int, default=0, help="training seed")
@@ -275,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
 
     stage1 = work / "stage1.pt"
     cfg1 = _train_config(args, args.epochs1)
+    if args.lr1 is not None:
+        cfg1.optim.lr = args.lr1
     cfg1.model.data = train.config
     t0 = time.perf_counter()
     if args.init_from:
@@ -344,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     if denoiser is not None and shipped.denoiser is None:  # a supervised Stage 2 ran without it
         shipped.attach_denoiser(denoiser, denoiser.config_dict())
     shipped.save(out, meta=shipped_meta)
-    curves1, curves2 = work / "stage1_curves.png", work / "stage2_curves.png"
+    curves1, curves2 = curves_path(stage1), curves_path(stage2)
     if curves2.exists():
         shutil.copyfile(curves2, out.with_name(out.stem + "_curves.png"))
     if curves1.exists():
