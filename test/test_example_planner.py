@@ -88,7 +88,7 @@ def three_shells(tmp_path_factory):
     finally:
         replay.send_signal(signal.SIGINT)  # Ctrl-C in shell 1
         try:
-            replay_out, _ = replay.communicate(timeout=20)
+            replay_out, _ = replay.communicate(timeout=120)  # it scores and writes its bag first
         except subprocess.TimeoutExpired:
             replay.kill()
             replay_out, _ = replay.communicate()
