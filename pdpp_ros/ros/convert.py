@@ -20,6 +20,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseArray
 from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -481,3 +482,17 @@ def diagnostic_values(msg: DiagnosticArray, name: str) -> tuple[str, dict[str, s
         if st.name == name:
             return inverse.get(st.level, "STALE"), {kv.key: kv.value for kv in st.values}
     return None
+
+
+def parameter_descriptor(spec) -> ParameterDescriptor:
+    """The rclpy descriptor of one row of :data:`pdpp_ros.ros.params.SPECS` (its range, if any)."""
+    d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=spec.read_only)
+    if isinstance(spec.default, bool):
+        return d
+    if isinstance(spec.default, int) and spec.low is not None:
+        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    elif isinstance(spec.default, float) and spec.low is not None:
+        d.floating_point_range = [
+            FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high), step=0.0)
+        ]
+    return d

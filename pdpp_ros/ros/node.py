@@ -26,7 +26,7 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseArray
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -52,19 +52,6 @@ LATCHED_1 = outputs.LATCHED_1.rclpy()
 
 class ParameterError(ValueError):
     """Start-up parameters that cannot be used."""
-
-
-def _descriptor(spec) -> ParameterDescriptor:
-    d = ParameterDescriptor(name=spec.name, description=spec.description, read_only=spec.read_only)
-    if isinstance(spec.default, bool):
-        return d
-    if isinstance(spec.default, int) and spec.low is not None:
-        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
-    elif isinstance(spec.default, float) and spec.low is not None:
-        d.floating_point_range = [
-            FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high), step=0.0)
-        ]
-    return d
 
 
 def _set_threads(n: int) -> None:
@@ -97,7 +84,7 @@ class PredictorNode(Node):
         super().__init__(NODE_NAME, context=context)
         try:
             for spec in SPECS:
-                self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+                self.declare_parameter(spec.name, spec.default, convert.parameter_descriptor(spec))
         except Exception as exc:  # rclpy raises distinct types for type and range errors
             raise ParameterError(str(exc)) from exc
         values = {s.name: self.get_parameter(s.name).value for s in SPECS}
