@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from model_support import tiny_model
 
 from pdpp_ros.cli import eval_main as console_eval_main
 from pdpp_ros.evaluate import tables
@@ -20,8 +21,6 @@ from pdpp_ros.evaluate.evaluation import (
 from pdpp_ros.evaluate.metrics import METRICS, score_sample
 from pdpp_ros.evaluate.scoring import FACTUAL_ROWS, intention_index, nearest_intention
 from pdpp_ros.evaluate.whatif import WHATIF_KEYS, whatif_metrics
-from pdpp_ros.model.config import EncoderConfig, ModelConfig, PredictorConfig, TokenizerConfig
-from pdpp_ros.model.pdpp import PDPP
 from pdpp_ros.schema import (
     AgentTracks,
     DataConfig,
@@ -33,17 +32,6 @@ from pdpp_ros.schema import (
 )
 
 N_SAMPLES = 24
-
-
-def tiny_model(seed: int = 0) -> PDPP:
-    torch.manual_seed(seed)
-    return PDPP.from_config(
-        ModelConfig(
-            encoder=EncoderConfig(hidden=16, agent_layers=1, map_layers=1, heads=2),
-            tokenizer=TokenizerConfig(mode_embed_dim=8, hidden=16),
-            predictor=PredictorConfig(token_dim=16, hidden=16, mode_feature_dim=8, selector_hidden=16),
-        )
-    )
 
 
 def straight_tracks(
