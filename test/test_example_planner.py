@@ -66,17 +66,20 @@ def three_shells(tmp_path_factory):
     env = dict(os.environ, ROS_DOMAIN_ID=str(dom), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
     example = BIN / "pdpp-choose-intention"
     assert example.exists(), f"{example}: reinstall the package (pip install -e .) for the console script"
-    # Shell 1: the README's replay command, run from a scratch folder (it writes out/ there).
-    replay = subprocess.Popen(
-        [str(BIN / "pdpp-replay"), str(REPO / "bags" / "demo_sim"), "--realtime", "--quiet"],
-        cwd=tmp,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    replay = None
     try:
         with NodeProcess(dom, {}, tmp / "node.log") as node:  # shell 2: the shipped model
+            # Shell 1, started once the node's process runs, so that the 60 s bag is still
+            # playing when the example is done however long a fresh node takes to come up.
+            # The README's replay command, run from a scratch folder (it writes out/ there).
+            replay = subprocess.Popen(
+                [str(BIN / "pdpp-replay"), str(REPO / "bags" / "demo_sim"), "--realtime", "--quiet"],
+                cwd=tmp,
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
             run = subprocess.run(  # shell 3
                 [str(example), "--duration", "14", "--period", "3", "--timeout", "4"],
                 env=env,
@@ -86,6 +89,7 @@ def three_shells(tmp_path_factory):
             )
             node_log = node.log()
     finally:
+        assert replay is not None, "the node did not start"
         replay.send_signal(signal.SIGINT)  # Ctrl-C in shell 1
         try:
             replay_out, _ = replay.communicate(timeout=120)  # it scores and writes its bag first

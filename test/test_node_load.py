@@ -57,7 +57,8 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
     model = slow_model(tmp_path / "slow.pt")
     _, frames = straight_stream(seconds=N_FRAMES / 25.0, rate_hz=25.0, agents=12, seed=4)
     dom = domain_id(6)
-    params = {"model": str(model), "max_rate_hz": 50.0, "diagnostics_period_s": 0.1}
+    # eager: an onnx graph finishing its background build mid-test would change the model time
+    params = {"model": str(model), "max_rate_hz": 50.0, "diagnostics_period_s": 0.1, "backend": "torch"}
     with NodeProcess(dom, params, tmp_path / "node.log") as node:
         g = Graph(dom)
         try:
