@@ -248,3 +248,12 @@ class Graph:
         self.executor.shutdown()
         self.node.destroy_node()
         self.rclpy.try_shutdown(context=self.context)
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process in MB, from /proc (NaN if it is not reported)."""
+    with open(f"/proc/{pid}/status", encoding="ascii") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")

@@ -23,7 +23,7 @@ import time
 import numpy as np
 from geometry_msgs.msg import Point, Pose, PoseArray
 from nav_msgs.msg import Odometry
-from node_support import Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
+from node_support import Graph, NodeProcess, domain_id, rss_mb, save_tiny_model, straight_stream
 from sensor_msgs.msg import PointCloud2, PointField
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -52,14 +52,6 @@ EXTREMES = np.array(
     ]
 )
 NAMES = ("id", "class", "x", "y", "yaw", "vx", "vy", "length", "width", "z", "", "intensity", "x")
-
-
-def rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status", encoding="ascii") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 class Fuzzer:

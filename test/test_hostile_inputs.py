@@ -22,7 +22,7 @@ import math
 import numpy as np
 import pytest
 from geometry_msgs.msg import Point
-from node_support import Graph, NodeProcess, domain_id, save_tiny_model, straight_stream
+from node_support import Graph, NodeProcess, domain_id, rss_mb, save_tiny_model, straight_stream
 from visualization_msgs.msg import Marker, MarkerArray
 
 from pdpp_ros.ros import bags, convert
@@ -37,14 +37,6 @@ def line_map(*lines, ns: str = "hard") -> MarkerArray:
         m.points = [Point(x=float(x), y=float(y)) for x, y in pts]
         msg.markers.append(m)
     return msg
-
-
-def rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status", encoding="ascii") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 class Feed:
