@@ -9,6 +9,8 @@ event-driven with a generous timeout."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 from node_support import Graph, NodeProcess, domain_id, straight_stream
@@ -20,6 +22,7 @@ from pdpp_ros.ros import convert
 N_FRAMES = 60
 HISTORY = 10  # odometry messages before the ego has 0.4 s of history (25 Hz): no trigger yet
 WARMUP = 3  # triggered predictions waited for one by one, to read the node's model time
+BURST = 3  # frames published back to back (well inside keep-last 10)
 
 
 def slow_model(path):
@@ -72,10 +75,14 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
             assert g.spin_until(lambda: np.isfinite(model_seconds(g)), 30.0), g.last_status()
             # Three triggers per prediction at the node's own model time: it cannot keep up on
             # any machine (the period has a floor well inside what DDS and the executor carry).
+            # The frames go in bursts of three back to back, so a trigger is replaced even where
+            # the warm-up's model time overstates the steady one (first calls are slow; CI saw it).
             period = max(model_seconds(g) / 3.0, 0.003)
-            for f in frames[HISTORY + WARMUP :]:
-                stamps.append(convert.to_nsec(publish_frame(g, f).header.stamp))
-                g.spin_for(period)
+            rest = frames[HISTORY + WARMUP :]
+            for start in range(0, len(rest), BURST):
+                for f in rest[start : start + BURST]:
+                    stamps.append(convert.to_nsec(publish_frame(g, f).header.stamp))
+                g.spin_for(period * BURST)
             # Every input is taken although predictions are still running (keep-last 10: an
             # executor blocked by inference would lose inputs, and these counts would stall).
             assert g.spin_until(
@@ -136,8 +143,18 @@ def test_query_burst_queues_up_to_the_backlog_and_answers_every_query(tmp_path) 
                 taken = int(status[1].get("received_queries", -1)) if status else -1
                 return taken == len(g.received["query_result"]) > 0
 
-            assert g.spin_until(settled, 60.0), (len(g.received["query_result"]), g.last_status())
-            values = fresh_status(g)
+            # Settled = the count agrees on two diagnostics messages in a row: on a starved CPU
+            # the node may take the burst's last queries after answering the first ones.
+            values: dict[str, str] = {}
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline:
+                assert g.spin_until(settled, max(deadline - time.monotonic(), 0.1)), (
+                    len(g.received["query_result"]),
+                    g.last_status(),
+                )
+                values = fresh_status(g)
+                if settled():
+                    break
             assert settled(), values  # nothing arrived after the count settled
             results = {m.header.stamp.sec: m.width for m in g.received["query_result"]}
             assert len(results) == len(g.received["query_result"]) >= burst - 5, values

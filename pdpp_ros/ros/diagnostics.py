@@ -138,4 +138,6 @@ class Health:
         }
         for key in sorted(counters):
             values.setdefault(key, counters[key])
+        for key in sorted(INFO_EVENTS):  # stable keys for dashboards: zero until it happens
+            values.setdefault(key, 0)
         return level, message, values
