@@ -27,6 +27,7 @@ MODULES = (
     "pdpp_ros.ros.convert",
     "pdpp_ros.model.beam",
     "pdpp_ros.model.predictor",
+    "pdpp_ros.evaluate.whatif",
 )
 MUTMUT = Path(sys.executable).parent / "mutmut"
 DETECTED = ("killed", "timeout", "caught by type check", "segfault")
