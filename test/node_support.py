@@ -244,6 +244,41 @@ class Graph:
                 return got
         return None
 
+    def status_when(
+        self, condition: Callable[[dict[str, str]], bool], timeout: float = 60.0
+    ) -> tuple[str, dict[str, str]] | None:
+        """The first status (level, values) received from now on whose values meet ``condition``
+        (``None`` after ``timeout``): waits for an event, not for a time."""
+        from pdpp_ros.ros.convert import diagnostic_values
+
+        seen, found = len(self.received["diag"]), []
+
+        def check() -> bool:
+            for msg in self.received["diag"][seen:]:
+                got = diagnostic_values(msg, "pdpp_predictor")
+                if got is not None and condition(got[1]):
+                    found.append(got)
+                    return True
+            return False
+
+        return found[0] if self.spin_until(check, timeout) else None
+
+    def settled_status(
+        self, keys: tuple[str, ...], timeout: float = 60.0
+    ) -> tuple[str, dict[str, str]] | None:
+        """The status once two diagnostics messages in a row, both received from now on, carry the
+        same values of ``keys`` (the node has handled what it was sent); ``None`` after ``timeout``."""
+        from pdpp_ros.ros.convert import diagnostic_values
+
+        seen = len(self.received["diag"])
+
+        def settled() -> bool:
+            new = [diagnostic_values(m, "pdpp_predictor") for m in self.received["diag"][seen:]]
+            new = [tuple(got[1].get(k) for k in keys) for got in new if got is not None]
+            return len(new) >= 2 and new[-1] == new[-2]
+
+        return self.last_status() if self.spin_until(settled, timeout) else None
+
     def close(self) -> None:
         self.executor.shutdown()
         self.node.destroy_node()

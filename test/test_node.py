@@ -83,15 +83,25 @@ def run(tmp_path_factory):
                 graph.pub_ego.publish(odo)
                 odom_stamps.append(convert.to_nsec(odo.header.stamp))
                 graph.spin_for(0.06)
-            expected = int(5.0 * 2.5) - 2
-            graph.spin_until(lambda: len(graph.received["whatif"]) >= expected, 20.0)
+            # Every trigger accounted for (predicted, or replaced by a newer one while a prediction
+            # ran: how many of each depends on the machine's speed, their sum does not).
+            due = due_triggers(model, frames)
+            handled = graph.status_when(
+                lambda v: int(v["received_ego"]) == len(frames) and accounted(v) >= due, 120.0
+            )
+            assert handled is not None, (due, graph.last_status(), node.log())
+            assert graph.spin_until(
+                lambda: len(graph.received["whatif"]) >= int(handled[1]["predictions"]), 30.0
+            )
             ends = frames[-1].xy[frames[-1].ego_row] + QUERY_OFFSETS
             query = convert.endpoints_to_poses(0.0, "map", ends)
             query.header.stamp.sec, query.header.stamp.nanosec = QUERY_STAMP
             graph.pub_query.publish(query)
-            graph.spin_until(lambda: graph.received["query_result"], 20.0)
-            graph.spin_for(0.5)  # a fresh diagnostics message after the last prediction
+            assert graph.spin_until(lambda: graph.received["query_result"], 60.0), node.log()
+            # A diagnostics message made after the query was answered, so after every prediction.
+            assert graph.status_when(lambda v: int(v["queries"]) >= 1, 60.0) is not None, node.log()
             yield {
+                "due": due,
                 "graph": graph,
                 "frames": frames,
                 "map": world_map,
@@ -103,6 +113,24 @@ def run(tmp_path_factory):
             }
         finally:
             graph.close()
+
+
+def due_triggers(model, frames) -> int:
+    """How many of the frames' odometry messages trigger a prediction (max_rate_hz on the stamps,
+    once the ego has history): the offline pipeline's count, which a node must match."""
+    pipe = Pipeline.load(model, PipelineConfig(ego_id=EGO_ID, publish_scenes=SCENES))
+    due = 0
+    for f in frames:
+        rows, ego = frame_inputs(f)
+        stamp = convert.to_sec(convert.time_msg(f.stamp))
+        pipe.update_tracks(stamp, rows)
+        due += pipe.due(stamp, convert.odometry_to_ego(convert.ego_to_odometry(f.stamp, "map", "b", ego)))
+    return due
+
+
+def accounted(values: dict[str, str]) -> int:
+    """Triggers the node has dealt with: predicted, replaced while a prediction ran, dropped."""
+    return sum(int(values[k]) for k in ("predictions", "triggers_replaced", "triggers_dropped"))
 
 
 def _p(params: dict) -> list[str]:
@@ -120,7 +148,9 @@ def test_outputs_follow_the_contract(run) -> None:
     g = run["graph"]
     assert run["alive"], run["log"]()
     whatifs, intents = g.received["whatif"], g.received["intentions"]
-    assert len(whatifs) >= 8, f"only {len(whatifs)} predictions\n{run['log']()}"
+    # Predicted or replaced (never lost): the split depends on the machine's speed, but the last
+    # trigger and the first (nothing running yet) are always predicted.
+    assert len(whatifs) >= 2, f"only {len(whatifs)} predictions\n{run['log']()}"
     stamps = [convert.to_nsec(m.header.stamp) for m in whatifs]
     assert set(stamps) <= set(run["odom_stamps"])  # stamp = the odometry that triggered it
     assert (np.diff(stamps) >= 0.4e9 - 1e3).all()  # max_rate_hz = 2.5 on the stamps
@@ -219,6 +249,9 @@ def test_diagnostics(run) -> None:
     assert values["inputs_rejected"] == "0" and int(values["rows_ego_ignored"]) == len(run["frames"])
     assert 0.0 < float(values["latency_ms"]) < 5000.0
     assert int(values["predictions"]) == len(run["graph"].received["whatif"])
+    assert accounted(values) == run["due"], values  # every trigger predicted or replaced, once
+    assert int(values["received_ego"]) == int(values["received_tracks"]) == len(run["frames"])
+    assert values["queries"] == "1" and values["triggers_dropped"] == "0"
 
 
 def offline(run) -> tuple[Pipeline, dict]:
