@@ -64,7 +64,15 @@ def live(tmp_path_factory, tiny_model_path):
                 graph.spin_for(0.02)
                 graph.pub_ego.publish(convert.ego_to_odometry(f.stamp, "map", "base_link", f.ego_state()))
                 graph.spin_for(0.08)
-            graph.spin_until(lambda: len(graph.received["whatif"]) >= 6, 20.0)
+            # Every odometry handled, then the last trigger predicted too (the counts agree on two
+            # diagnostics messages in a row), and each prediction paired into an update: events, not
+            # a count of predictions by a deadline (how many triggers were replaced is the machine's).
+            handled = graph.status_when(lambda v: int(v["received_ego"]) == len(frames), 60.0)
+            assert handled is not None, proc.log()
+            settled = graph.settled_status(("predictions", "triggers_replaced", "triggers_dropped"), 60.0)
+            assert settled is not None, proc.log()
+            predictions = int(settled[1]["predictions"])
+            assert graph.spin_until(lambda: planner.client.updates >= predictions, 30.0), proc.log()
             assert planner.client.wait_for_update(10.0) is not None, proc.log()
             ego = frames[-1].ego_state()
             yield {"planner": planner, "graph": graph, "ego": np.array([ego.x, ego.y]), "log": proc.log}
@@ -76,7 +84,8 @@ def live(tmp_path_factory, tiny_model_path):
 def test_updates_pair_intentions_whatif_and_risk(live) -> None:
     planner, graph = live["planner"], live["graph"]
     latest = planner.client.latest()
-    assert latest is not None and planner.client.updates == len(planner.seen) >= 4
+    # the first trigger and the last are always predicted; the others may be replaced on a slow machine
+    assert latest is not None and planner.client.updates == len(planner.seen) >= 2
     stamps = {convert.to_nsec(m.header.stamp) for m in graph.received["whatif"]}
     assert all(u.stamp_ns in stamps for u in planner.seen)
     assert latest.stamp_ns == max(u.stamp_ns for u in planner.seen)
@@ -201,7 +210,7 @@ def test_unanswered_query_times_out(live) -> None:
         result = nobody.query([[1.0, 2.0]], timeout_s=0.6)
         waited = time.monotonic() - started
         assert result.status == TIMEOUT and result.prediction is None and "no answer" in result.reason
-        assert 0.55 < waited < 2.0
+        assert 0.55 < waited < 5.0  # at its timeout, not before (after it: a loaded machine's delay)
         fired = threading.Event()
         fut = nobody.query_async([[1.0, 2.0]], timeout_s=0.3)
         fut.add_done_callback(lambda r: fired.set())
@@ -211,7 +220,9 @@ def test_unanswered_query_times_out(live) -> None:
         # A callback that raises is logged, not thrown into the executor: it keeps spinning.
         broken = nobody.query_async([[1.0, 2.0]], timeout_s=0.2)
         broken.add_done_callback(lambda r: 1 / 0)
-        time.sleep(0.6)
+        end = time.monotonic() + 10.0
+        while not broken.done() and time.monotonic() < end:
+            time.sleep(0.02)
         assert broken.done() and planner.thread.is_alive()
         check_answer(planner.client.query(live["ego"][None] + 5.0, timeout_s=8.0), live["ego"][None] + 5.0)
     finally:

@@ -260,10 +260,16 @@ def test_fuzz_every_input_of_a_running_node(tmp_path) -> None:
             ), SEED
             answer = [m for m in g.received["query_result"][n_query:] if m.header.stamp.sec == 4242][-1]
             assert answer.width > 0, SEED
-            g.spin_for(0.6)
+            # The counts once every input is handled: two diagnostics messages in a row agree.
+            received = (
+                "received_tracks",
+                "received_ego",
+                "received_map",
+                "received_queries",
+                "inputs_rejected",
+            )
+            status = g.settled_status(received, 60.0)
             rss_max = max(rss_max, rss_mb(node.proc.pid))
-
-            status = g.last_status()
             assert status is not None, SEED
             guarded = {k: v for k, v in status[1].items() if k.endswith("_callback_error")}
             assert not guarded, (SEED, guarded, node.log()[-3000:])

@@ -124,11 +124,13 @@ def live(tmp_path_factory):
 
 def test_finding1_latched_bad_map_then_a_good_one(live) -> None:
     g, feed, node, world_map, _ = live
-    assert g.spin_until(lambda: g.last_status() is not None, 10.0)
-    g.spin_for(1.0)
+    # A status made after the latched map was handled (the diagnostics timer runs between the
+    # node's input callbacks): the node lives, the map is refused and its marker counted.
+    handled = g.status_when(lambda v: int(v["received_map"]) >= 1, 30.0)
+    assert handled is not None, node.log()
     assert node.alive(), node.log()
-    assert g.last_status()[1]["map"] == "missing"
-    assert wait_count(g, "map_marker_out_of_range", 1) == 1
+    assert handled[1]["map"] == "missing" and handled[1]["received_map"] == "1", handled
+    assert handled[1].get("map_marker_out_of_range") == "1", handled
     assert feed.predicts(), node.log()
     g.pub_map.publish(convert.map_to_markers(world_map, 0.0, "map"))  # replaces the latched one
     assert g.spin_until(lambda: g.last_status()[1]["map"] == "received", 10.0), node.log()
@@ -141,16 +143,14 @@ def test_finding2_huge_map_is_refused_and_costs_nothing(live) -> None:
     assert feed.predicts()
     rss_before = rss_mb(node.proc.pid)
     # The two-point marker (0, 0) -> (1e7, 0): ~1.1 million pieces of map.
+    maps = int(g.settled_status(("received_map",))[1]["received_map"])
     g.pub_map.publish(line_map([(0.0, 0.0), (1e7, 0.0)]))
-    g.spin_for(0.5)
-    before = len(g.received["whatif"])
-    for _ in range(50):  # 5 s of stamps: ~12 predictions at 2.5 Hz
-        feed.step()
-        g.spin_for(0.05)
-    g.spin_for(1.0)
-    made = len(g.received["whatif"]) - before
+    assert g.status_when(lambda v: int(v["received_map"]) > maps, 30.0) is not None, node.log()
+    # 4.8 s of stamps after it: each 0.4 s (one trigger at max_rate_hz 2.5) is predicted. Each
+    # waits for its prediction, however long the machine takes: no count over a wall-clock window.
+    for _ in range(12):
+        assert feed.predicts(frames=4, timeout=30.0), node.log()
     assert node.alive(), node.log()
-    assert made >= 8, made
     assert rss_mb(node.proc.pid) < rss_before + 150.0, (rss_before, rss_mb(node.proc.pid))
     # Inside every position and segment limit, yet ~133,000 pieces: refused whole, counted.
     lines = [[(k * 1999.0, y), ((k + 1) * 1999.0, y)] for k in range(8) for y in range(-300, 300, 8)]
@@ -228,12 +228,13 @@ def test_finding6_no_numpy_warnings_in_the_node_log(live) -> None:
         for _ in range(4):
             feed.step()
         g.pub_query.publish(convert.endpoints_to_poses(0.0, "map", np.array([[big, big]])))
-    for _ in range(10):
-        feed.step()
-    g.spin_for(1.0)
+    # Every input handled (two diagnostics messages in a row agree on the counts) and a prediction
+    # after them, then the log.
+    received = ("received_tracks", "received_ego", "received_queries", "inputs_rejected")
+    assert g.settled_status(received) is not None, node.log()
+    assert feed.predicts()
     log = node.log()
     assert "RuntimeWarning" not in log and "overflow encountered" not in log, log[-3000:]
-    assert feed.predicts()
     assert node.alive()
 
 

@@ -176,7 +176,10 @@ def test_bad_inputs_are_counted_and_the_node_keeps_publishing(live) -> None:
     feed.publish(3)
     assert wait_count(g, "time_jump_back", 1) >= 1
     feed.keeps_predicting()
-    rejected_before = int(g.last_status()[1]["inputs_rejected"])
+    # the count once every input so far is handled (two diagnostics messages in a row agree)
+    rejected_before = int(
+        g.settled_status(("inputs_rejected", "received_tracks", "received_ego"))[1]["inputs_rejected"]
+    )
 
     # -- queries without poses and with NaN poses: counted, answered with an empty result.
     empty_q = convert.endpoints_to_poses(0.0, "map", np.zeros((0, 2)))

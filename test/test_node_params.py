@@ -135,7 +135,8 @@ def test_missing_model_error_retry_and_parameter_changes(tmp_path) -> None:
             level, values = g.last_status()
             assert level == "ERROR" and str(later) in values["model_status"], values
             feed(g, frames[:10])  # inputs are accepted, nothing is predicted without a model
-            g.spin_for(0.3)
+            handled = g.status_when(lambda v: int(v["received_ego"]) == 10, 30.0)  # all 10 handled
+            assert handled is not None and handled[1]["predictions"] == "0", (handled, node.log())
             assert not g.received["whatif"] and node.alive()
             # The file appears: the retry timer picks it up, predictions start.
             save_tiny_model(later)
