@@ -10,6 +10,7 @@ from test_node_load import publish_frame, slow_model
 from test_node_params import set_params
 
 from pdpp_ros.ros import convert
+from pdpp_ros.ros.pipeline import Pipeline
 
 
 def status_after(g: Graph, predictions: int, timeout: float = 60.0) -> tuple[str, dict[str, str]]:
@@ -18,6 +19,20 @@ def status_after(g: Graph, predictions: int, timeout: float = 60.0) -> tuple[str
     seen = len(g.received["diag"])
     assert g.spin_until(lambda: len(g.received["diag"]) > seen + 1, timeout)
     return g.last_status()
+
+
+def due_frames(model, frames) -> list[bool]:
+    """Which frames' odometry triggers a prediction (the offline pipeline, the node's defaults)."""
+    pipe = Pipeline.load(model, backend="torch")
+    due = []
+    for f in frames:
+        stamp = convert.to_sec(convert.time_msg(f.stamp))
+        pipe.update_tracks(
+            stamp, convert.cloud_to_tracks(convert.tracks_to_cloud(f.stamp, "map", f.others()))
+        )
+        ego = convert.odometry_to_ego(convert.ego_to_odometry(f.stamp, "map", "base_link", f.ego_state()))
+        due.append(pipe.due(stamp, ego))
+    return due
 
 
 def test_overruns_warn_then_error_then_recover(tmp_path) -> None:
@@ -38,14 +53,19 @@ def test_overruns_warn_then_error_then_recover(tmp_path) -> None:
             assert values.get("is_processing_in_time") == "true", values
             assert values["processing_time_ms"] == "nan"
             g.pub_map.publish(convert.map_to_markers(world_map, frames[0].stamp, "map"))
-            feed = iter(frames)
+            feed = iter(zip(frames, due_frames(model, frames), strict=True))
 
             def predict(n: int) -> tuple[str, dict[str, str]]:
-                """Feed frames until the n-th prediction (max_rate_hz 2.5: every 4th frame)."""
-                while len(g.received["whatif"]) < n:  # one frame, then up to 0.5 s for its answer:
-                    publish_frame(g, next(feed))  # a trigger is 4 frames apart, so never two at once
+                """Feed frames until the n-th prediction, each trigger's answer awaited before the
+                next frame (however slow the machine), so never two at once."""
+                while len(g.received["whatif"]) < n:
+                    frame, due = next(feed)
                     before = len(g.received["whatif"])
-                    g.spin_until(lambda b=before: len(g.received["whatif"]) > b, 0.5)
+                    publish_frame(g, frame)
+                    if due:
+                        assert g.spin_until(lambda b=before: len(g.received["whatif"]) > b, 60.0), node.log()
+                    else:
+                        g.spin_for(0.02)  # pacing only
                 assert len(g.received["whatif"]) == n
                 return status_after(g, n)
 
