@@ -66,8 +66,12 @@ def test_demo_replays_and_names_its_outputs(tmp_path: Path, capsys: pytest.Captu
         assert demo.main(["--bag", str(bag), "--model", str(model), "--out", str(out), "--figures", "1"]) == 0
     printed = capsys.readouterr().out
     assert "Constant velocity" in printed and "ParkDiffusion++ (gt intention)" in printed
-    assert str(out / "report.json") in printed and "whatif_000.png" in printed
+    assert str(out / "report.json") in printed
     report = json.loads((out / "report.json").read_text())
+    # The figure is the moment of the largest predicted reaction, named with its agent and metres.
+    (figure,) = report["meta"]["figures"]
+    (moment,) = report["meta"]["whatif_figures"]
+    assert figure in printed and f"agent {moment['agent_id']} moves {moment['metres']:.2f} m" in printed
     # Predictions at 0.4, 0.8, ... 4.8 s; scored: those with the ego's 4 s future (0.4, 0.8 s).
     assert report["meta"]["predictions"] == 12 and report["gt"]["samples"] == report["meta"]["scored"] == 2
     assert set(bags.bag_topics(out / "replay_bag")) >= {"/pdpp/output/whatif", "/pdpp/output/intentions"}

@@ -75,3 +75,34 @@ def test_draw_whatif_rejects_bad_input(tmp_path, samples):
     }
     with pytest.raises(ValueError, match="none of the intentions"):
         draw_whatif(samples[0], good, 0, tmp_path / "x.png", intentions=(5, 6))
+
+
+def test_draw_reaction_highlights_the_reacting_agent(tmp_path, samples):
+    """A built what-if of a real sample: agent row 1 goes 4 m to the side under intention 2 (its
+    other moves are smaller); the figure shows it in orange, the panels in the order base, the
+    largest reaction, then the next ones."""
+    from pdpp_ros.evaluate.figures import REACT_COLOR, draw_reaction, reaction_panels
+    from pdpp_ros.evaluate.reaction import largest_reaction
+
+    s = samples[0]
+    n = s.num_agents
+    assert n >= 2
+    truth = np.where(s.future_mask[..., None], s.future[..., :2], s.past[:, -1:, :2])
+    scenes = np.repeat(truth[None, None], 4, axis=0)  # (I=4, S=1, N, T, 2)
+    lift = np.linspace(0.4, 4.0, truth.shape[1])
+    scenes[2, 0, 1, :, 1] += lift
+    scenes[3, 0, 1, :, 1] += lift / 4
+    intent_xy = np.stack([[5.0, 0.0], [5.0, 3.0], [5.0, -3.0], [-4.0, 0.0]])
+    intent_prob = np.array([0.4, 0.3, 0.2, 0.1])
+    scene_prob = np.ones((4, 1))
+    r = largest_reaction(0, 3.2, intent_prob, scenes, scene_prob, s.agent_id, s.past_mask[:, -1])
+    assert (r.intention, r.agent, r.metres) == (2, 1, pytest.approx(4.0))
+    chosen, moves = reaction_panels(scenes, scene_prob, 0, 2, 1)
+    assert chosen == [0, 2, 3, 1] and moves[3] == pytest.approx(1.0)
+    whatif = {"intent_xy": intent_xy[None], "intent_prob": intent_prob[None], "scenes": scenes[None]}
+    whatif["scene_prob"] = scene_prob[None]
+    out = draw_reaction(s, whatif, 0, r, tmp_path / "reaction.png")
+    img = _image(out)
+    assert img.shape[1] > 2.5 * img.shape[0]  # four panels side by side
+    orange = np.array([int(REACT_COLOR[i : i + 2], 16) / 255 for i in (1, 3, 5)])
+    assert (np.abs(img[..., :3] - orange).max(-1) < 0.05).sum() > 500

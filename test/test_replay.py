@@ -187,6 +187,40 @@ def test_replay_scores_equal_pdpp_eval_on_the_same_samples(setup: dict[str, Path
     assert report["gt"] != report["top1"]  # the two intentions are told apart
 
 
+def test_report_names_the_largest_predicted_reactions(setup: dict[str, Path], capsys) -> None:
+    """The figures are the moments of the largest predicted reaction, from the published what-if
+    rows: per scored stamp, the largest move (max over the steps) of a non-ego agent's top-scene
+    future between the most likely intention and another one; two moments, not adjacent ones."""
+    rc, out, report_dir = _run(setup, "moments", "--figures", "2")
+    printed = capsys.readouterr().out
+    assert rc == 0
+    largest = {}
+    for stamp_ns, rows in sorted(_whatif(out).items())[:4]:  # the 4 scored predictions
+        i, s_, t = len(set(rows["intention"])), len(set(rows["scene"])), len(set(rows["step"]))
+        xy = np.stack([rows["x"], rows["y"]], -1).astype(np.float64).reshape(i, s_, -1, t, 2)
+        ids = rows["id"].reshape(i, s_, -1, t)[0, 0, :, 0]
+        base = int(np.argmax(rows["intention_prob"].reshape(i, -1)[:, 0]))
+        top = xy[np.arange(i), rows["scene_prob"].reshape(i, s_, -1)[..., 0].argmax(-1)]  # (I, N, T, 2)
+        move = np.linalg.norm(top - top[base], axis=-1).max(-1)  # (I, N)
+        move[base], move[:, ids == 0] = -1.0, -1.0
+        k, a = np.unravel_index(np.argmax(move), move.shape)
+        largest[stamp_ns * 1e-9] = (int(ids[a]), float(move[k, a]), int(k))
+    first = max(largest, key=lambda st: largest[st][1])
+    # Spread: picks at least 1.2 s / 2 = 0.6 s apart (the 4 scored stamps span 1.2 s).
+    second = max((st for st in largest if abs(st - first) >= 0.6 - 1e-9), key=lambda st: largest[st][1])
+    report = json.loads((report_dir / "report.json").read_text())
+    moments = report["meta"]["whatif_figures"]
+    assert [m["stamp"] for m in moments] == pytest.approx(sorted([first, second]))
+    for m in moments:
+        agent_id, metres, intention = largest[min(largest, key=lambda st: abs(st - m["stamp"]))]
+        assert (m["agent_id"], m["intention"]) == (agent_id, intention)
+        assert m["metres"] == pytest.approx(metres, abs=1e-4)
+        line = f"agent {agent_id} moves {m['metres']:.2f} m"
+        assert line in (report_dir / "report.md").read_text() and line in printed
+    assert [m["figure"] for m in moments] == report["meta"]["figures"]
+    assert all((report_dir / m["figure"]).stat().st_size > 10_000 for m in moments)
+
+
 def test_offline_replay_is_deterministic(setup: dict[str, Path]) -> None:
     rc1, out1, _ = _run(setup, "det1", "--figures", "0")
     rc2, out2, _ = _run(setup, "det2", "--figures", "0", "--no-markers")

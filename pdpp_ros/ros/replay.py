@@ -55,6 +55,7 @@ from pdpp_ros.ros.replay_score import (
     GroundTruth,
     draw_figures,
     format_report,
+    reaction_moments,
     scorable,
     summarise,
 )
@@ -281,7 +282,10 @@ def replay(
         out_bag.parent.mkdir(parents=True, exist_ok=True)
         bags.write_bag(tmp_bag, sorted(messages, key=lambda m: m[1]), qos=outputs.OUTPUT_QOS)
         stage.mkdir(parents=True)
-        figs = draw_figures(scored, stage, figures)
+        moments = reaction_moments(scored, figures, data.future_steps * data.dt)
+        figs = draw_figures(scored, stage, moments)
+        pairs_drawn = zip(moments, figs, strict=True)
+        meta["whatif_figures"] = [dict(m.as_dict(), figure=f.name) for m, f in pairs_drawn]
         (stage / "report.md").write_text(format_report(summary, meta), encoding="utf-8")
         report = {b: summary[b] for b in BLOCKS}
         report["meta"] = dict(meta, figures=[f.name for f in figs])

@@ -21,6 +21,7 @@ import numpy as np
 from pdpp_ros import geometry
 from pdpp_ros.evaluate.evaluation import batch_arrays
 from pdpp_ros.evaluate.metrics import METRICS
+from pdpp_ros.evaluate.reaction import Reaction, largest_reaction, pick_moments, spread_gap
 from pdpp_ros.evaluate.scoring import FactualScorer
 from pdpp_ros.ros import bags
 from pdpp_ros.ros.live import ReplayError
@@ -160,7 +161,8 @@ def summarise(scored: Iterable[Scored], data: DataConfig) -> dict[str, dict[str,
 
 
 def format_report(summary: dict[str, dict[str, float]], meta: dict[str, Any], style: str = "markdown") -> str:
-    """The metric table (gt, top1 and constant velocity) with a short header."""
+    """The metric table (gt, top1 and constant velocity) with a short header, and the what-if
+    figures' moments (``meta["whatif_figures"]``, :func:`format_moments`) where there are any."""
     from pdpp_ros.evaluate.tables import format_table
 
     labels = {
@@ -174,27 +176,64 @@ def format_report(summary: dict[str, dict[str, float]], meta: dict[str, Any], st
         f"Replay of `{meta['bag']}` ({meta['mode']}), model `{meta['model']}`: "
         f"{meta['predictions']} predictions, {meta['scored']} scored against the bag's recorded future."
     )
+    moments = format_moments(meta.get("whatif_figures", []), style)
     if style == "markdown":
-        return f"# pdpp-replay report\n\n{head}\n\n{table}\n"
-    return f"{head}\n{table}\n"
+        return f"# pdpp-replay report\n\n{head}\n\n{table}\n" + (f"\n{moments}" if moments else "")
+    return f"{head}\n{table}\n{moments}"
 
 
-def draw_figures(scored: Sequence[Scored], out_dir: Path, count: int) -> list[Path]:
-    """What-if figures (``pdpp-eval``'s style) for ``count`` scored predictions spread evenly
-    over the bag."""
+def reaction_moments(scored: Sequence[Scored], count: int, horizon_s: float) -> list[Reaction]:
+    """The ``count`` scored predictions whose predicted reaction is largest
+    (:func:`pdpp_ros.evaluate.reaction.largest_reaction`: a non-ego agent's top-scene future under
+    the most likely intention against another intention), spread over the bag
+    (:func:`~pdpp_ros.evaluate.reaction.spread_gap` apart), in time order."""
     if not scored or count <= 0:
+        return []
+    reactions = [
+        largest_reaction(
+            i,
+            s.pred.stamp,
+            s.pred.intent_prob,
+            s.pred.scenes,
+            s.pred.scene_prob,
+            s.pred.agent_ids,
+            s.sample.past_mask[:, -1],
+        )
+        for i, s in enumerate(scored)
+    ]
+    gap = spread_gap([s.pred.stamp for s in scored], count, horizon_s)
+    return pick_moments(reactions, count, gap)
+
+
+def draw_figures(scored: Sequence[Scored], out_dir: Path, moments: Sequence[Reaction]) -> list[Path]:
+    """One what-if figure per moment of :func:`reaction_moments` (``whatif_<index>.png``, the
+    index among the scored predictions): :func:`pdpp_ros.evaluate.figures.draw_reaction`."""
+    if not moments:
         return []
     import matplotlib
 
     matplotlib.use("Agg")
-    from pdpp_ros.evaluate.figures import draw_whatif
+    from pdpp_ros.evaluate.figures import draw_reaction
 
-    picks = np.unique(np.linspace(0, len(scored) - 1, min(count, len(scored))).round().astype(int))
     paths = []
-    for k in picks:
-        s = scored[int(k)]
-        path = out_dir / f"whatif_{int(k):03d}.png"
-        whatif = local_whatif(s.pred, s.sample.origin)
-        draw_whatif(s.sample, whatif, 0, path, intentions=tuple(range(min(4, len(s.pred.intent_xy)))))
+    for r in moments:
+        s = scored[r.index]
+        path = out_dir / f"whatif_{r.index:03d}.png"
+        draw_reaction(s.sample, local_whatif(s.pred, s.sample.origin), 0, r, path)
         paths.append(path)
     return paths
+
+
+def format_moments(moments: Sequence[dict[str, Any]], style: str = "markdown") -> str:
+    """The report's list of the what-if figures: when, which agent reacts most, by how much."""
+    if not moments:
+        return ""
+    lines = [
+        f"- `{m['figure']}` at {m['stamp']:.2f} s: agent {m['agent_id']} moves {m['metres']:.2f} m "
+        f"between the most likely intention ({m['base']}) and intention {m['intention']}"
+        for m in moments
+    ]
+    head = "What-if figures (the largest predicted reactions, spread over the bag):"
+    if style == "markdown":
+        return f"## What-if figures\n\n{head}\n\n" + "\n".join(lines) + "\n"
+    return head + "\n" + "\n".join(lines) + "\n"
