@@ -342,7 +342,9 @@ def replay_main(argv: list[str]) -> int:
     p.add_argument(
         "--drain", type=float, default=3.0, help="--realtime: seconds of quiet that end the recording"
     )
-    p.add_argument("--figures", type=int, default=4, help="what-if figures to draw")
+    p.add_argument(
+        "--figures", type=int, default=4, help="what-if figures to draw (the largest predicted reactions)"
+    )
     p.add_argument("--force", action="store_true", help="replace an existing output bag / report")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-markers", action="store_true", help="offline: leave the RViz markers out of OUT")
