@@ -159,37 +159,92 @@ def _box_corners(xy: np.ndarray, yaw: np.ndarray, hl: np.ndarray, hw: np.ndarray
     return geometry.box_corners(xy, yaw, 2.0 * np.asarray(hl), 2.0 * np.asarray(hw))
 
 
+def _corners_xy(
+    x: np.ndarray, y: np.ndarray, c: np.ndarray, s: np.ndarray, hl: np.ndarray, hw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of V oriented boxes as x and y arrays (4, V), counter-clockwise from front-left:
+    :func:`pdpp_ros.geometry.box_corners` with the boxes' cosines and sines given, the same
+    floating-point operations (so the same values), corners first so every step below is an
+    elementwise operation on whole rows rather than a reduction over a trailing axis of 4."""
+    chl, shw, shl, chw = c * hl, s * hw, s * hl, c * hw
+    cx = np.stack([x + chl - shw, x - chl - shw, x - chl + shw, x + chl + shw])
+    cy = np.stack([y + shl + chw, y - shl + chw, y - shl - chw, y + shl - chw])
+    return cx, cy
+
+
+def _boxes_intersect(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
+    """:func:`pdpp_ros.geometry.polygons_intersect` of V pairs of boxes given as corner arrays
+    (4, V): the same edge normals, projections and 1e-12 tolerance (touching intersects)."""
+    separated = np.zeros(ax.shape[1], bool)
+    for px, py in ((ax, ay), (bx, by)):
+        nx = -(np.roll(py, -1, axis=0) - py)[:, None]  # (E, 1, V): edge normals
+        ny = (np.roll(px, -1, axis=0) - px)[:, None]
+        pa = nx * ax + ny * ay  # (E, 4, V): every corner of a on every normal
+        pb = nx * bx + ny * by
+        gap = (pa.min(1) > pb.max(1) + 1e-12) | (pb.min(1) > pa.max(1) + 1e-12)
+        separated |= gap.any(0)
+    return ~separated
+
+
+def _corner_box_sq(
+    px: np.ndarray, py: np.ndarray, x: np.ndarray, y: np.ndarray, c: np.ndarray, s: np.ndarray, hl, hw
+) -> np.ndarray:
+    """Squared :func:`point_box_distance` of corners (4, V) to boxes (V,) whose cosine and sine
+    are given (the same operations before the root)."""
+    dx, dy = px - x, py - y
+    ex = np.maximum(np.abs(c * dx + s * dy) - hl, 0.0)
+    ey = np.maximum(np.abs(-s * dx + c * dy) - hw, 0.0)
+    return ex * ex + ey * ey
+
+
 def _agent_terms(
-    ego: tuple[np.ndarray, np.ndarray, float, float], others: Others, kk: np.ndarray, mm: np.ndarray
+    ego: tuple[np.ndarray, np.ndarray, float, float],
+    trig: tuple[np.ndarray, np.ndarray],
+    others: Others,
+    kk: np.ndarray,
+    mm: np.ndarray,
+    near: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Overlap and distance of ego box ``kk`` with other agent ``mm`` (C candidate pairs).
 
-    ego = (xy (K, 2), yaw (K,), hl, hw). Returns overlap (C,) bool and distance (C,) (0 where
-    they overlap)."""
-    exy, eyaw, ehl, ehw = ego[0][kk], ego[1][kk], ego[2], ego[3]
+    ego = (xy (K, 2), yaw (K,), hl, hw), trig its yaws' (cos, sin) (K,) each; ``near`` (C,) the
+    distance of the other's centre to the ego box. Returns overlap (C,) bool and distance (C,)
+    (0 where they overlap)."""
+    exy, eyaw, ehl, ehw = ego
     o = others
-    oxy, oyaw, ohl, ohw, oped = o.xy[kk, mm], o.yaw[kk, mm], o.hl[mm], o.hw[mm], o.ped[mm]
+    ped = o.ped[mm]
     overlap = np.zeros(len(kk), bool)
     dist = np.zeros(len(kk))
-    veh = ~oped
-    if veh.any():
-        ec = _box_corners(exy[veh], eyaw[veh], ehl, ehw)  # (V, 4, 2)
-        oc = _box_corners(oxy[veh], oyaw[veh], ohl[veh], ohw[veh])
-        hit = geometry.polygons_intersect(ec, oc)
-        # Convex boxes apart: the nearest points include a corner of one of them.
-        d = np.minimum(
-            point_box_distance(
-                ec, oxy[veh][:, None], oyaw[veh][:, None], ohl[veh][:, None], ohw[veh][:, None]
-            ).min(-1),
-            point_box_distance(oc, exy[veh][:, None], eyaw[veh][:, None], ehl, ehw).min(-1),
-        )
-        overlap[veh], dist[veh] = hit, np.where(hit, 0.0, d)
-    if oped.any():
-        pxy, radius = oxy[oped], ohl[oped]  # pedestrians: discs, hl = hw = radius
-        bxy, byaw = exy[oped], eyaw[oped]
+    if ped.any():
+        kp, mp = kk[ped], mm[ped]
+        pxy, radius = o.xy[kp, mp], o.hl[mp]  # pedestrians: discs, hl = hw = radius
+        bxy, byaw = exy[kp], eyaw[kp]
         hit = disc_hits_box(pxy, radius, bxy, byaw, ehl, ehw)
         d = np.maximum(point_box_distance(pxy, bxy, byaw, ehl, ehw) - radius, 0.0)
-        overlap[oped], dist[oped] = hit, np.where(hit, 0.0, d)
+        overlap[ped], dist[ped] = hit, np.where(hit, 0.0, d)
+    veh = ~ped
+    if veh.any():
+        kv, mv = kk[veh], mm[veh]
+        ex, ey, ec, es = exy[kv, 0], exy[kv, 1], trig[0][kv], trig[1][kv]
+        ox, oy, oyaw = o.xy[kv, mv, 0], o.xy[kv, mv, 1], o.yaw[kv, mv]
+        oc, os_, hl, hw = np.cos(oyaw), np.sin(oyaw), o.hl[mv], o.hw[mv]
+        ecx, ecy = _corners_xy(ex, ey, ec, es, ehl, ehw)  # (4, V)
+        ocx, ocy = _corners_xy(ox, oy, oc, os_, hl, hw)
+        # Convex boxes apart: the nearest points include a corner of one of them.
+        sq = np.minimum(
+            _corner_box_sq(ecx, ecy, ox, oy, oc, os_, hl, hw).min(0),
+            _corner_box_sq(ocx, ocy, ex, ey, ec, es, ehl, ehw).min(0),
+        )
+        # Boxes can touch only when the other's centre lies within its bounding radius of the
+        # ego box; the margin covers the SAT's tolerance (1e-12 per unit of edge length, at most
+        # sqrt(2) times that in metres at a corner) and rounding. The exact test on those only.
+        margin = 1e-6 + 1e-12 / np.maximum(np.minimum(np.minimum(hl, hw), min(ehl, ehw)), 1e-300)
+        maybe = np.flatnonzero(near[veh] <= np.hypot(hl, hw) + margin)
+        hit = np.zeros(len(kv), bool)
+        if len(maybe):
+            sub = (np.ascontiguousarray(a[:, maybe]) for a in (ecx, ecy, ocx, ocy))  # rows, not strides
+            hit[maybe] = _boxes_intersect(*sub)
+        overlap[veh], dist[veh] = hit, np.where(hit, 0.0, np.sqrt(sq))
     return overlap, dist
 
 
@@ -220,7 +275,8 @@ def segment_distance(points: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray) -
     abx, aby = seg_b[..., 0] - ax, seg_b[..., 1] - ay
     rx, ry = px - ax, py - ay
     t = np.clip((rx * abx + ry * aby) / np.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
-    return np.hypot(rx - t * abx, ry - t * aby)
+    dx, dy = rx - t * abx, ry - t * aby
+    return np.sqrt(dx * dx + dy * dy)  # as the geometry's norm (hypot is several times slower)
 
 
 def _near_segments(
@@ -264,20 +320,26 @@ def ego_conflicts(
     to the nearest of them (capped at ``horizon``).
 
     ego = (xy (K, 2), yaw (K,), half length, half width), in paths of ``steps`` boxes; ``others``
-    at the same instants. A box's distance to anything lies within its bounding radius of its
-    centre's distance and never above that centre distance, so only pairs whose lower bound
-    beats the box's nearest centre distance get the exact test; every overlapping pair is among
-    them. Returns overlap (K,) bool and clearance (K,).
+    at the same instants. Only pairs that can be a box's nearest get the exact test; every
+    overlapping pair is among them. Bounds: the distance ``near`` of another agent's centre to
+    the ego box is at least the boxes' distance (the centre is in the other's box) and at most it
+    plus the other's bounding radius; a segment's distance to the ego's centre, likewise, within
+    the ego's bounding radius. Returns overlap (K,) bool and clearance (K,).
     """
-    exy = ego[0]
+    exy, eyaw, ehl, ehw = ego
     k = len(exy)
-    bound = float(np.hypot(ego[2], ego[3]))
-    rel = others.xy - exy[:, None]
-    centre_a = np.hypot(rel[..., 0], rel[..., 1])  # (K, M)
-    lower_a = centre_a - bound - np.hypot(others.hl, others.hw)
+    bound = float(np.hypot(ehl, ehw))
+    cos, sin = np.cos(eyaw), np.sin(eyaw)
+    # Every other agent's centre against every ego box, in the box's frame (K, M).
+    dx = others.xy[..., 0] - exy[:, 0, None]
+    dy = others.xy[..., 1] - exy[:, 1, None]
+    c, s = cos[:, None], sin[:, None]
+    gx = np.maximum(np.abs(c * dx + s * dy) - ehl, 0.0)
+    gy = np.maximum(np.abs(-s * dx + c * dy) - ehw, 0.0)
+    near = np.sqrt(gx * gx + gy * gy)
     upper = np.full(k, float(horizon))
-    if centre_a.shape[1]:
-        upper = np.minimum(upper, centre_a.min(-1))
+    if near.shape[1]:  # a pedestrian's disc is its radius nearer than its centre
+        upper = np.minimum(upper, (near - np.where(others.ped, others.hl, 0.0)).min(-1))
     kq = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if len(segments.a) and k:
         kk, qq = _near_segments(exy, steps, bound, segments, horizon)
@@ -287,9 +349,9 @@ def ego_conflicts(
         kq = (kk[keep], qq[keep])
     overlap = np.zeros(k, bool)
     clearance = np.full(k, float(horizon))
-    kk, mm = np.nonzero(lower_a <= upper[:, None] + 1e-9)
+    kk, mm = np.nonzero(near - np.hypot(others.hl, others.hw) <= upper[:, None] + 1e-9)
     if len(kk):
-        hit, d = _agent_terms(ego, others, kk, mm)
+        hit, d = _agent_terms(ego, (cos, sin), others, kk, mm, near[kk, mm])
         np.logical_or.at(overlap, kk, hit)
         np.minimum.at(clearance, kk, d)
     if len(kq[0]):
