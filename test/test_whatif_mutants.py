@@ -370,9 +370,62 @@ def test_tokens_use_the_ego_row_and_its_last_valid_step():
 def test_bad_factual_scenes_name_the_field():
     args = list(random_pairs(3))
     args[0] = args[0][..., :1]
-    with pytest.raises(ValueError, match="scenes_fac"):
+    with pytest.raises(ValueError, match="^whatif: scenes_fac has shape"):
         pair_terms(*args)
     args = list(random_pairs(3))
     args[0] = args[0][0]
-    with pytest.raises(ValueError, match=r"scenes_fac has shape \(3, 5, 6, 2\), want \(5, S, 5, 6, 2\)"):
+    with pytest.raises(
+        ValueError, match=r"^whatif: scenes_fac has shape \(3, 5, 6, 2\), want \(5, S, 5, 6, 2\)"
+    ):
         pair_terms(*args)
+
+
+def test_single_precision_inputs_and_numeric_masks_give_the_double_precision_result():
+    """Scenes and futures in float32 (as a torch model gives them) and 0/1 float masks are
+    computed in double precision: the same numbers as the reference on the same values."""
+    sf, pf, sc, pc, fac, fmask, cf, cmask, amask = random_pairs(21)
+    single = [a.astype(np.float32) for a in (sf, sc, fac, cf)]
+    want, _ = reference_metrics(
+        single[0].astype(np.float64),
+        pf,
+        single[1].astype(np.float64),
+        pc,
+        single[2].astype(np.float64),
+        fmask,
+        single[3].astype(np.float64),
+        cmask,
+        amask,
+    )
+    got = whatif_metrics(
+        single[0],
+        pf,
+        single[1],
+        pc,
+        single[2],
+        fmask.astype(np.float32),
+        single[3],
+        cmask.astype(np.float32),
+        amask.astype(np.float32),
+    )
+    assert_same(got, want)
+
+
+def test_keyword_arguments_and_pair_count_mismatch():
+    sf, pf, sc, pc, fac, fmask, cf, cmask, amask = random_pairs(22)
+    by_keyword = whatif_metrics(
+        scenes_fac=sf,
+        probs_fac=pf,
+        scenes_cf=sc,
+        probs_cf=pc,
+        future=fac,
+        future_mask=fmask,
+        cf_future=cf,
+        cf_future_mask=cmask,
+        agent_mask=amask,
+    )
+    assert_same(by_keyword, reference_metrics(sf, pf, sc, pc, fac, fmask, cf, cmask, amask)[0])
+    # scenes for fewer pairs than futures: refused with the field's name, whatever the order
+    with pytest.raises(ValueError, match=r"^whatif: scenes_cf has shape \(4, 3, 5, 6, 2\)"):
+        pair_terms(sf, pf, sc[:-1], pc, fac, fmask, cf, cmask, amask)
+    with pytest.raises(ValueError, match=r"^whatif: scenes_fac has shape \(4, 3, 5, 6, 2\)"):
+        pair_terms(sf[:-1], pf, sc, pc, fac, fmask, cf, cmask, amask)
