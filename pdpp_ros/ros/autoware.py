@@ -187,42 +187,48 @@ def build(data: ObjectsData, stamp: Any, frame_id: str, new: Factory) -> Any:
     def vec(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> Any:
         return Vector3(x=float(x), y=float(y), z=float(z))
 
-    def poses(xyyaw: np.ndarray) -> list:
-        half = xyyaw[:, 2] / 2
-        rows = np.column_stack([xyyaw[:, :2], np.sin(half), np.cos(half)]).tolist()
-        return [
-            Pose(position=Point(x=x, y=y, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=qz, w=qw))
-            for x, y, qz, qw in rows
-        ]
-
+    # Every pose of the message in one numpy pass: the M * S paths of T + 1 poses, then the M
+    # initial poses (one Python loop over the rows; the per-path arrays were most of the time).
+    m, n_scene, n_pose = data.paths.shape[:3]
+    xyyaw = np.concatenate([data.paths.reshape(-1, 3), data.state[:, :3]])
+    half = xyyaw[:, 2] / 2
+    rows = np.column_stack([xyyaw[:, :2], np.sin(half), np.cos(half)]).tolist()
+    poses = [
+        Pose(position=Point(x=x, y=y, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=qz, w=qw))
+        for x, y, qz, qw in rows
+    ]
+    initial = poses[m * n_scene * n_pose :]
     sec, nsec = _sec_nsec(stamp)
     step_ns = int(round(data.dt * 1e9))
+    step_sec, step_nsec = step_ns // 1_000_000_000, step_ns % 1_000_000_000
     Duration = new("builtin_interfaces/msg/Duration")
+    confidence = [float(c) for c in data.confidence.tolist()]
+    labels, sizes = data.labels.tolist(), data.size.tolist()
     objects = []
-    for i, track_id in enumerate(data.ids.tolist()):
-        x, y, yaw, vx, vy = data.state[i].tolist()
+    for i, (track_id, (_, _, yaw, vx, vy)) in enumerate(
+        zip(data.ids.tolist(), data.state.tolist(), strict=True)
+    ):
         c, s = math.cos(yaw), math.sin(yaw)
         # The twist in the agent's body frame (x forward), as Autoware's kinematics.
         twist = Twist(linear=vec(c * vx + s * vy, -s * vx + c * vy), angular=vec())
+        first = i * n_scene * n_pose
         paths = [
             aw["PredictedPath"](
-                path=poses(data.paths[i, k]),
-                time_step=Duration(sec=step_ns // 1_000_000_000, nanosec=step_ns % 1_000_000_000),
-                confidence=float(data.confidence[k]),
+                path=poses[first + k * n_pose : first + (k + 1) * n_pose],
+                time_step=Duration(sec=step_sec, nanosec=step_nsec),
+                confidence=confidence[k],
             )
-            for k in range(data.paths.shape[1])
+            for k in range(n_scene)
         ]
         kinematics = aw["PredictedObjectKinematics"](
-            initial_pose_with_covariance=PoseCov(
-                pose=poses(data.state[i : i + 1, :3])[0], covariance=np.zeros(36)
-            ),
+            initial_pose_with_covariance=PoseCov(pose=initial[i], covariance=np.zeros(36)),
             initial_twist_with_covariance=TwistCov(twist=twist, covariance=np.zeros(36)),
             initial_acceleration_with_covariance=AccelCov(
                 accel=Accel(linear=vec(), angular=vec()), covariance=np.zeros(36)
             ),
             predicted_paths=paths,
         )
-        length, width, height = data.size[i].tolist()
+        length, width, height = sizes[i]
         shape = aw["Shape"](
             type=BOUNDING_BOX, footprint=geo["Polygon"](points=[]), dimensions=vec(length, width, height)
         )
@@ -230,7 +236,7 @@ def build(data: ObjectsData, stamp: Any, frame_id: str, new: Factory) -> Any:
             aw["PredictedObject"](
                 object_id=UUID(uuid=np.frombuffer(object_uuid(track_id), np.uint8).copy()),
                 existence_probability=1.0,
-                classification=[aw["ObjectClassification"](label=int(data.labels[i]), probability=1.0)],
+                classification=[aw["ObjectClassification"](label=int(labels[i]), probability=1.0)],
                 kinematics=kinematics,
                 shape=shape,
             )
