@@ -15,7 +15,7 @@ from visualization_msgs.msg import Marker
 
 from pdpp_ros.ros import convert
 from pdpp_ros.ros.history import EgoState, TrackRows
-from pdpp_ros.ros.params import ParamSpec
+from pdpp_ros.ros.params import MarkerParams, ParamSpec
 from pdpp_ros.schema import MapPolylines
 
 
@@ -284,3 +284,21 @@ def test_parameter_descriptors_by_hand() -> None:
         d = convert.parameter_descriptor(spec)
         assert (d.name, d.description) == (spec.name, spec.description)
         assert not d.integer_range and not d.floating_point_range, spec
+
+
+def test_prediction_markers_default_to_the_node_parameters() -> None:
+    """Called without a style, the markers look as the node's parameters ``markers.*`` say by
+    default (the parameter table, which test_node_params keeps equal to config/pdpp_predictor.yaml)."""
+    defaults = MarkerParams()
+    style = {k: getattr(defaults, k) for k in ("point_size", "line_width", "min_alpha")}
+    ends = np.array([[1.0, 2.0], [3.0, 4.0]])
+    scenes = np.zeros((2, 1, 3, 2))
+    msg = convert.prediction_markers(0.0, "map", ends, np.array([0.8, 0.0]), scenes)
+    spheres = [m for m in msg.markers if m.type == Marker.SPHERE]
+    lines = [m for m in msg.markers if m.type == Marker.LINE_LIST]
+    assert all(
+        (m.scale.x, m.scale.y, m.scale.z) == pytest.approx((style["point_size"],) * 3) for m in spheres
+    )
+    assert all(m.scale.x == pytest.approx(style["line_width"]) for m in lines)
+    # the least likely (probability 0) gets min_alpha, the most likely 1
+    assert [m.color.a for m in spheres] == pytest.approx([1.0, style["min_alpha"]])
