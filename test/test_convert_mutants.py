@@ -9,8 +9,10 @@ import struct
 
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
+from sensor_msgs.msg import PointCloud2, PointField
 from visualization_msgs.msg import Marker
 
 from pdpp_ros.ros import convert
@@ -302,3 +304,43 @@ def test_prediction_markers_default_to_the_node_parameters() -> None:
     assert all(m.scale.x == pytest.approx(style["line_width"]) for m in lines)
     # the least likely (probability 0) gets min_alpha, the most likely 1
     assert [m.color.a for m in spheres] == pytest.approx([1.0, style["min_alpha"]])
+
+
+def _cloud(fields, point_step: int, height: int, width: int, data: bytes) -> PointCloud2:
+    msg = PointCloud2()
+    msg.height, msg.width = height, width
+    msg.fields = [PointField(name=n, offset=o, datatype=t, count=1) for n, o, t in fields]
+    msg.point_step, msg.row_step = point_step, point_step * width
+    msg.data = data
+    return msg
+
+
+def test_cloud_fields_declared_in_another_order_than_their_bytes() -> None:
+    # bytes of a point: x FLOAT32 @0, id UINT32 @4, y FLOAT64 @8; declared y, id, x
+    data = struct.pack("<fId", 1.5, 7, -2.25) + struct.pack("<fId", 3.0, 9, 0.125)
+    got = convert.cloud_fields(_cloud([("y", 8, 8), ("id", 4, 6), ("x", 0, 7)], 16, 1, 2, data))
+    assert got["x"].tolist() == [1.5, 3.0] and got["id"].tolist() == [7, 9]
+    assert got["y"].tolist() == [-2.25, 0.125]
+
+
+def test_clouds_without_points() -> None:
+    # no rows (height 0) of three points each: no points, the columns empty in their types
+    got = convert.cloud_fields(_cloud([("x", 0, 7), ("id", 4, 6)], 8, 0, 3, b""))
+    assert got["x"].dtype == np.float32 and got["id"].dtype == np.uint32
+    assert len(got["x"]) == len(got["id"]) == 0
+    assert convert.cloud_fields(PointCloud2()) == {}  # an empty message: nothing to read, not an error
+    # points without a size (point_step 0, no fields) cannot be read: malformed
+    with pytest.raises(convert.ConvertError) as err:
+        convert.cloud_fields(_cloud([], 0, 1, 2, b""))
+    assert err.value.reason == "cloud_malformed"
+
+
+def test_a_stamp_given_as_a_message_is_kept_to_the_nanosecond() -> None:
+    """A query's answer carries the query's stamp (CONTRACT.md): a Time passes through as it is."""
+    stamp = Time(sec=1_700_000_000, nanosec=123_456_789)  # not exact as a float of seconds
+    for msg in (
+        convert.scenes_to_cloud(stamp, "map", {name: [] for name, _ in convert.SCENE_FIELDS}),
+        convert.endpoints_to_poses(stamp, "map", np.zeros((0, 2))),
+    ):
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
+        assert msg.header.frame_id == "map"
