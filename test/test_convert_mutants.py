@@ -344,3 +344,20 @@ def test_a_stamp_given_as_a_message_is_kept_to_the_nanosecond() -> None:
     ):
         assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
         assert msg.header.frame_id == "map"
+
+
+def test_risk_discs_carry_the_header_and_a_valid_colour() -> None:
+    """Every marker of a prediction is in the world frame at the prediction's stamp; a risk just
+    below 0 (rounding) still gives a std_msgs/ColorRGBA in [0, 1]: green."""
+    msg = convert.prediction_markers(
+        8.75,
+        "map",
+        np.array([[1.0, 2.0]]),
+        np.array([1.0]),
+        np.zeros((1, 2, 3, 2)),
+        conflict_prob=np.array([-0.25]),
+    )
+    (disc,) = [m for m in msg.markers if m.type == Marker.CYLINDER]
+    for m in msg.markers:
+        assert (m.header.frame_id, m.header.stamp.sec, m.header.stamp.nanosec) == ("map", 8, 750_000_000)
+    assert (disc.color.r, disc.color.g) == (0.0, 1.0)
