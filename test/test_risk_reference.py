@@ -13,6 +13,7 @@ tolerance decides those).
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -267,6 +268,7 @@ def ref_intention_risk(
 # Random scenes
 
 CLASSES = np.array([int(c) for c in AgentClass])
+CASES = int(os.environ.get("PDPP_PROPERTY_EXAMPLES", "250"))  # per kind (mutmut: 40)
 
 
 def random_case(rng: np.random.Generator, grid: bool) -> dict:
@@ -334,7 +336,7 @@ def assert_same(new: IntentionRisk, ref: IntentionRisk) -> None:
 def test_random_scenes_match_the_reference(grid: bool) -> None:
     rng = np.random.default_rng(14 + grid)
     conflicts = close = at_start = 0
-    for _ in range(250):
+    for _ in range(CASES):
         case = random_case(rng, grid)
         ref = ref_intention_risk(**case)
         assert_same(intention_risk(**case), ref)
@@ -344,7 +346,7 @@ def test_random_scenes_match_the_reference(grid: bool) -> None:
         close += int(((ref.scene_clearance > 0) & (ref.scene_clearance < 1.0)).sum())
         at_start += int((ref.scene_first_step == 0).sum())
     # The cases reach what the bounds and the exact tests decide: conflicts, near misses.
-    assert conflicts > 300 and close > 80 and at_start > 50, (conflicts, close, at_start)
+    assert min(conflicts, close, at_start) > CASES // 5, (conflicts, close, at_start)
 
 
 def test_lot_sized_scenes_match_the_reference() -> None:

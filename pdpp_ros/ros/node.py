@@ -286,7 +286,7 @@ class PredictorNode(Node):
             self._count("triggers_dropped", "history cleared before the prediction ran")
             return
         try:
-            pred = self.pipeline.predict_snapshot(snap)
+            pred = self.pipeline.predict_snapshot(snap, risk=False)  # the risk after the what-if
         except Exception as exc:  # a model failure must not take the node down
             self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
             return
@@ -295,15 +295,20 @@ class PredictorNode(Node):
             return
         predicted = time.perf_counter()
         frame = self.params.world_frame
-        essential = [k for k in self.pubs if k != "markers"]  # markers: below
+        # What a planner waits for goes out first; the intention risk (most of the time outside
+        # the model) is computed after it and published with the same stamp; markers below.
+        first = [k for k in self.pubs if k not in ("markers", "intention_risk")]
         chosen = {"objects_intention": self.params.objects_intention}
-        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=essential, **chosen):
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=first, **chosen):
+            self.pubs[topic.key].publish(msg)
+        self._bump("predictions")  # counted with the what-if out: a subscriber may read it now
+        self.pipeline.add_risk(pred, snap)
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=["intention_risk"]):
             self.pubs[topic.key].publish(msg)
         done = time.perf_counter()
         self.health.record(received, started, predicted, done, age_ms, tolerance_ms(self.params), stamp)
         self._publish_markers(pred, stamp)
         self.health.model_ms, self.health.agents = pred.model_ms, pred.num_agents
-        self._bump("predictions")
 
     def _publish_markers(self, pred: Prediction, stamp) -> None:
         # Markers are for people watching: not built (a few ms of Python) when nobody is.
@@ -361,7 +366,7 @@ class PredictorNode(Node):
             snap = self.pipeline.snapshot()
             if snap is None:
                 raise convert.ConvertError("query_no_history", "the ego has no history yet")
-            pred = self.pipeline.predict_snapshot(snap, endpoints)
+            pred = self.pipeline.predict_snapshot(snap, endpoints, risk=False)
         except convert.ConvertError as exc:
             self._refuse_query(stamp, exc.reason, str(exc))
             return
@@ -371,9 +376,19 @@ class PredictorNode(Node):
         if not lim.finite_output(pred.intent_xy, pred.scenes, pred.yaw, pred.scene_prob):  # prob: NaN
             self._refuse_query(stamp, lim.OUTPUT_NONFINITE, "a query result with non-finite values")
             return
-        for topic, msg in outputs.prediction_messages(pred, stamp, frame, on="query"):
+        # The scenes first, then the risk (computed after them), both with the query's stamp.
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, on="query", keys=["query_result"]):
             self.pubs[topic.key].publish(msg)
-        self._bump("queries")
+        self._bump("queries")  # counted with the scenes out, as a prediction with its what-if
+        try:
+            self.pipeline.add_risk(pred, snap)
+        except Exception as exc:  # the scenes are out: the planner still gets its (empty) risk
+            self._count("prediction_errors", f"{type(exc).__name__}: {exc}")
+            no_risk = {name: [] for name, _ in convert.RISK_CLOUD_FIELDS}
+            self.pubs["query_risk"].publish(convert.risk_to_cloud(stamp, frame, no_risk))
+            return
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, on="query", keys=["query_risk"]):
+            self.pubs[topic.key].publish(msg)
 
     # -- diagnostics -----------------------------------------------------------------------
     def counters(self) -> Counter:

@@ -393,8 +393,12 @@ class Pipeline:
         world_map = tiles if tiles is not None and tiles.fits(data) else snap.world_map
         return build_sample(snap.tracks, 0, world_map, data, source="live", time=snap.stamp)
 
-    def predict_snapshot(self, snap: Snapshot, endpoints_world: np.ndarray | None = None) -> Prediction:
-        """Run the model on a snapshot (raises ``RuntimeError`` when no model is loaded)."""
+    def predict_snapshot(
+        self, snap: Snapshot, endpoints_world: np.ndarray | None = None, risk: bool = True
+    ) -> Prediction:
+        """Run the model on a snapshot (raises ``RuntimeError`` when no model is loaded); with
+        ``risk=False`` ``pred.risk`` stays ``None`` until :meth:`add_risk` (the node publishes
+        the what-if first and the risk after it)."""
         model = self.model
         if model is None:
             raise RuntimeError("no model loaded")
@@ -453,6 +457,10 @@ class Pipeline:
             agent_size=np.asarray(sample.agent_size, np.float64).copy(),
             agent_state=state,
         )
+        return self.add_risk(pred, snap) if risk else pred
+
+    def add_risk(self, pred: Prediction, snap: Snapshot) -> Prediction:
+        """Set ``pred.risk``, the intention risk against ``snap``'s hard map; ``pred`` back."""
         pred.risk = prediction_risk(pred, self._hard_segments(snap.world_map))
         return pred
 
