@@ -291,6 +291,7 @@ def test_realtime_replay_matches_offline(setup: dict[str, Path], monkeypatch: py
     offline = _whatif(off_bag)
     inp = bags.read_input_bag(setup["bag"])
     params = {"model": str(setup["model"]), "ego_length": inp.ego_size[0], "ego_width": inp.ego_size[1]}
+    params["diagnostics_period_s"] = 0.2  # several diagnostics messages in the 3 s drain after the last one
     with NodeProcess(domain, params, setup["tmp"] / "node.log") as node:
         rc, live_bag, live_report = _run(setup, "live", "--realtime", "--figures", "1", "--wait", "60")
         assert rc == 0, node.log()[-3000:]
@@ -305,7 +306,21 @@ def test_realtime_replay_matches_offline(setup: dict[str, Path], monkeypatch: py
         for m in bags.read_bag(off_bag, topics=["/pdpp/output/whatif"])
     }
     assert len(offline) == len(offline_by_stamp) == 14
-    assert len(live) >= 10 and set(live) <= set(offline_by_stamp)
+    assert len(live) >= 2 and set(live) <= set(offline_by_stamp)  # the first and the last, at least
+    # How many triggers were replaced is the machine's speed; none is lost: the node's last
+    # diagnostics (recorded after its last prediction) count each prediction recorded, and with
+    # every odometry message received, each of the 14 triggers predicted or replaced.
+    diag_topic = outputs.BY_KEY["diagnostics"].bag_topic
+    statuses = [
+        convert.diagnostic_values(m.msg, "pdpp_predictor")
+        for m in bags.read_bag(live_bag, topics=[diag_topic])
+    ]
+    last = [s[1] for s in statuses if s is not None][-1]
+    assert int(last["predictions"]) == len(live), last
+    odometry = sum(1 for _ in bags.read_bag(setup["bag"], topics=["/pdpp/input/ego_odometry"]))
+    if int(last["received_ego"]) == odometry:  # (a very slow machine may drop inputs: keep-last 10)
+        handled = sum(int(last[k]) for k in ("predictions", "triggers_replaced", "triggers_dropped"))
+        assert handled == 14, last
     for stamp, rows in live.items():
         ref = offline_by_stamp[stamp]
         assert np.array_equal(rows["id"], ref["id"])
