@@ -119,6 +119,9 @@ def test_segment_distance_by_hand():
     # a slanted segment: the foot of the perpendicular lies inside
     d = segment_distance(torch.tensor([0.0, 2.0]), torch.tensor([0.0, 0.0]), torch.tensor([2.0, 2.0]))
     torch.testing.assert_close(d, torch.tensor(math.sqrt(2.0)))
+    # a short segment (0.5 m): the projection is still onto the segment itself
+    d = segment_distance(torch.tensor([[0.5, 1.0], [0.25, -2.0]]), torch.zeros(2), torch.tensor([0.5, 0.0]))
+    torch.testing.assert_close(d, torch.tensor([1.0, 2.0]))
 
 
 def test_exposure_is_the_method_formula_with_the_configured_parameters():
@@ -170,7 +173,7 @@ def test_projection_input_is_film_gated_context_and_the_token_geometry_by_hand()
             for n in range(4):
                 p, yaw = POS[b][n], YAW[b][n]
                 e = exposure_by_hand(p, ego, goal)
-                assert float(out.exposure[b, i, n]) == pytest.approx(e, rel=1e-5)
+                assert float(out.exposure[b, i, n].detach()) == pytest.approx(e, rel=1e-5)
                 u = h[b, n] * (1 + gamma) + beta
                 gated = u * torch.sigmoid(w_g @ torch.cat([u, torch.tensor([e])]) + b_g)
                 torch.testing.assert_close(x[b, i, n, :c4], gated, atol=1e-5, rtol=1e-4)
@@ -183,6 +186,24 @@ def test_projection_input_is_film_gated_context_and_the_token_geometry_by_hand()
                     e,
                 ]
                 assert x[b, i, n, c4:].tolist() == pytest.approx(geo, rel=1e-5, abs=1e-6), (b, i, n)
+
+
+def test_film_starts_as_the_identity():
+    """An untrained predictor's FiLM leaves h_i as it is: the projection sees h_i gated only."""
+    pred = predictor(11)
+    ctx, k = context(11), intents()
+    seen = {}
+    pred.project.register_forward_pre_hook(lambda mod, args: seen.setdefault("x", args[0].detach()))
+    with torch.no_grad():
+        out = pred(ctx, k)
+    h, c4 = ctx.agent_context(), 4 * D
+    lin = pred.gate.gate_net[0]
+    for b in range(2):
+        for i in range(3):
+            for n in range(4):
+                e = out.exposure[b, i, n : n + 1]
+                want = h[b, n] * torch.sigmoid(lin.weight @ torch.cat([h[b, n], e]) + lin.bias)
+                torch.testing.assert_close(seen["x"][b, i, n, :c4], want.detach(), atol=1e-5, rtol=1e-4)
 
 
 # -- the marginals: constant velocity plus residual steps in each agent's frame -------------
@@ -323,10 +344,10 @@ def test_the_interaction_layer_couples_agents_and_without_it_they_are_independen
     changing agent 2 leaves agent 1 exactly as it was (and the ego, and the padding)."""
     for layers, coupled in ((0, False), (1, True)):
         pred = predictor(6, interaction_layers=layers)
-        a = pred(context(6), intents())
         other = context(6)
         other.agent_feat[:, 2] += 3.0
-        b = pred(other, intents())
+        with torch.no_grad():
+            a, b = pred(context(6), intents()), pred(other, intents())
         diff = float((a.marginals[:, :, 1] - b.marginals[:, :, 1]).abs().max())
         assert (diff > 1e-4) == coupled, (layers, diff)
         assert float((a.marginals[:, :, 2] - b.marginals[:, :, 2]).abs().max()) > 1e-4
@@ -462,3 +483,33 @@ def test_diverse_candidates_over_a_batch_keep_samples_apart():
             if finite[j]:
                 want = sum(float(lp[k, n, modes[k, j, n]]) for n in range(real))
                 assert float(scores[k, j]) == pytest.approx(want, abs=1e-5)
+
+
+def test_zero_dropout_is_deterministic_in_training_mode():
+    """EncoderConfig.dropout = 0 means no dropout anywhere in the predictor, also while training."""
+    pred = predictor(12).train()
+    ctx, k = context(12), intents()
+    a, b = pred(ctx, k), pred(ctx, k)
+    assert torch.equal(a.marginals, b.marginals) and torch.equal(a.scene_logits, b.scene_logits)
+
+
+def test_diverse_candidates_of_the_predictor_compare_final_endpoints():
+    """candidates = "diverse" tells modes apart by where they end at T_f: here modes 0 and 1 of
+    every agent coincide up to the last step and then part by 3 m, modes 2 and 3 coincide with
+    mode 0 throughout. Mode 1 is new (3 m > 1 m) and within the margin, so scene 1 switches
+    every real agent at once; judged at an earlier step it would be nothing new."""
+    pred = predictor(13, candidates="diverse", diverse_margin=1.5, diverse_min_m=1.0)
+    m, f = 4, 8
+    bias = torch.zeros(m, 2 * T + 1 + f)
+    bias[1, 2 * (T - 1)] = 3.0 * T / SCALE  # mode 1: +3 m along the agent's x at the last step only
+    bias[:, 2 * T] = torch.tensor([0.0, -0.5, -6.0, -6.0])
+    with torch.no_grad():
+        pred.marginal_head[-1].weight.zero_()
+        pred.marginal_head[-1].bias.copy_(bias.reshape(-1))
+    out = pred(context(13), intents())
+    ends = out.marginals[..., -1, :]
+    assert float((ends[:, :, :3, 1] - ends[:, :, :3, 0]).norm(dim=-1).min()) == pytest.approx(3.0, rel=1e-4)
+    torch.testing.assert_close(out.marginals[..., 1, :-1, :], out.marginals[..., 0, :-1, :])
+    assert (out.scene_modes[:, :, 0, :3] == 0).all()
+    assert (out.scene_modes[:, :, 1, :3] == 1).all()
+    assert (out.scene_modes[..., 3] == 0).all()
