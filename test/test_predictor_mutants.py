@@ -372,9 +372,9 @@ def test_token_gate_keeps_unconcerned_agents_and_the_ego_follows_the_token():
             torch.testing.assert_close(others, base.marginals[:, :, 1:3], atol=1e-5, rtol=1e-4)
         else:
             torch.testing.assert_close(others, others[:, :1].expand_as(others), atol=1e-5, rtol=1e-5)
-            assert float((base.marginals[:, 0, 1:3] - base.marginals[:, 1, 1:3]).abs().max()) > 1e-3
+            assert float((base.marginals[:, 0, 1:3] - base.marginals[:, 1, 1:3]).abs().max().detach()) > 1e-3
             # ... and the token-free feature is the one of the agent's own context, not the ego's
-            assert float((others[:, 0, 0] - others[:, 0, 1]).abs().max()) > 1e-3
+            assert float((others[:, 0, 0] - others[:, 0, 1]).abs().max().detach()) > 1e-3
 
 
 # -- inputs ------------------------------------------------------------------------------------
