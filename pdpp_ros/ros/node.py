@@ -295,15 +295,18 @@ class PredictorNode(Node):
             return
         predicted = time.perf_counter()
         frame = self.params.world_frame
-        # What a planner waits for goes out first; the intention risk (most of the time outside
-        # the model) is computed after it and published with the same stamp; markers below.
-        first = [k for k in self.pubs if k not in ("markers", "intention_risk")]
+        # The what-if and intentions go out first; the intention risk is computed after them and
+        # published with the same stamp (a PredictorClient update is complete then), the Autoware
+        # objects (~1,000 rclpy poses) after it; markers below.
+        later = ("markers", "intention_risk", "objects")
         chosen = {"objects_intention": self.params.objects_intention}
+        first = [k for k in self.pubs if k not in later]
         for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=first, **chosen):
             self.pubs[topic.key].publish(msg)
         self._bump("predictions")  # counted with the what-if out: a subscriber may read it now
         self.pipeline.add_risk(pred, snap)
-        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=["intention_risk"]):
+        rest = [k for k in later[1:] if k in self.pubs]
+        for topic, msg in outputs.prediction_messages(pred, stamp, frame, keys=rest, **chosen):
             self.pubs[topic.key].publish(msg)
         done = time.perf_counter()
         self.health.record(received, started, predicted, done, age_ms, tolerance_ms(self.params), stamp)
