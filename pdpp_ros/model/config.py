@@ -61,8 +61,8 @@ class PredictorConfig:
     # Candidate building (a scene differs from another in the agents whose mode it switches):
     # "beam": the exact top-K_scene joint combinations by summed log-probability (they differ
     # from the top scene in about one agent); "diverse": scene 0 is the top combination, scene s
-    # switches every agent whose best mode not yet used by it in scenes < s (endpoint further
-    # than ``diverse_min_m`` from those) is within ``diverse_margin`` nats of its best mode;
+    # switches every agent whose best mode not yet used by it in scenes < s (endpoint at least
+    # ``diverse_min_m`` from those) is within ``diverse_margin`` nats of its best mode;
     # duplicates are replaced by the beam's candidates.
     # token_gate: the conditioned agent feature is a token-free one plus a gated token-dependent
     # residual, x_k,i = x0_i + g_k,i * d_k,i with g = sigmoid(MLP) started near 0, so an agent the
