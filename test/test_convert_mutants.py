@@ -271,11 +271,11 @@ def test_parameter_descriptors_by_hand() -> None:
     r = d.integer_range[0]
     # rcl_interfaces/IntegerRange: every integer of [from, to] (step 1, or 0 for "no step")
     assert (r.from_value, r.to_value) == (1, 10) and r.step in (0, 1)
-    d = convert.parameter_descriptor(ParamSpec("f", 0.5, "ratio", 0.0, 2.0, read_only=True))
+    d = convert.parameter_descriptor(ParamSpec("f", 0.5, "ratio", 0.25, 2.0, read_only=True))
     assert (d.name, d.description, d.read_only) == ("f", "ratio", True)
     assert not d.integer_range and len(d.floating_point_range) == 1
     r = d.floating_point_range[0]
-    assert (r.from_value, r.to_value, r.step) == (0.0, 2.0, 0.0)  # step 0: any value in the range
+    assert (r.from_value, r.to_value, r.step) == (0.25, 2.0, 0.0)  # step 0: any value in the range
     # no range: a bool (an int to Python, but a range would make rclpy refuse it), text, no bounds
     for spec in (
         ParamSpec("b", True, "flag", 0, 1),
