@@ -34,7 +34,14 @@ def main(argv: list[str] | None = None) -> int:
     store = autoware.register(get_typestore(Stores.ROS2_JAZZY))
     world_map, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=4, seed=3)
     model = save_tiny_model(args.work / "tiny.pt")
-    params = {"model": str(model), "objects_intention": INTENTION, "diagnostics_period_s": 0.2}
+    # Every odometry with history triggers (max_rate_hz 50), and each frame waits for its
+    # prediction: on a loaded machine a 4 s stream at the default 2.5 Hz gave fewer than 3.
+    params = {
+        "model": str(model),
+        "objects_intention": INTENTION,
+        "diagnostics_period_s": 0.2,
+        "max_rate_hz": 50.0,
+    }
     got: list = []
     with NodeProcess(args.domain, params, args.work / "node.log") as node:
         g = Graph(args.domain)
@@ -45,10 +52,12 @@ def main(argv: list[str] | None = None) -> int:
             assert g.spin_until(lambda: g.node.count_publishers("/pdpp_predictor/output/objects") > 0, 20.0)
             g.pub_map.publish(convert.map_to_markers(world_map, frames[0].stamp, "map"))
             for f in frames:
+                before = len(g.received["whatif"])
                 g.pub_tracks.publish(convert.tracks_to_cloud(f.stamp, "map", f.others()))
                 g.pub_ego.publish(convert.ego_to_odometry(f.stamp, "map", "base_link", f.ego_state()))
-                g.spin_for(0.1)
-            assert g.spin_until(lambda: len(got) >= 3 and len(g.received["whatif"]) >= 3, 30.0), node.log()
+                # pacing only: frames before the ego has history trigger nothing
+                g.spin_until(lambda b=before: len(g.received["whatif"]) > b, 2.0)
+            assert g.spin_until(lambda: len(got) >= 3 and len(g.received["whatif"]) >= 3, 120.0), node.log()
             time.sleep(0.2)
             g.spin_for(0.3)
         finally:
