@@ -118,7 +118,8 @@ def run(tmp_path_factory):
 def due_triggers(model, frames) -> int:
     """How many of the frames' odometry messages trigger a prediction (max_rate_hz on the stamps,
     once the ego has history): the offline pipeline's count, which a node must match."""
-    pipe = Pipeline.load(model, PipelineConfig(ego_id=EGO_ID, publish_scenes=SCENES))
+    # (no model output is used: the eager model, no graph built here)
+    pipe = Pipeline.load(model, PipelineConfig(ego_id=EGO_ID, publish_scenes=SCENES), backend="torch")
     due = 0
     for f in frames:
         rows, ego = frame_inputs(f)
@@ -279,8 +280,11 @@ def test_node_equals_offline_inference(run) -> None:
         want = preds[convert.to_nsec(msg.header.stamp)].rows()
         for name in ("intention", "scene", "id", "step"):
             np.testing.assert_array_equal(rows[name], want[name].astype(rows[name].dtype), err_msg=name)
+        # The node builds its onnx graph in the background and predicts eagerly until it is ready
+        # (how many predictions that is depends on the machine), the offline pipeline has its graph
+        # at once: eager and graph agree to test_backend's parity, 1e-4 (a heading was 1.03e-5 off).
         for name in ("x", "y", "yaw", "scene_prob", "intention_prob", "t"):
-            np.testing.assert_allclose(rows[name], want[name].astype(np.float32), atol=1e-5, err_msg=name)
+            np.testing.assert_allclose(rows[name], want[name].astype(np.float32), atol=1e-4, err_msg=name)
     # The query: answered with the query's stamp, the planner's endpoints, NaN intention probs.
     res = run["graph"].received["query_result"][-1]
     assert (res.header.stamp.sec, res.header.stamp.nanosec) == QUERY_STAMP and res.header.frame_id == "map"
