@@ -6,11 +6,12 @@ left of the ego, from the odometry the predictor gets), and prints a live table 
 every intention's probability, conflict probability and clearance, its score
 ``prob * (1 - conflict_prob)``, the chosen one (✓), then the two queried endpoints.
 
-    pdpp-choose-intention [--predictor /pdpp_predictor] [--period 3] [--duration 0]
+    pdpp-choose-intention [--predictor /pdpp_predictor] [--period 3] [--duration 0] [--tables 0]
     python examples/choose_intention.py ...        (the same, from a checkout)
 
-Stops after ``--duration`` seconds (0: on Ctrl-C). Exit code 0; 2 when no predictor appears
-within ``--wait`` seconds. docs/PLANNERS.md walks through it.
+Stops after ``--duration`` seconds or ``--tables`` tables, whichever comes first (0: on
+Ctrl-C). Exit code 0; 2 when no predictor appears within ``--wait`` seconds.
+docs/PLANNERS.md walks through it.
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=3.0, help="seconds between own queries")
     p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for a query's answer")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: never)")
+    p.add_argument("--tables", type=int, default=0, help="stop after printing this many tables (0: never)")
     p.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the predictor")
     p.add_argument("--ahead", type=float, default=10.0, help="metres ahead of the ego to query")
     p.add_argument("--side", type=float, default=5.0, help="metres to the left of that for the 2nd query")
@@ -131,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
-        answer, last_query, update = None, -math.inf, None
+        answer, last_query, update, printed = None, -math.inf, None, 0
         while time.monotonic() < end:
             fresh = client.wait_for_update(min(1.0, max(end - time.monotonic(), 0.0)), after=update)
             if fresh is None:
@@ -142,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
                 ends = own_endpoints(ego["x"], ego["y"], ego["yaw"], args.ahead, args.side)
                 answer = client.query(ends, timeout_s=args.timeout)
             print(format_table(update, answer) + "\n", flush=True)
+            printed += 1
+            if printed == args.tables:
+                break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

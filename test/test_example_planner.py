@@ -81,7 +81,8 @@ def three_shells(tmp_path_factory):
                 text=True,
             )
             run = subprocess.run(  # shell 3
-                [str(example), "--duration", "14", "--period", "3", "--timeout", "4"],
+                # Ten tables (event-driven; 50 s at most, inside the bag's 60 s), a query every 1.5 s.
+                [str(example), "--tables", "10", "--duration", "50", "--period", "1.5", "--timeout", "4"],
                 env=env,
                 capture_output=True,
                 text=True,
@@ -104,7 +105,7 @@ def test_the_example_prints_a_live_table(three_shells) -> None:
     assert run.returncode == 0, run.stderr[-3000:] + three_shells["node_log"][-3000:]
     assert run.stdout.startswith("waiting for /pdpp_predictor")
     tables = parse_tables(run.stdout)
-    assert len(tables) >= 6, run.stdout[-3000:]  # 2.5 predictions a second for most of 14 s
+    assert len(tables) == 10, run.stdout[-3000:]  # it stops after --tables 10
     for t in tables:
         rows = np.array(t["rows"])  # intention, x, y, prob, conflict, clearance, score
         assert len(rows) == 6 and t["ticks"].count(True) == 1
@@ -117,7 +118,7 @@ def test_the_example_prints_a_live_table(three_shells) -> None:
     assert answered, [t["query"] for t in tables]
     assert all(t["query_rows"] == ["ahead", "left"] for t in answered)
     queries = {t["query"] for t in tables if t["query"] and "none sent" not in t["query"]}
-    assert len(queries) >= 2  # it queried more than once (every 3 s)
+    assert len(queries) >= 2  # it queried more than once (every 1.5 s; 10 tables take > 3.6 s)
 
 
 def test_the_replay_played_to_the_node_and_stops_on_ctrl_c(three_shells) -> None:
