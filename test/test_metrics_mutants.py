@@ -393,3 +393,21 @@ def test_accumulator_counts_scored_samples_and_sums_in_double_precision():
     summary = scores.summary()
     assert summary["samples"] == 2 and "scored" not in summary
     assert summary["fADE"] == 0.5 and summary["minADE"] == 0.0
+
+
+def test_float32_predictions_of_boxes_touching_corner_to_corner():
+    """Predictions as a float32 model gives them: 4 x 2 m cars at (0, 0) and (4, 2) touch at
+    the corner (2, 1), centres sqrt(20) m apart. float32 sqrt(20) is 6.6e-8 m more than sqrt(20),
+    so the distance must be taken in double precision for the touching pair to count."""
+    scenes = np.array([[[[0.0, 0.0]], [[4.0, 2.0]]]], np.float32)[None]  # (1, 1, 2, 1, 2)
+    arrays = batch(
+        scenes=scenes,
+        probs=np.ones((1, 1), np.float32),
+        future=scenes[:, 0],
+        future_mask=np.ones((1, 2, 1), bool),
+        current=np.array([[[0.0, 0.0, 1.0, 0.0], [4.0, 2.0, 1.0, 0.0]]], np.float32),
+    )
+    assert M.score_batch(**arrays)["minOR"][0] == 1.0
+    arrays["scenes"] = arrays["scenes"] + np.array([0.0, 0.001], np.float32)
+    arrays["scenes"][0, 0, 0] = 0.0  # car 1 1 mm further up: apart
+    assert M.score_batch(**arrays)["minOR"][0] == 0.0
