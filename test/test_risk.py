@@ -265,6 +265,33 @@ def test_rows_round_trip_and_empty() -> None:
         intention_risk(np.zeros((2, 3, 4)), np.ones((2, 3)), np.zeros((1, 3)), [CAR], [[4, 2]])
 
 
+def test_rows_are_float64_columns_in_intention_order() -> None:
+    """rows() gives float64 columns whatever the arrays it holds (a cloud decoded as float32);
+    from_rows gives float64 arrays, ordered by ``intention``, the given order kept among equal ones."""
+    f32 = np.float32
+    r = IntentionRisk(
+        intent_xy=np.array([[1.5, 2.5], [3.5, 4.5]], f32),
+        prob=np.array([0.7, 0.3], f32),
+        conflict_prob=np.array([0.25, 0.75], f32),
+        min_clearance_m=np.array([2.5, 0.0], f32),
+        first_conflict_t=np.array([np.nan, 1.5], f32),
+    )
+    rows = r.rows()
+    assert all(rows[k].dtype == np.float64 for k in RISK_FIELDS if k != "intention"), rows
+    np.testing.assert_array_equal(rows["x"], [1.5, 3.5])
+    np.testing.assert_array_equal(rows["y"], [2.5, 4.5])
+    np.testing.assert_array_equal(rows["conflict_prob"], [0.25, 0.75])
+    # Rows of intentions 1, 0, 1 (a repeated index): intention 0 first, the two 1s as given.
+    n = 300  # long enough that numpy's default (unstable) sort reorders equal keys
+    ties = {k: np.arange(n, dtype=f32) for k in RISK_FIELDS}
+    ties["intention"] = np.r_[1, 0, np.ones(n - 2, int)]
+    back = IntentionRisk.from_rows(ties)
+    np.testing.assert_array_equal(back.intent_xy[:, 0], np.r_[1, 0, np.arange(2, n)])
+    assert back.intent_xy.shape == (n, 2)
+    assert all(getattr(back, k).dtype == np.float64 for k in ("intent_xy", "prob", "first_conflict_t"))
+    assert IntentionRisk.empty().intent_xy.shape == (0, 2)
+
+
 def test_replay_bags_carry_the_risk_of_every_prediction(tmp_path, tiny_model_path, one_torch_thread) -> None:
     """pdpp-replay's output bag holds one intention_risk message per prediction, stamped like
     its what-if, with the rows the pipeline computed (endpoints and probabilities equal to the
