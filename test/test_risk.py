@@ -11,7 +11,16 @@ import pytest
 
 from pdpp_ros import geometry
 from pdpp_ros.evaluate import metrics
-from pdpp_ros.evaluate.risk import RISK_FIELDS, IntentionRisk, RiskConfig, hard_segments, intention_risk
+from pdpp_ros.evaluate.risk import (
+    RISK_FIELDS,
+    IntentionRisk,
+    Others,
+    RiskConfig,
+    Segments,
+    ego_conflicts,
+    hard_segments,
+    intention_risk,
+)
 from pdpp_ros.schema import AgentClass
 from pdpp_ros.sim.layout import generate_lot, lot_map
 
@@ -290,6 +299,25 @@ def test_rows_are_float64_columns_in_intention_order() -> None:
     assert back.intent_xy.shape == (n, 2)
     assert all(getattr(back, k).dtype == np.float64 for k in ("intent_xy", "prob", "first_conflict_t"))
     assert IntentionRisk.empty().intent_xy.shape == (0, 2)
+
+
+def test_ego_conflicts_box_by_box() -> None:
+    """Per ego box (a 4 m x 2 m car at the origin, heading +x): a car overlapping it, a
+    pedestrian (radius 0.25) 0.35 m from its side, a pedestrian touching it. A box that overlaps
+    anything has clearance 0 exactly; otherwise the nearest distance."""
+    ego = (np.zeros((3, 2)), np.zeros(3), 2.0, 1.0)
+    car_far, car_on = [10.0, 0.0], [3.0, 0.0]
+    others = Others(
+        xy=np.array([[car_on, [0.0, 1.6]], [car_far, [0.0, 1.6]], [car_far, [0.0, 1.2]]]),
+        yaw=np.zeros((3, 2)),
+        hl=np.array([2.0, 0.25]),
+        hw=np.array([1.0, 0.25]),
+        ped=np.array([False, True]),
+    )
+    none = Segments(np.zeros((0, 2)), np.zeros((0, 2)))
+    overlap, clearance = ego_conflicts(ego, others, none, 30.0)
+    np.testing.assert_array_equal(overlap, [True, False, True])
+    np.testing.assert_allclose(clearance, [0.0, 0.35, 0.0], atol=1e-12)
 
 
 def test_replay_bags_carry_the_risk_of_every_prediction(tmp_path, tiny_model_path, one_torch_thread) -> None:
