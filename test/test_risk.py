@@ -320,6 +320,35 @@ def test_ego_conflicts_box_by_box() -> None:
     np.testing.assert_allclose(clearance, [0.0, 0.35, 0.0], atol=1e-12)
 
 
+def test_hard_segments_keep_good_polylines_only() -> None:
+    """Consecutive points make segments, a single point a degenerate one; a polyline with a
+    non-finite value, a wrong shape or no points is dropped, and the ones after it are kept."""
+    seg = hard_segments(
+        [
+            np.array([[0.0, 0.0], [1.0, 0.0]]),
+            np.array([[np.nan, 0.0], [1.0, 1.0]]),
+            np.zeros((2, 3)),
+            np.zeros((0, 2)),
+            np.array([1.0, 2.0]),
+            np.array([[5.0, 5.0]]),
+            np.array([[2.0, 2.0], [3.0, 3.0], [4.0, 4.0]]),
+        ]
+    )
+    np.testing.assert_array_equal(seg.a, [[0, 0], [5, 5], [2, 2], [3, 3]])
+    np.testing.assert_array_equal(seg.b, [[1, 0], [5, 5], [3, 3], [4, 4]])
+
+
+def test_ego_conflicts_wall_through_the_box() -> None:
+    """A wall segment crossing the ego's box (4 m x 2 m at the origin) is a conflict with
+    clearance 0; the same box 10 m away is 8.5 m from it."""
+    ego = (np.array([[0.0, 0.0], [0.0, 10.0]]), np.zeros(2), 2.0, 1.0)
+    nobody = Others(np.zeros((2, 0, 2)), np.zeros((2, 0)), np.zeros(0), np.zeros(0), np.zeros(0, bool))
+    wall = hard_segments([np.array([[-5.0, 0.5], [5.0, 0.5]])])
+    overlap, clearance = ego_conflicts(ego, nobody, wall, 30.0)
+    np.testing.assert_array_equal(overlap, [True, False])
+    np.testing.assert_allclose(clearance, [0.0, 8.5], atol=1e-12)
+
+
 def test_replay_bags_carry_the_risk_of_every_prediction(tmp_path, tiny_model_path, one_torch_thread) -> None:
     """pdpp-replay's output bag holds one intention_risk message per prediction, stamped like
     its what-if, with the rows the pipeline computed (endpoints and probabilities equal to the
