@@ -4,8 +4,11 @@ puts this folder on ``sys.path``, so test modules import them by name."""
 
 from __future__ import annotations
 
+import importlib.metadata
+import shutil
 from pathlib import Path
 
+import autoware_overlay
 import pytest
 import torch
 from node_support import save_tiny_model
@@ -24,3 +27,17 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def overlay() -> Path:
+    """The Autoware message overlay built from the Jazzy wheels (test/autoware_overlay.py;
+    about three minutes the first time, cached after). Skips only off the Jazzy wheels or
+    without a compiler; CI runs on the Jazzy wheels, so there it always builds."""
+    try:
+        importlib.metadata.version("ros-jazzy-rclpy")
+    except importlib.metadata.PackageNotFoundError:  # the overlay links against the Jazzy libraries
+        pytest.skip("the overlay is built from the Jazzy wheels; this environment's rclpy is another")
+    if not (shutil.which("cmake") and (shutil.which("cc") or shutil.which("gcc"))):
+        pytest.skip("cmake and a C compiler are needed to build the message overlay")
+    return autoware_overlay.build_overlay(autoware_overlay.DEFAULT_VENV)

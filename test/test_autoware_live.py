@@ -6,8 +6,6 @@ against its what-if rows and the bags' rosbags definitions (test/autoware_live_c
 
 from __future__ import annotations
 
-import importlib.metadata
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -17,23 +15,6 @@ import pytest
 from node_support import domain_id
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _jazzy_wheels() -> bool:
-    try:
-        importlib.metadata.version("ros-jazzy-rclpy")
-    except importlib.metadata.PackageNotFoundError:
-        return False
-    return True
-
-
-@pytest.fixture(scope="module")
-def overlay() -> Path:
-    if not _jazzy_wheels():  # the overlay links against the Jazzy wheels' libraries
-        pytest.skip("the overlay is built from the Jazzy wheels; this environment's rclpy is another")
-    if not (shutil.which("cmake") and (shutil.which("cc") or shutil.which("gcc"))):
-        pytest.skip("cmake and a C compiler are needed to build the message overlay")
-    return autoware_overlay.build_overlay(autoware_overlay.DEFAULT_VENV)
 
 
 @pytest.mark.slow

@@ -11,10 +11,14 @@ objects (none, one, twenty; one to six scenes; any yaw, stamp and step); where
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
+import autoware_overlay
 import numpy as np
-import pytest
 from builtin_interfaces.msg import Time
 
 from pdpp_ros.ros import autoware
@@ -27,6 +31,8 @@ from pdpp_ros.ros.autoware import (
     _sec_nsec,
     object_uuid,
 )
+
+TEST_DIR = Path(__file__).resolve().parent
 
 
 def reference_build(data: ObjectsData, stamp: Any, frame_id: str, new: Factory) -> Any:
@@ -141,8 +147,22 @@ def test_rosbags_messages_match_the_reference_byte_for_byte() -> None:
     assert bytes(a) != bytes(store.serialize_cdr(reference_build(data, 1.0, "map", new), OBJECTS_TYPE))
 
 
-@pytest.mark.skipif(not autoware.live_available(), reason="autoware_perception_msgs does not import here")
-def test_rclpy_messages_match_the_reference_byte_for_byte() -> None:
+def test_rclpy_messages_match_the_reference_byte_for_byte(request) -> None:
+    if autoware.live_available():
+        check_rclpy_messages()
+        return
+    # Off the overlay the same check runs in a child process with the live test's overlay
+    # importable (the fixture skips only off the Jazzy wheels, so CI always runs it).
+    overlay = request.getfixturevalue("overlay")
+    env = autoware_overlay.runtime_env(overlay)
+    env["PYTHONPATH"] = str(TEST_DIR) + os.pathsep + env["PYTHONPATH"]
+    code = "import test_autoware_reference as t; t.check_rclpy_messages(); print('OK: rclpy messages')"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("OK: rclpy messages"), out.stderr[-4000:]
+
+
+def check_rclpy_messages() -> None:
+    """30 random messages built with rclpy's classes: the same values as the reference."""
     from rclpy.serialization import serialize_message
 
     store = autoware.typestore()
