@@ -10,27 +10,17 @@ shape inside the other proves contact; sampled shapes further apart than the sam
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
+from property_settings import PROPS
 
 from pdpp_ros import geometry
 from pdpp_ros.evaluate import metrics
 from pdpp_ros.schema import AgentClass
 
-# Fewer examples where speed matters more than depth (``make mutation`` runs these per mutant),
-# and no shrinking of a failure under mutmut (a killed mutant needs no minimal example).
-PROPS = settings(
-    max_examples=int(os.environ.get("PDPP_PROPERTY_EXAMPLES", "150")),
-    phases=[p for p in Phase if p != Phase.shrink or "MUTANT_UNDER_TEST" not in os.environ],
-    deadline=None,
-    database=None,
-    derandomize=True,
-    suppress_health_check=[HealthCheck.too_slow],
-)
 GRID = 41  # samples per box side in the reference
 
 coord = st.floats(-6.0, 6.0, allow_nan=False)

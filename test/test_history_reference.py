@@ -9,23 +9,14 @@ Random streams (hypothesis, pinned) and a few cases by hand.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
+from property_settings import PROPS
 
 from pdpp_ros.ros.history import EgoState, HistoryConfig, TrackHistory, TrackRows, sanitize_tracks
-
-PROPS = settings(
-    max_examples=int(os.environ.get("PDPP_PROPERTY_EXAMPLES", "150")),
-    phases=[p for p in Phase if p != Phase.shrink or "MUTANT_UNDER_TEST" not in os.environ],
-    deadline=None,
-    database=None,
-    derandomize=True,
-    suppress_health_check=[HealthCheck.too_slow],
-)
 
 
 def wrap(a: float) -> float:

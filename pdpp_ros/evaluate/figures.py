@@ -27,6 +27,16 @@ CF_COLORS = ("#ff7f0e", "#17becf", "#e377c2", "#bcbd22", "#8c564b", "#7f7f7f")
 PEDESTRIAN_DISC_M = 0.5  # CONTRACT.md: pedestrians are 0.5 m discs when their size is unknown
 
 
+def _save(fig, path: str | Path, tight: bool = True) -> Path:
+    """Write ``fig`` to ``path`` (folders made as needed); the caller closes it."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if tight:
+        fig.tight_layout()
+    fig.savefig(out, bbox_inches="tight")
+    return out
+
+
 def _pyplot():
     import matplotlib
 
@@ -173,12 +183,9 @@ def draw_sample(
         handles, labels = ax.get_legend_handles_labels()
         if handles:
             ax.legend(fontsize=7, loc="lower left")
-        out = Path(path)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, bbox_inches="tight")
+        return _save(fig, path, tight=False)
     finally:
         plt.close(fig)
-    return out
 
 
 def draw_whatif(
@@ -234,13 +241,9 @@ def draw_whatif(
             ptxt = f"p={prob:.2f}, " if np.isfinite(prob) else ""
             ax.set_title(f"{name} ({ptxt}scene p={scene_prob[k, top]:.2f})", fontsize=8)
         axes[0][0].legend(fontsize=6, loc="lower left")
-        out = Path(path)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fig.tight_layout()
-        fig.savefig(out, bbox_inches="tight")
+        return _save(fig, path)
     finally:
         plt.close(fig)
-    return out
 
 
 # The paper's Fig. 3 colours: past blue, ground truth red, predictions green, the ego black, the
@@ -385,10 +388,6 @@ def draw_reaction(
             f"predicted futures under the most likely intention and intention {reaction.intention})",
             fontsize=9,
         )
-        out = Path(path)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fig.tight_layout()
-        fig.savefig(out, bbox_inches="tight")
+        return _save(fig, path)
     finally:
         plt.close(fig)
-    return out
