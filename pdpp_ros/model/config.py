@@ -133,6 +133,12 @@ class Stage2LossConfig:
     cf_react_weight: float = 2.0  # pairs where a non-ego agent reacts (> cf_react_m)
     cf_react_m: float = 0.5  # a reaction: max_t |y_cf - y_fac| of a non-ego agent above this
     cf_max_pairs: int = 0  # at most this many pairs per sample per step (0: all of them)
+    # Paired modes (beyond METHOD.md): a pair's agents train the marginal that won under k_fac,
+    # so "mode m under k_cf minus mode m under k_fac" is the predicted reaction, and the top
+    # scene does not switch modes between tokens without cause (a switch moves holding agents).
+    cf_paired_modes: bool = False
+    # lambda_react: weight of the reaction loss |r_hat - r| on those paired marginals (0: off).
+    cf_reaction_weight: float = 0.0
 
 
 @dataclass

@@ -58,6 +58,15 @@ def stage2_parser() -> argparse.ArgumentParser:
     g.add_argument("--cf-react-weight", type=float, default=None, help="weight of reacting pairs")
     g.add_argument("--cf-same-token-weight", type=float, default=None, help="weight of pairs with k_cf = k*")
     g.add_argument(
+        "--cf-paired-modes",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="a pair's agents train the marginal that won under k_fac (default off)",
+    )
+    g.add_argument(
+        "--cf-reaction-weight", type=float, default=None, help="λ_react of the reaction loss (default 0: off)"
+    )
+    g.add_argument(
         "--candidates", choices=("beam", "diverse"), default=None, help="how the joint candidates are built"
     )
     return p
@@ -111,7 +120,13 @@ def build_stage2_trainer(args: argparse.Namespace):
     if args.candidates is not None:
         model.config.predictor.candidates = args.candidates
     cfg.model = model.config
-    for name in ("cf_weight", "cf_react_weight", "cf_same_token_weight"):
+    for name in (
+        "cf_weight",
+        "cf_react_weight",
+        "cf_same_token_weight",
+        "cf_paired_modes",
+        "cf_reaction_weight",
+    ):
         if getattr(args, name) is not None:
             setattr(cfg.stage2, name, getattr(args, name))
     meta = {"tokenizer_checkpoint": str(args.tokenizer)}

@@ -79,6 +79,7 @@ def stage2_supervised_loss(
     future_mask: Tensor,
     cfg: Stage2LossConfig,
     pair_weight: Tensor | None = None,
+    modes: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """L_SUP on a prediction for I intentions.
 
@@ -86,7 +87,9 @@ def stage2_supervised_loss(
     future (B, N, T, >=2) ground truth positions (ego frame) shared by the I intentions, or
     (B, I, N, T, >=2) one per intention (counterfactual futures); future_mask (B, N, T) or
     (B, I, N, T) likewise. pair_weight (B, I): a weight per (sample, intention) (default 1;
-    0 leaves a pair out). Returns ``lambda_raw * L_SUP`` and its parts.
+    0 leaves a pair out). modes (B, I, N): the marginal each agent's WTA terms train, where
+    >= 0 (paired counterfactual supervision gives the factual winner); elsewhere the mode with
+    the lowest ADE. Returns ``lambda_raw * L_SUP`` and its parts.
     """
     b, i, n, m, t, _ = pred.marginals.shape
     if future.dim() == 4:
@@ -99,6 +102,8 @@ def stage2_supervised_loss(
     # Marginals: WTA on the mode with the lowest ADE, per agent.
     ade_m, _ = displacement(pred.marginals, gt[:, :, :, None], fmask[:, :, :, None])  # (B, I, N, M)
     best = ade_m.argmin(dim=-1)  # (B, I, N)
+    if modes is not None:
+        best = torch.where(modes >= 0, modes, best)
     idx = best[..., None, None, None].expand(b, i, n, 1, t, 2)
     chosen = pred.marginals.gather(3, idx)[:, :, :, 0]  # (B, I, N, T, 2)
     step_err = F.smooth_l1_loss(chosen, gt, reduction="none", beta=cfg.smooth_l1_beta_m).sum(-1)
@@ -128,6 +133,59 @@ def stage2_supervised_loss(
     loss = cfg.raw_weight * sup
     min_ade, min_fde = (_masked_mean(d.min(-1).values, sv) for d in (joint_ade, joint_fde))
     logs = _logs(loss=loss, marg_reg=reg, marg_cls=cls, selector=sel, min_ade=min_ade, min_fde=min_fde)
+    return loss, logs
+
+
+def best_modes(pred: JointPrediction, future: Tensor, future_mask: Tensor) -> Tensor:
+    """(B, I, N) each agent's WTA marginal (lowest ADE) against future (B, N, T, >=2), mask
+    (B, N, T); -1 where the agent has no valid future step."""
+    fmask = future_mask & pred.agent_mask[..., None]
+    gt = future[..., :2].float()[:, None, :, None]
+    ade_m, _ = displacement(pred.marginals, gt, fmask[:, None, :, None])  # (B, I, N, M)
+    best = ade_m.argmin(dim=-1)
+    return torch.where(fmask.any(-1)[:, None], best, torch.full_like(best, -1))
+
+
+def reaction_loss(
+    pred_fac: JointPrediction,
+    pred_cf: JointPrediction,
+    modes: Tensor,
+    future: Tensor,
+    future_mask: Tensor,
+    cf_future: Tensor,
+    cf_future_mask: Tensor,
+    pair_weight: Tensor,
+    react_m: float,
+) -> tuple[Tensor, dict[str, float]]:
+    """The what-if reaction of each non-ego agent, supervised on one marginal (paired modes).
+
+    pred_fac: the prediction under k_fac (I = 1); pred_cf under the K pairs' k_cf (I = K);
+    modes (B, N): the factual WTA marginal (-1: none); future (B, N, T, >=2) / mask (B, N, T)
+    factual; cf_future (B, K, N, T, >=2) / mask (B, K, N, T); pair_weight (B, K).
+    The predicted reaction is marginal ``modes`` under k_cf minus the same marginal under k_fac;
+    its target is y_cf - y_fac (CONTRACT.md's r_i). The loss is the mean step distance
+    |r_hat - r| over reacting agents (max_t |r| > react_m) plus the same mean over the other
+    agents, so the holding agents (spurious shift) and the few reacting ones weigh alike.
+    Returns the sum and its parts; the baseline |r| (predicting no reaction) is logged beside.
+    """
+    b, k, n, m, t, _ = pred_cf.marginals.shape
+    safe = modes.clamp(min=0)[:, None, :, None, None, None].expand(b, 1, n, 1, t, 2)
+    fac = pred_fac.marginals.gather(3, safe)[:, :, :, 0]  # (B, 1, N, T, 2)
+    cf = pred_cf.marginals.gather(3, safe.expand(b, k, n, 1, t, 2))[:, :, :, 0]  # (B, K, N, T, 2)
+    truth = cf_future[..., :2].float() - future[:, None, ..., :2].float()
+    both = cf_future_mask & future_mask[:, None] & pred_cf.agent_mask[:, None, :, None]
+    both = both & (modes >= 0)[:, None, :, None] & (pair_weight > 0)[:, :, None, None]
+    both[:, :, 0] = False  # the ego's change is the intervention, not a reaction
+    err = ((cf - fac) - truth).square().sum(-1).add(1e-6).sqrt()  # (B, K, N, T)
+    size = truth.norm(dim=-1)
+    reacting = ((size * both).amax(-1) > react_m)[..., None] & both
+    others = both & ~reacting
+    w = pair_weight.to(err.dtype)[:, :, None, None]
+    react_err = (err * reacting * w).sum() / (reacting * w).sum().clamp(min=1e-6)
+    hold_err = (err * others * w).sum() / (others * w).sum().clamp(min=1e-6)
+    base = (size * reacting).sum() / reacting.sum().clamp(min=1)
+    loss = react_err + hold_err
+    logs = _logs(react_loss=loss, react_err=react_err, react_base=base, hold_shift=hold_err)
     return loss, logs
 
 

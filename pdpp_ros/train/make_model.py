@@ -91,6 +91,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cf-react-weight", type=float, default=2.0, help="weight of pairs where an agent reacts")
     p.add_argument("--cf-same-token-weight", type=float, default=0.0, help="weight of pairs with k_cf = k*")
     p.add_argument(
+        "--cf-paired-modes",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="a pair's agents train the marginal that won under k_fac (Stage2LossConfig.cf_paired_modes)",
+    )
+    p.add_argument(
+        "--cf-reaction-weight",
+        type=float,
+        default=1.0,
+        help="λ_react: the reaction loss on those paired marginals (0: off)",
+    )
+    p.add_argument(
         "--candidates",
         choices=("beam", "diverse"),
         default="diverse",
@@ -218,6 +230,8 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.stage2.cf_weight = args.cf_weight
     cfg.stage2.cf_react_weight = args.cf_react_weight
     cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
+    cfg.stage2.cf_paired_modes = args.cf_paired_modes
+    cfg.stage2.cf_reaction_weight = args.cf_reaction_weight
     return cfg
 
 

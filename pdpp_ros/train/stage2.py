@@ -28,7 +28,13 @@ from pdpp_ros.model.predictor import JointPrediction
 from pdpp_ros.model.tokenizer import IntentTokens
 from pdpp_ros.schema import SceneBatch
 from pdpp_ros.train.loop import Trainer
-from pdpp_ros.train.losses import constant_velocity, displacement, stage2_supervised_loss
+from pdpp_ros.train.losses import (
+    best_modes,
+    constant_velocity,
+    displacement,
+    reaction_loss,
+    stage2_supervised_loss,
+)
 
 
 @dataclass
@@ -170,11 +176,31 @@ class Stage2Trainer(Trainer):
         pred = select_intents(full, slice(0, 1))
         loss, logs = stage2_supervised_loss(pred, batch.future, batch.future_mask, cfg)
         if bool((weight > 0).any()):
+            pred_cf = select_intents(full, slice(1, None))
+            paired = cfg.cf_paired_modes or cfg.cf_reaction_weight > 0
+            fac_modes = best_modes(pred, batch.future, batch.future_mask)[:, 0] if paired else None
+            cf_modes = None
+            if cfg.cf_paired_modes:
+                cf_modes = fac_modes[:, None].expand(-1, k_cf.shape[1], -1)
             cf_loss, cf_logs = stage2_supervised_loss(
-                select_intents(full, slice(1, None)), batch.cf_future, batch.cf_future_mask, cfg, weight
+                pred_cf, batch.cf_future, batch.cf_future_mask, cfg, weight, cf_modes
             )
             loss = loss + cfg.cf_weight * cf_loss
             logs.update({f"cf_{k}": v for k, v in cf_logs.items()})
+            if cfg.cf_reaction_weight > 0:
+                r_loss, r_logs = reaction_loss(
+                    pred,
+                    pred_cf,
+                    fac_modes,
+                    batch.future,
+                    batch.future_mask,
+                    batch.cf_future,
+                    batch.cf_future_mask,
+                    weight,
+                    cfg.cf_react_m,
+                )
+                loss = loss + cfg.cf_reaction_weight * r_loss
+                logs.update(r_logs)
         logs["cf_pairs"] = float((weight > 0).sum())
         logs["cf_reacting"] = float((react & (weight > 0)).sum())
         return Stage2Step(
