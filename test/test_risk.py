@@ -355,7 +355,6 @@ def test_replay_bags_carry_the_risk_of_every_prediction(tmp_path, tiny_model_pat
     intentions message, the risk equal to a fresh computation from the prediction)."""
     from node_support import sim_stream
 
-    from pdpp_ros.evaluate.risk import prediction_risk
     from pdpp_ros.ros import bags, convert, outputs
     from pdpp_ros.ros.replay import replay
 
@@ -375,6 +374,18 @@ def test_replay_bags_carry_the_risk_of_every_prediction(tmp_path, tiny_model_pat
         np.testing.assert_array_equal(rows["intention"], intents["intention"])
         for name in ("x", "y", "prob"):
             np.testing.assert_array_equal(rows[name], intents[name])
-        fresh = prediction_risk(pred, world_map.hard).rows()
+        # recomputed from the published scenes, the headings derived again (not the kept ones)
+        fresh = intention_risk(
+            pred.scenes,
+            pred.scene_prob,
+            pred.agent_state[:, :3],
+            pred.agent_class,
+            pred.agent_size,
+            world_map.hard,
+            dt=pred.dt,
+            intent_xy=pred.intent_xy,
+            intent_prob=pred.intent_prob,
+        ).rows()
+        assert pred.kinematic_yaw is not None  # the pipeline kept them for the risk
         for name in ("conflict_prob", "min_clearance_m", "first_conflict_t"):
             np.testing.assert_allclose(rows[name], fresh[name], rtol=1e-6, atol=1e-5, equal_nan=True)

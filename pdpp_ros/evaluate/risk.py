@@ -372,13 +372,16 @@ def intention_risk(
     intent_xy: np.ndarray | None = None,
     intent_prob: np.ndarray | None = None,
     config: RiskConfig | None = None,
+    headings: np.ndarray | None = None,
 ) -> IntentionRisk:
     """The risk of every intention of one prediction (agent 0 is the ego).
 
     scenes (I, S, N, T, 2), scene_prob (I, S), current (N, 3) [x, y, yaw] (the pose the
     headings start from), agent_class (N,), agent_size (N, 2), ``hard`` the hard polylines or
     their :func:`hard_segments`, ``dt`` the step (s). ``intent_xy`` (I, 2) defaults to the ego's
-    last step in the most likely scene; ``intent_prob`` (I,) to NaN (queries).
+    last step in the most likely scene; ``intent_prob`` (I,) to NaN (queries). ``headings``
+    (I, S, N, T): the scenes' headings by the metrics' rule when the caller has them already
+    (computed from ``current`` with ``config.metrics.kappa_max``); computed here otherwise.
     """
     config = config or RiskConfig()
     scenes = np.asarray(scenes, np.float64)
@@ -395,10 +398,11 @@ def intention_risk(
     segments = hard if isinstance(hard, Segments) else hard_segments(hard)
 
     # Headings exactly as the metrics take them: from the motion, starting at the current pose.
-    cur4 = np.concatenate([current[:, :2], np.cos(current[:, 2:3]), np.sin(current[:, 2:3])], -1)
-    flat = scenes.reshape(1, n_int * n_scene, n_agent, n_step, 2)
-    headings = predicted_headings(flat, cur4[None], config.metrics.kappa_max)
-    headings = headings.reshape(n_int, n_scene, n_agent, n_step)
+    if headings is None:
+        cur4 = np.concatenate([current[:, :2], np.cos(current[:, 2:3]), np.sin(current[:, 2:3])], -1)
+        flat = scenes.reshape(1, n_int * n_scene, n_agent, n_step, 2)
+        headings = predicted_headings(flat, cur4[None], config.metrics.kappa_max)
+    headings = np.asarray(headings, np.float64).reshape(n_int, n_scene, n_agent, n_step)
     mask = np.ones((1, n_agent), bool)
     _, ped, hl, hw, _ = agent_shapes(agent_class[None], agent_size[None], mask, config.metrics)
     ped, hl, hw = ped[0], hl[0], hw[0]
@@ -436,9 +440,14 @@ def prediction_risk(
     """:func:`intention_risk` of a world-frame prediction (``pdpp_ros.ros.pipeline.Prediction``:
     ``scenes``, ``scene_prob``, ``intent_xy``, ``intent_prob``, ``dt`` and the agents'
     ``agent_class``, ``agent_size``, ``agent_state`` [x, y, yaw, ...] at its stamp), with
-    ``hard`` the world's hard polylines or their :func:`hard_segments`."""
+    ``hard`` the world's hard polylines or their :func:`hard_segments`. The prediction's
+    ``kinematic_yaw`` (the same rule, kept by the pipeline) saves computing the headings again
+    when it was made with this config's ``kappa_max``."""
     if pred.agent_state is None or pred.agent_class is None or pred.agent_size is None:
         raise ValueError("risk: the prediction carries no agent classes, sizes and states")
+    config = config or RiskConfig()
+    kept = getattr(pred, "kinematic_yaw", None)
+    same_rule = getattr(pred, "kinematic_kappa", None) == config.metrics.kappa_max
     return intention_risk(
         pred.scenes,
         pred.scene_prob,
@@ -450,4 +459,5 @@ def prediction_risk(
         intent_xy=pred.intent_xy,
         intent_prob=pred.intent_prob,
         config=config,
+        headings=kept if same_rule else None,
     )

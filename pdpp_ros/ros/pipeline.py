@@ -172,6 +172,10 @@ class Prediction:
     agent_size: np.ndarray | None = None
     agent_state: np.ndarray | None = None
     risk: IntentionRisk | None = None
+    # The vehicles' heading rule for every agent (pedestrians too, as the metrics and the risk
+    # take it; ``yaw`` lets pedestrians face their motion) and its kappa_max: the risk reuses it.
+    kinematic_yaw: np.ndarray | None = None
+    kinematic_kappa: float | None = None
 
     @property
     def num_agents(self) -> int:
@@ -428,7 +432,8 @@ class Pipeline:
         cur_yaw = np.arctan2(sample.past[:, -1, 3], sample.past[:, -1, 2]) + origin[2]  # (N,)
         # Vehicles turn only as far as they drive (CONTRACT.md v1.1, the metrics' rule);
         # pedestrians may turn on the spot, so they face their motion.
-        yaw = geometry.kinematic_headings(scenes, cur_xy, cur_yaw)
+        kinematic = geometry.kinematic_headings(scenes, cur_xy, cur_yaw)
+        yaw = kinematic.copy()
         walking = sample.agent_class[:n] == int(AgentClass.PEDESTRIAN)
         if walking.any():
             ext = np.concatenate(
@@ -456,6 +461,8 @@ class Pipeline:
             agent_class=np.asarray(sample.agent_class).copy(),
             agent_size=np.asarray(sample.agent_size, np.float64).copy(),
             agent_state=state,
+            kinematic_yaw=kinematic,
+            kinematic_kappa=geometry.KAPPA_MAX,
         )
         return self.add_risk(pred, snap) if risk else pred
 
