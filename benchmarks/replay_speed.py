@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                 pipeline = Pipeline(models[b], config)
                 run = replay.run_offline(inp, pipeline, progress=False, world_frame="map")
                 t0 = time.perf_counter()
-                scored = replay_score.scorable(run.pairs, gt, pipeline.data_config, pipeline.sample)
+                scored = replay_score.scorable(run.pairs, gt, pipeline.data_config, run.sample_of(pipeline))
                 replay_score.summarise(scored, pipeline.data_config)
                 score_s = time.perf_counter() - t0
                 loads.append(os.getloadavg()[0])

@@ -330,3 +330,29 @@ def test_realtime_replay_matches_offline(setup: dict[str, Path], monkeypatch: py
     assert report["meta"]["mode"] == "realtime" and report["cv"]["minADE"] == pytest.approx(0.0, abs=1e-3)
     live_rows = {t.bag_topic for t in outputs.RECORDED if t.available}  # objects: where Autoware's are
     assert set(bags.bag_topics(live_bag)) == live_rows
+
+
+def test_batched_scoring_equals_one_prediction_at_a_time(tmp_path, tiny_model_path) -> None:
+    """summarise scores several predictions per batch (agents padded to the batch's largest
+    scene); every figure equals scoring them one at a time, which the test above ties to
+    pdpp-eval, with groups of uneven size and uneven agent counts."""
+    from node_support import sim_stream
+
+    world_map, frames = sim_stream(seconds=9.0, rate_hz=10.0, seed=5)
+    inp = bags.read_input_bag(bags.write_input_bag(tmp_path / "in", frames, world_map))
+    pipeline = Pipeline.load(tiny_model_path, PipelineConfig(ego_id=inp.ego_id))
+    run = replay.run_offline(inp, pipeline, progress=False)
+    scored = replay_score.scorable(
+        run.pairs, replay_score.GroundTruth.from_input_bag(inp), pipeline.data_config, run.sample_of(pipeline)
+    )
+    counts = {s.sample.num_agents for s in scored}
+    assert len(scored) >= 7 and len(scored) % 5 != 0 and len(counts) > 1, (len(scored), counts)
+    one = replay_score.summarise(scored, pipeline.data_config, batch_size=1)
+    batched = replay_score.summarise(scored, pipeline.data_config, batch_size=5)
+    for block in replay_score.BLOCKS:
+        assert batched[block]["samples"] == one[block]["samples"] == len(scored)
+        for name in replay_score.REPORT_KEYS:
+            assert batched[block][name] == pytest.approx(one[block][name], abs=1e-9, nan_ok=True), (
+                block,
+                name,
+            )

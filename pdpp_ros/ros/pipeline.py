@@ -398,16 +398,21 @@ class Pipeline:
         return build_sample(snap.tracks, 0, world_map, data, source="live", time=snap.stamp)
 
     def predict_snapshot(
-        self, snap: Snapshot, endpoints_world: np.ndarray | None = None, risk: bool = True
+        self,
+        snap: Snapshot,
+        endpoints_world: np.ndarray | None = None,
+        risk: bool = True,
+        sample: Sample | None = None,
     ) -> Prediction:
         """Run the model on a snapshot (raises ``RuntimeError`` when no model is loaded); with
         ``risk=False`` ``pred.risk`` stays ``None`` until :meth:`add_risk` (the node publishes
-        the what-if first and the risk after it)."""
+        the what-if first and the risk after it). ``sample``: :meth:`sample` of ``snap`` when
+        the caller built it already (the offline replay keeps it for scoring)."""
         model = self.model
         if model is None:
             raise RuntimeError("no model loaded")
         cfg = self.config
-        sample = self.sample(snap)
+        sample = self.sample(snap) if sample is None else sample
         intents = None
         if endpoints_world is not None:
             local = geometry.to_local(np.asarray(endpoints_world, np.float64).reshape(-1, 2), sample.origin)

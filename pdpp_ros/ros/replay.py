@@ -40,7 +40,7 @@ import math
 import shutil
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,7 +59,7 @@ from pdpp_ros.ros.replay_score import (
     scorable,
     summarise,
 )
-from pdpp_ros.schema import DataConfig
+from pdpp_ros.schema import DataConfig, Sample
 
 OUTPUT_TOPICS = outputs.OUTPUT_TOPICS  # bag topic -> message type of the output bag
 NODE_NAME = "pdpp_predictor"
@@ -76,6 +76,11 @@ class OfflineRun:
     model_s: float = 0.0  # inside PDPP.predict
     events: int = 0
     messages: list[tuple[str, float, Any]] = field(default_factory=list)  # output-bag messages
+    samples: dict[int, Sample] = field(default_factory=dict)  # what the model saw, by id(snapshot)
+
+    def sample_of(self, pipeline: Pipeline) -> Callable[[Snapshot], Sample]:
+        """A sampler for scoring that hands back the loop's own samples (built once)."""
+        return lambda snap: self.samples.pop(id(snap), None) or pipeline.sample(snap)
 
 
 def output_messages(
@@ -114,7 +119,9 @@ def run_offline(
         else:
             snap = pipeline.on_ego(event.stamp, event.ego)
             if snap is not None:
-                pred = pipeline.predict_snapshot(snap)
+                sample = pipeline.sample(snap)
+                pred = pipeline.predict_snapshot(snap, sample=sample)
+                run.samples[id(snap)] = sample
                 run.model_s += pred.model_ms * 1e-3
                 run.pairs.append((snap, pred))
                 if world_frame is not None:
@@ -222,6 +229,7 @@ def replay(
         live = run_live(bag, node_name, rate, wait_s, drain_s, progress)
         preds = live_predictions(live, data.dt)
         snaps, sampler_pipeline = snapshots_at(inp, config, [p.stamp for p in preds])
+        sampler = sampler_pipeline.sample
         pairs = []
         for p in preds:
             snap = snaps.get(round(p.stamp * 1e9))
@@ -238,16 +246,16 @@ def replay(
         except Exception as exc:  # CheckpointError and friends, with the file named
             raise ReplayError(f"cannot load the model {model}: {exc}") from exc
         data = pipeline.data_config
-        sampler_pipeline = pipeline
         run = run_offline(
             inp, pipeline, progress, world_frame=world_frame, model_name=str(model), markers=markers
         )
         pairs, run_s, model_s, messages = run.pairs, run.wall_s, run.model_s, run.messages
+        sampler = run.sample_of(pipeline)
     if not pairs:
         raise ReplayError(f"{bag}: no prediction was made (is the ego history long enough?)")
 
     t_score = time.perf_counter()
-    scored = scorable(pairs, gt, data, sampler_pipeline.sample)
+    scored = scorable(pairs, gt, data, sampler)
     summary = summarise(scored, data)
     score_s = time.perf_counter() - t_score
     n = len(pairs)

@@ -140,13 +140,33 @@ def local_whatif(pred: Prediction, origin: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
-def summarise(scored: Iterable[Scored], data: DataConfig) -> dict[str, dict[str, float]]:
+def stacked_whatif(group: Sequence[Scored], num_agents: int) -> dict[str, np.ndarray]:
+    """:func:`local_whatif` of several predictions as one batch, agents zero-padded to
+    ``num_agents`` (the scorer masks them out by the batch's ``agent_mask``)."""
+    parts = [local_whatif(s.pred, s.sample.origin) for s in group]
+    first = parts[0]["scenes"].shape
+    scenes = np.zeros((len(parts), *first[1:3], num_agents, *first[4:]))
+    for row, part in enumerate(parts):
+        scenes[row, :, :, : part["scenes"].shape[3]] = part["scenes"][0]
+    out = {k: np.concatenate([part[k] for part in parts]) for k in ("intent_xy", "intent_prob", "scene_prob")}
+    out["scenes"] = scenes
+    return out
+
+
+def summarise(
+    scored: Iterable[Scored], data: DataConfig, batch_size: int = 64
+) -> dict[str, dict[str, float]]:
     """``{block: {metric: mean, samples: n}}``: the eval scorer's ``pdpp`` rows under the ``gt``
-    and ``top1`` intentions, and its ``cv`` row."""
+    and ``top1`` intentions, and its ``cv`` row. Scored ``batch_size`` predictions at a time
+    (every metric is per sample, so the batching changes no figure; it saves numpy's per-call
+    cost, most of the scoring time one at a time)."""
     scorer = FactualScorer(("gt", "top1"), data.future_steps, data.dt)
-    for s in scored:
-        batch = collate([s.sample])
-        scorer.add(local_whatif(s.pred, s.sample.origin), batch_arrays(batch), batch.ego_endpoint().numpy())
+    items = list(scored)
+    for start in range(0, len(items), batch_size):
+        group = items[start : start + batch_size]
+        batch = collate([s.sample for s in group])
+        whatif = stacked_whatif(group, batch.agent_mask.shape[1])
+        scorer.add(whatif, batch_arrays(batch), batch.ego_endpoint().numpy())
     rows = scorer.rows()
     blocks = {"gt": rows["gt"]["pdpp"], "top1": rows["top1"]["pdpp"], "cv": rows["gt"]["cv"]}
     out = {}
