@@ -11,14 +11,17 @@ from pdpp_ros.model.pdpp import PDPP
 from pdpp_ros.schema import AgentTracks, DataConfig, MapPolylines, Sample, build_sample
 
 
-def tiny_model(seed: int = 0) -> PDPP:
-    """A PDPP small enough to run a forward pass in milliseconds (random weights)."""
+def tiny_model(seed: int = 0, **predictor: object) -> PDPP:
+    """A PDPP small enough to run a forward pass in milliseconds (random weights);
+    ``predictor``: other PredictorConfig values (e.g. ``shared_candidates=True``)."""
     torch.manual_seed(seed)
     return PDPP.from_config(
         ModelConfig(
             encoder=EncoderConfig(hidden=16, agent_layers=1, map_layers=1, heads=2),
             tokenizer=TokenizerConfig(mode_embed_dim=8, hidden=16),
-            predictor=PredictorConfig(token_dim=16, hidden=16, mode_feature_dim=8, selector_hidden=16),
+            predictor=PredictorConfig(
+                token_dim=16, hidden=16, mode_feature_dim=8, selector_hidden=16, **predictor
+            ),
         )
     )
 

@@ -107,17 +107,24 @@ def test_a_cf_supervised_step_trains_every_pair_under_its_k_cf(cf_data, stage1):
     )
 
 
-def test_cf_supervision_learns_the_reactions_factual_training_cannot(cf_data, stage1, tmp_path):
-    """Same data, same Stage 1, same seed and steps: only the counterfactual weight differs.
+def test_cf_supervision_learns_the_reactions_factual_training_cannot(
+    cf_data, stage1, tmp_path, one_torch_thread
+):
+    """Same data, same Stage 1, same seed and steps: only the counterfactual terms differ (the
+    counterfactual weight, with make_model's paired modes, reaction loss and shared candidates).
     On the training pairs the CF-supervised model's predicted reactions are closer to the true
-    ones (RE_ratio) and its scenes under k_cf are closer to the counterfactual futures of
-    reacting pairs."""
+    ones (RE_ratio, cosine) and its scenes under k_cf are closer to the counterfactual futures
+    of reacting pairs than its scenes under k_fac."""
     results = {}
     for name, weight in (("factual", 0.0), ("cfs", 1.0)):
         cfg = _config(30)
         cfg.stage2.cf_weight = weight
         cfg.stage2.cf_react_weight = 5.0
         model = load_stage1_into(str(stage1))
+        if weight > 0:  # make_model's what-if objective: paired modes, reaction loss, shared candidates
+            cfg.stage2.cf_paired_modes = True
+            cfg.stage2.cf_reaction_weight = 2.0
+            model.config.predictor.shared_candidates = True
         cfg.model = model.config
         torch.manual_seed(0)
         Stage2Trainer(model, cfg, cf_data, tmp_path / f"{name}.pt", show_progress=False).fit()
@@ -129,11 +136,11 @@ def test_cf_supervision_learns_the_reactions_factual_training_cannot(cf_data, st
     assert fac["pairs"] == cfs["pairs"] > 0 and cfs["reacting_agent_share"] > 0
     print("factual", fac, "\ncfs", cfs)
     # The predicted reaction is closer to the true one (reaction error relative to predicting
-    # none; the cosine is not asserted: with 3-4 % reacting agents, and a factual model whose
-    # predicted reactions are near zero vectors, it is too noisy at this size) ...
-    assert cfs["RE_ratio"] < fac["RE_ratio"], (fac["RE_ratio"], cfs["RE_ratio"])
-    # ... and the scenes under k_cf are closer to the counterfactual futures of reacting pairs.
-    assert cfs["cf_minADE_kcf_reacting"] < fac["cf_minADE_kcf_reacting"], (
-        fac["cf_minADE_kcf_reacting"],
-        cfs["cf_minADE_kcf_reacting"],
-    )
+    # none; with CF supervision alone, per-intention candidates and free modes, it stayed at the
+    # factual model's ~1.0 here, its top scenes switching modes between tokens: SS 0.16 m; the
+    # seeds 0-2 of this objective gave 0.61, 0.59, 0.91) and points the right way ...
+    assert cfs["RE_ratio"] < 0.95 * fac["RE_ratio"], (fac["RE_ratio"], cfs["RE_ratio"])
+    assert cfs["cos"] > fac["cos"] + 0.1, (fac["cos"], cfs["cos"])
+    # ... and the counterfactual token predicts the counterfactual futures of reacting pairs
+    # better than the factual token does (the factual model: no better than its factual token).
+    assert cfs["cf_minADE_kcf_reacting"] < cfs["cf_minADE_kfac_reacting"], cfs

@@ -74,6 +74,13 @@ class PredictorConfig:
     candidates: str = "beam"
     diverse_margin: float = 1.5  # nats: switch when the alternative is >= exp(-1.5) = 0.22 x as likely
     diverse_min_m: float = 1.0  # an alternative mode must end this far from the agent's used ones
+    # shared_candidates: the K_scene mode combinations are built once per sample, from the
+    # marginal log-probabilities averaged over the intentions, and every intention scores the
+    # same combinations (its own trajectories, its own selector probabilities). With paired-mode
+    # training (Stage2LossConfig.cf_paired_modes) a mode index is one behaviour of the agent under
+    # every token, so the what-if difference between two intentions is the token's effect on
+    # that behaviour, not a switch between behaviours (False: one beam search per intention).
+    shared_candidates: bool = False
 
     def __post_init__(self) -> None:
         if self.candidates not in ("beam", "diverse"):

@@ -268,17 +268,31 @@ class ConditionalJointPredictor(nn.Module):
         mode_features = out[..., 2 * t + 1 :]
 
         # Joint candidates: beam search over the top-R marginals of each agent (no gradient).
-        log_probs = marginal_logits.detach().log_softmax(-1).reshape(b * i, n, m)
-        flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
+        all_lp = marginal_logits.detach().log_softmax(-1)  # (B, I, N, M)
+        ends = marginals.detach()[..., -1, :]  # (B, I, N, M, 2)
+        rows = 1 if cfg.shared_candidates else i  # candidate sets per sample
+        if cfg.shared_candidates:
+            all_lp, ends = all_lp.mean(1, keepdim=True), ends.mean(1, keepdim=True)
+        log_probs = all_lp.reshape(b * rows, n, m)
+        flat_mask = mask[:, None].expand(b, rows, n).reshape(b * rows, n)
         modes, beam_scores = beam_search(log_probs, flat_mask, cfg.beam_top_r, cfg.num_scenes)
         if cfg.candidates == "diverse":
-            ends = marginals.detach()[..., -1, :].reshape(b * i, n, m, 2)
             modes, beam_scores = diverse_candidates(
-                log_probs, ends, flat_mask, modes, beam_scores, cfg.diverse_margin, cfg.diverse_min_m
+                log_probs,
+                ends.reshape(b * rows, n, m, 2),
+                flat_mask,
+                modes,
+                beam_scores,
+                cfg.diverse_margin,
+                cfg.diverse_min_m,
             )
         sc = cfg.num_scenes
-        modes = modes.reshape(b, i, sc, n)
-        beam_scores = beam_scores.reshape(b, i, sc)
+        modes = modes.reshape(b, rows, sc, n).expand(b, i, sc, n)
+        beam_scores = beam_scores.reshape(b, rows, sc).expand(b, i, sc)
+        if cfg.shared_candidates:  # each intention's own log-probability of the shared combinations
+            lp_of = marginal_logits.detach().log_softmax(-1).gather(3, modes.transpose(2, 3))  # (B, I, N, S)
+            summed_lp = (lp_of * mask[:, None, :, None]).sum(2)
+            beam_scores = torch.where(torch.isfinite(beam_scores), summed_lp, beam_scores)
 
         # Gather each candidate's chosen features and trajectories.
         feat_idx = modes[..., None, None].expand(b, i, sc, n, 1, f)

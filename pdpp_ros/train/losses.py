@@ -80,6 +80,7 @@ def stage2_supervised_loss(
     cfg: Stage2LossConfig,
     pair_weight: Tensor | None = None,
     modes: Tensor | None = None,
+    scene_target: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """L_SUP on a prediction for I intentions.
 
@@ -89,7 +90,9 @@ def stage2_supervised_loss(
     (B, I, N, T) likewise. pair_weight (B, I): a weight per (sample, intention) (default 1;
     0 leaves a pair out). modes (B, I, N): the marginal each agent's WTA terms train, where
     >= 0 (paired counterfactual supervision gives the factual winner); elsewhere the mode with
-    the lowest ADE. Returns ``lambda_raw * L_SUP`` and its parts.
+    the lowest ADE. scene_target (B, I): the candidate the selector's cross-entropy trains
+    towards, where >= 0 (else the one with the lowest joint ADE). Returns ``lambda_raw * L_SUP``
+    and its parts.
     """
     b, i, n, m, t, _ = pred.marginals.shape
     if future.dim() == 4:
@@ -122,6 +125,8 @@ def stage2_supervised_loss(
     joint_fde = (fde_s * av).sum(-1) / av.sum(-1).clamp(min=1.0)
     valid_scene = torch.isfinite(pred.scene_logits)
     target = joint_ade.masked_fill(~valid_scene, float("inf")).argmin(-1)  # (B, I)
+    if scene_target is not None:
+        target = torch.where(scene_target >= 0, scene_target, target)
     sv = agent_valid.any(-1)  # (B, I)
     sel_all = F.cross_entropy(
         pred.scene_logits.reshape(-1, pred.scene_logits.shape[-1]), target.reshape(-1), reduction="none"
@@ -144,6 +149,18 @@ def best_modes(pred: JointPrediction, future: Tensor, future_mask: Tensor) -> Te
     ade_m, _ = displacement(pred.marginals, gt, fmask[:, None, :, None])  # (B, I, N, M)
     best = ade_m.argmin(dim=-1)
     return torch.where(fmask.any(-1)[:, None], best, torch.full_like(best, -1))
+
+
+def best_scenes(pred: JointPrediction, future: Tensor, future_mask: Tensor) -> Tensor:
+    """(B, I) the candidate with the lowest joint ADE (over agents with a future) against
+    future (B, N, T, >=2) / mask (B, N, T); -1 where no agent has one."""
+    fmask = future_mask & pred.agent_mask[..., None]
+    gt = future[..., :2].float()[:, None, None]
+    ade_s, _ = displacement(pred.scenes, gt, fmask[:, None, None])  # (B, I, S, N)
+    av = fmask.any(-1)[:, None, None].to(ade_s.dtype)
+    joint = (ade_s * av).sum(-1) / av.sum(-1).clamp(min=1.0)
+    best = joint.masked_fill(~torch.isfinite(pred.scene_logits), float("inf")).argmin(-1)
+    return torch.where(fmask.any(-1).any(-1)[:, None], best, torch.full_like(best, -1))
 
 
 def reaction_loss(

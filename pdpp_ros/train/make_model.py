@@ -109,6 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="how the K_scene joint candidates are built (PredictorConfig.candidates)",
     )
     p.add_argument(
+        "--shared-candidates",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="one set of joint candidates for every intention (PredictorConfig.shared_candidates)",
+    )
+    p.add_argument(
         "--target-scenes",
         type=int,
         default=2,
@@ -227,6 +233,7 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.seed = args.seed
     cfg.max_val_samples = args.max_val_samples
     cfg.model.predictor.candidates = args.candidates
+    cfg.model.predictor.shared_candidates = args.shared_candidates
     cfg.stage2.cf_weight = args.cf_weight
     cfg.stage2.cf_react_weight = args.cf_react_weight
     cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
@@ -327,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg2 = _train_config(args, args.epochs2)
     model = load_stage1_into(str(stage1))
     model.config.predictor.candidates = args.candidates
+    model.config.predictor.shared_candidates = args.shared_candidates
     cfg2.model = model.config
     if args.ckd:  # the teacher's refinement; a supervised Stage 2 gets the denoiser at shipping
         model.attach_denoiser(denoiser, denoiser.config_dict())

@@ -30,6 +30,7 @@ from pdpp_ros.schema import SceneBatch
 from pdpp_ros.train.loop import Trainer
 from pdpp_ros.train.losses import (
     best_modes,
+    best_scenes,
     constant_velocity,
     displacement,
     reaction_loss,
@@ -179,11 +180,17 @@ class Stage2Trainer(Trainer):
             pred_cf = select_intents(full, slice(1, None))
             paired = cfg.cf_paired_modes or cfg.cf_reaction_weight > 0
             fac_modes = best_modes(pred, batch.future, batch.future_mask)[:, 0] if paired else None
-            cf_modes = None
+            cf_modes = cf_scene = None
             if cfg.cf_paired_modes:
                 cf_modes = fac_modes[:, None].expand(-1, k_cf.shape[1], -1)
+                if model.config.predictor.shared_candidates:
+                    # one candidate set for every intention: the selector under k_cf trains
+                    # towards the combination that fits the factual future under k_fac, so the
+                    # most likely scene switches only where the modes' probabilities do
+                    fac_scene = best_scenes(pred, batch.future, batch.future_mask)[:, 0]
+                    cf_scene = fac_scene[:, None].expand(-1, k_cf.shape[1])
             cf_loss, cf_logs = stage2_supervised_loss(
-                pred_cf, batch.cf_future, batch.cf_future_mask, cfg, weight, cf_modes
+                pred_cf, batch.cf_future, batch.cf_future_mask, cfg, weight, cf_modes, cf_scene
             )
             loss = loss + cfg.cf_weight * cf_loss
             logs.update({f"cf_{k}": v for k, v in cf_logs.items()})
