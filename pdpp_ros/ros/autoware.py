@@ -32,6 +32,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pdpp_ros.ros import fastmsg
+
 if TYPE_CHECKING:
     from pdpp_ros.ros.pipeline import Prediction
 
@@ -193,10 +195,7 @@ def build(data: ObjectsData, stamp: Any, frame_id: str, new: Factory) -> Any:
     xyyaw = np.concatenate([data.paths.reshape(-1, 3), data.state[:, :3]])
     half = xyyaw[:, 2] / 2
     rows = np.column_stack([xyyaw[:, :2], np.sin(half), np.cos(half)]).tolist()
-    poses = [
-        Pose(position=Point(x=x, y=y, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=qz, w=qw))
-        for x, y, qz, qw in rows
-    ]
+    poses = fastmsg.planar_poses(Pose, Point, Quaternion, rows)
     initial = poses[m * n_scene * n_pose :]
     sec, nsec = _sec_nsec(stamp)
     step_ns = int(round(data.dt * 1e9))

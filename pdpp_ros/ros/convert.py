@@ -25,6 +25,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from pdpp_ros.ros import fastmsg
 from pdpp_ros.ros import limits as _limits
 from pdpp_ros.ros.history import EgoState, TrackRows
 from pdpp_ros.schema import MapPolylines
@@ -449,7 +450,7 @@ def prediction_markers(
         line.pose.orientation.w = 1.0
         line.scale.x = float(line_width)
         line.color = colour
-        line.points = [Point(x=px, y=py, z=0.0) for px, py in seg.tolist()]
+        line.points = fastmsg.points(Point, seg.tolist())
         out.markers += [end, line]
         if conflict_prob is not None and np.isfinite(conflict_prob[k]):
             c = float(np.clip(conflict_prob[k], 0.0, 1.0))

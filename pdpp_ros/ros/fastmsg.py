@@ -1,0 +1,66 @@
+"""Many small messages, built fast: points of marker lines and poses of predicted paths.
+
+The generated message classes take keywords and run every field through a property setter
+(about 1 µs per point in rclpy). For classes whose slots are exactly their fields plus
+``_check_fields`` (rosidl_generator_py of Jazzy and later), the objects are made with
+``__new__`` and the slots set directly: about 7x faster, the same message through the
+serializer (``test/test_fastmsg.py``). Values must already be Python floats (``ndarray.tolist()``), as
+the setters would have checked. Any other class falls back to its keyword constructor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from functools import cache
+from typing import Any
+
+
+@cache
+def slots_match(cls: type, fields: tuple[str, ...]) -> bool:
+    """``cls`` has exactly the slots ``_<field>`` of ``fields`` (all of its fields) and
+    ``_check_fields``, so setting them directly makes a complete message."""
+    try:
+        declared = tuple(cls.get_fields_and_field_types())  # type: ignore[attr-defined]
+    except AttributeError:
+        return False
+    want = {"_" + f for f in declared}
+    return set(declared) == set(fields) and set(getattr(cls, "__slots__", ())) == want | {"_check_fields"}
+
+
+def points(cls: type, xy: Iterable[Sequence[float]], z: float = 0.0) -> list[Any]:
+    """``cls`` (geometry_msgs/Point) objects at ``xy`` rows of floats, ``z`` for all."""
+    if not slots_match(cls, ("x", "y", "z")):
+        return [cls(x=x, y=y, z=z) for x, y in xy]
+    new = cls.__new__
+    out = []
+    for x, y in xy:
+        p = new(cls)
+        p._x, p._y, p._z, p._check_fields = x, y, z, False
+        out.append(p)
+    return out
+
+
+def planar_poses(pose: type, point: type, quaternion: type, rows: Iterable[Sequence[float]]) -> list[Any]:
+    """geometry_msgs/Pose objects from rows ``(x, y, qz, qw)`` of floats (z = 0, a rotation
+    about z only)."""
+    fast = (
+        slots_match(pose, ("position", "orientation"))
+        and slots_match(point, ("x", "y", "z"))
+        and slots_match(quaternion, ("x", "y", "z", "w"))
+    )
+    if not fast:
+        return [
+            pose(position=point(x=x, y=y, z=0.0), orientation=quaternion(x=0.0, y=0.0, z=qz, w=qw))
+            for x, y, qz, qw in rows
+        ]
+    new_pose, new_point, new_quat = pose.__new__, point.__new__, quaternion.__new__
+    out = []
+    for x, y, qz, qw in rows:
+        p = new_point(point)
+        p._x, p._y, p._z, p._check_fields = x, y, 0.0, False
+        q = new_quat(quaternion)
+        q._x, q._y, q._z, q._w, q._check_fields = 0.0, 0.0, qz, qw, False
+        o = new_pose(pose)
+        o._position, o._orientation, o._check_fields = p, q, False
+        out.append(o)
+    return out
