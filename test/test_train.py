@@ -163,6 +163,13 @@ def test_cli_trains_resumes_and_reports_bad_input(sim_data, tmp_path, capsys):
     s2 = tmp_path / "cli_s2.pt"
     assert stage2_main([*common, "--out", str(s2), "--epochs", "1", "--tokenizer", str(out)]) == 0
     assert load_model(s2).meta["tokenizer_checkpoint"] == str(out)
+    assert not load_model(s2).config.predictor.shared_candidates  # the paper's default
+    s2_shared = tmp_path / "cli_s2_shared.pt"
+    argv = [*common, "--out", str(s2_shared), "--epochs", "1", "--tokenizer", str(out), "--shared-candidates"]
+    assert stage2_main(argv + ["--cf-paired-modes", "--cf-reaction-weight", "2"]) == 0
+    shared = load_model(s2_shared)
+    assert shared.config.predictor.shared_candidates
+    assert shared.meta["train_config"]["stage2"]["cf_reaction_weight"] == 2.0
 
     capsys.readouterr()
     assert stage1_main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x.pt")]) == 2

@@ -69,6 +69,12 @@ def stage2_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--candidates", choices=("beam", "diverse"), default=None, help="how the joint candidates are built"
     )
+    g.add_argument(
+        "--shared-candidates",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="one set of joint candidates for every intention (PredictorConfig.shared_candidates)",
+    )
     return p
 
 
@@ -119,6 +125,8 @@ def build_stage2_trainer(args: argparse.Namespace):
     model = load_stage1_into(args.tokenizer)
     if args.candidates is not None:
         model.config.predictor.candidates = args.candidates
+    if args.shared_candidates is not None:
+        model.config.predictor.shared_candidates = args.shared_candidates
     cfg.model = model.config
     for name in (
         "cf_weight",
