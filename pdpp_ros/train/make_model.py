@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--cf-reaction-weight",
         type=float,
-        default=1.0,
+        default=2.0,
         help="λ_react: the reaction loss on those paired marginals (0: off)",
     )
     p.add_argument(
