@@ -97,17 +97,21 @@ def test_reaction_loss_is_the_mean_reaction_error_of_reacting_plus_holding_agent
     f = torch.tensor(y_fac, dtype=torch.float32)
     modes = best_modes(p_fac, f, torch.tensor(mask))[:, 0]
     assert modes.tolist()[0][1:3] == [1, 0]
-    loss, logs = reaction_loss(
-        p_fac,
-        p_cf,
-        modes,
-        f,
-        torch.tensor(mask),
-        torch.tensor(y_cf, dtype=torch.float32),
-        torch.tensor(mask[:, None]),
-        torch.ones(1, 1),
-        0.5,
-    )
+
+    def loss_with(pair_weight: torch.Tensor):
+        return reaction_loss(
+            p_fac,
+            p_cf,
+            modes,
+            f,
+            torch.tensor(mask),
+            torch.tensor(y_cf, dtype=torch.float32),
+            torch.tensor(mask[:, None]),
+            pair_weight,
+            0.5,
+        )
+
+    loss, logs = loss_with(torch.ones(1, 1))
     # agent 1: true reaction -t, predicted -0.5 t  ->  error 0.5 t, mean over t = 1..4: 1.25
     # agent 2: true reaction 0, predicted 0.3 m  ->  0.3; baseline |r| of agent 1: mean t = 2.5
     assert math.isclose(logs["react_err"], 1.25, rel_tol=1e-4)
@@ -115,15 +119,5 @@ def test_reaction_loss_is_the_mean_reaction_error_of_reacting_plus_holding_agent
     assert math.isclose(logs["react_base"], 2.5, rel_tol=1e-6)
     assert math.isclose(float(loss), 1.55, rel_tol=1e-3)
     # a pair with weight 0 teaches nothing
-    zero, _ = reaction_loss(
-        p_fac,
-        p_cf,
-        modes,
-        f,
-        torch.tensor(mask),
-        torch.tensor(y_cf, dtype=torch.float32),
-        torch.tensor(mask[:, None]),
-        torch.zeros(1, 1),
-        0.5,
-    )
+    zero, _ = loss_with(torch.zeros(1, 1))
     assert float(zero) == 0.0

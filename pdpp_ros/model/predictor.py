@@ -268,8 +268,8 @@ class ConditionalJointPredictor(nn.Module):
         mode_features = out[..., 2 * t + 1 :]
 
         # Joint candidates: beam search over the top-R marginals of each agent (no gradient).
-        all_lp = marginal_logits.detach().log_softmax(-1)  # (B, I, N, M)
-        ends = marginals.detach()[..., -1, :]  # (B, I, N, M, 2)
+        intent_lp = marginal_logits.detach().log_softmax(-1)  # (B, I, N, M)
+        all_lp, ends = intent_lp, marginals.detach()[..., -1, :]  # ends (B, I, N, M, 2)
         rows = 1 if cfg.shared_candidates else i  # candidate sets per sample
         if cfg.shared_candidates:
             all_lp, ends = all_lp.mean(1, keepdim=True), ends.mean(1, keepdim=True)
@@ -290,7 +290,7 @@ class ConditionalJointPredictor(nn.Module):
         modes = modes.reshape(b, rows, sc, n).expand(b, i, sc, n)
         beam_scores = beam_scores.reshape(b, rows, sc).expand(b, i, sc)
         if cfg.shared_candidates:  # each intention's own log-probability of the shared combinations
-            lp_of = marginal_logits.detach().log_softmax(-1).gather(3, modes.transpose(2, 3))  # (B, I, N, S)
+            lp_of = intent_lp.gather(3, modes.transpose(2, 3))  # (B, I, N, S)
             summed_lp = (lp_of * mask[:, None, :, None]).sum(2)
             beam_scores = torch.where(torch.isfinite(beam_scores), summed_lp, beam_scores)
 
