@@ -93,8 +93,10 @@ def typestore() -> Any:
     return register(get_typestore(Stores.ROS2_JAZZY))
 
 
+@cache
 def live_available() -> bool:
-    """Whether ``autoware_perception_msgs`` is importable (then the node publishes the topic)."""
+    """Whether ``autoware_perception_msgs`` is importable (then the node publishes the topic).
+    Asked once per process: a failed import costs about 1 ms, and the replay asks per prediction."""
     try:
         importlib.import_module("autoware_perception_msgs.msg")
         importlib.import_module("unique_identifier_msgs.msg")
@@ -103,8 +105,9 @@ def live_available() -> bool:
     return True
 
 
+@cache
 def rclpy_factory() -> Factory:
-    """Message classes of rclpy (needs the message packages)."""
+    """Message classes of rclpy (needs the message packages); one lookup cache per process."""
 
     @cache
     def cls(msgtype: str) -> type:
