@@ -53,6 +53,9 @@ def sim_samples() -> list[Sample]:
 def models(tmp: Path) -> list[tuple[str, PDPP]]:
     out = [("tiny", tiny_model(0)), ("node_tiny", load_model(save_tiny_model(tmp / "t.pt", seed=1)))]
     out.append(("tiny_shared", tiny_model(3, shared_candidates=True, candidates="diverse")))
+    out.append(
+        ("tiny_conflict", tiny_model(4, shared_candidates=True, token_gate=True, conflict_features=True))
+    )
     if default_model_path().exists():
         out.append(("shipped", load_model(default_model_path())))
     return out

@@ -146,3 +146,34 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path}: state_dict is not a dict")
     payload["path"] = str(path)
     return payload
+
+
+def load_widened(module: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
+    """Load ``state`` into ``module`` where some 2-D weights of ``module`` have more input columns.
+
+    A widened weight gets the old columns first and zeros in the new ones, so the module computes
+    exactly what the old one did until training moves the new inputs' weights (how a model gains
+    inputs appended at the end, e.g. ``PredictorConfig.conflict_features``, from a trained one).
+    Every other tensor must match in shape and name. Returns the widened keys.
+    """
+    own = module.state_dict()
+    if set(own) != set(state):
+        missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        raise ValueError(f"state does not fit the module: missing {missing}, unexpected {extra}")
+    widened = []
+    merged = {}
+    for key, new in own.items():
+        old = state[key]
+        if old.shape == new.shape:
+            merged[key] = old
+        elif (
+            old.dim() == 2 and new.dim() == 2 and old.shape[0] == new.shape[0] and old.shape[1] < new.shape[1]
+        ):
+            grown = torch.zeros_like(new)
+            grown[:, : old.shape[1]] = old
+            merged[key] = grown
+            widened.append(key)
+        else:
+            raise ValueError(f"{key}: cannot widen {tuple(old.shape)} to {tuple(new.shape)}")
+    module.load_state_dict(merged)
+    return widened

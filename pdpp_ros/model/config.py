@@ -81,6 +81,13 @@ class PredictorConfig:
     # every token, so the what-if difference between two intentions is the token's effect on
     # that behaviour, not a switch between behaviours (False: one beam search per intention).
     shared_candidates: bool = False
+    # conflict_features: four more inputs of each agent's conditioned feature and token gate,
+    # how the ego's path to the token meets the agent's constant-velocity path over the horizon
+    # (closest same-time gap and its time, closest path gap and who gets there first; see
+    # predictor.conflict_features). Whether an agent yields depends on that timing, which the
+    # endpoint geometry alone does not give (False: the paper's inputs, checkpoints before it).
+    conflict_features: bool = False
+    conflict_length_m: float = 4.0  # gaps enter as exp(-gap / length)
 
     def __post_init__(self) -> None:
         if self.candidates not in ("beam", "diverse"):

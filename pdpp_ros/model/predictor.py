@@ -65,6 +65,45 @@ def segment_distance(points: Tensor, seg_a: Tensor, seg_b: Tensor) -> Tensor:
     return (points - closest).norm(dim=-1)
 
 
+CONFLICT_FEATURES = 4
+
+
+def conflict_features(
+    pos: Tensor, vel: Tensor, intents: Tensor, steps: int, dt: float, length_m: float
+) -> Tensor:
+    """How the ego's path to each token meets each agent's constant-velocity path.
+
+    pos, vel (B, N, 2) ego-frame positions and velocities (agent 0 is the ego), intents (B, I, 2)
+    the tokens' 4 s endpoints. The ego is taken to move uniformly along the straight line to the
+    token, the agent at its current velocity, both at the ``steps + 1`` times 0, dt, ... The
+    result (B, I, N, 4) is: exp(-gap/length) of the closest same-time gap and that time as a
+    fraction of the horizon (would they meet if nobody reacts, and when); exp(-gap/length) of
+    the closest gap between the two paths at any times, and (t_ego - t_agent) / horizon at it
+    (do the paths cross, and who gets there first). No gradient: inputs are geometry only.
+    """
+    pos, vel, intents = pos.detach(), vel.detach(), intents.detach()
+    n_t = steps + 1
+    frac = torch.arange(n_t, device=pos.device, dtype=pos.dtype) / steps  # (T+1,)
+    ego0 = pos[:, 0]  # (B, 2)
+    ego = ego0[:, None, None] + (intents - ego0[:, None])[:, :, None] * frac[:, None]  # (B, I, T+1, 2)
+    agent = pos[:, :, None] + vel[:, :, None] * (frac * steps * dt)[:, None]  # (B, N, T+1, 2)
+    same = (ego[:, :, None] - agent[:, None]).norm(dim=-1)  # (B, I, N, T+1)
+    gap_same, t_same = same.min(-1)
+    cross = (ego[:, :, None, :, None] - agent[:, None, :, None]).norm(dim=-1)  # (B, I, N, T+1, T+1)
+    gap_path, flat = cross.flatten(-2).min(-1)
+    t_ego = torch.div(flat, n_t, rounding_mode="floor")
+    t_agent = flat - t_ego * n_t
+    return torch.stack(
+        [
+            torch.exp(-gap_same / length_m),
+            t_same.to(pos.dtype) / steps,
+            torch.exp(-gap_path / length_m),
+            (t_ego - t_agent).to(pos.dtype) / steps,
+        ],
+        -1,
+    )
+
+
 def diverse_candidates(
     log_probs: Tensor,
     endpoints: Tensor,
@@ -171,12 +210,14 @@ class ConditionalJointPredictor(nn.Module):
         nn.init.zeros_(self.film.weight)  # FiLM starts as the identity
         nn.init.zeros_(self.film.bias)
         self.gate = ExposureGate(cfg, ctx_dim)
-        # +5: token relative to the agent (its own frame), d_line, d_end and e_i
-        self.project = mlp([ctx_dim + 5, cfg.hidden, cfg.hidden], final_activation=True)
+        # +5: token relative to the agent (its own frame), d_line, d_end and e_i (+4 conflict
+        # features, appended last so a model without them widens with zero columns)
+        geo_dim = 5 + (CONFLICT_FEATURES if cfg.conflict_features else 0)
+        self.project = mlp([ctx_dim + geo_dim, cfg.hidden, cfg.hidden], final_activation=True)
         if cfg.token_gate:  # token-free feature x0 and the gate g of the token's residual
             self.project_free = mlp([ctx_dim, cfg.hidden, cfg.hidden], final_activation=True)
             self.token_gate = nn.Sequential(
-                nn.Linear(cfg.hidden + 5, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 1)
+                nn.Linear(cfg.hidden + geo_dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 1)
             )
             nn.init.constant_(self.token_gate[-1].bias, cfg.token_gate_bias)
         else:
@@ -240,13 +281,20 @@ class ConditionalJointPredictor(nn.Module):
             ],
             dim=-1,
         )
-        x = self.project(torch.cat([u, geo, exposure[..., None]], dim=-1))  # (B, I, N, H)
+        geo_parts = [geo, exposure[..., None]]
+        if cfg.conflict_features:
+            geo_parts.append(
+                conflict_features(
+                    pos, ctx.agent_vel, intents, self.future_steps, self.dt, cfg.conflict_length_m
+                )
+            )
+        geo_e = torch.cat(geo_parts, dim=-1)
+        x = self.project(torch.cat([u, geo_e], dim=-1))  # (B, I, N, H)
         x = self._interact(x, mask)
         if self.token_gate is not None:
             # x = x0 + g (x_k - x0): the token-free feature x0 (its own pass through the same
             # interaction layer) plus the gated change the token makes, per agent; the ego's g is 1.
             x0 = self._interact(self.project_free(h), mask)  # (B, 1, N, H)
-            geo_e = torch.cat([geo, exposure[..., None]], dim=-1)
             g = torch.sigmoid(self.token_gate(torch.cat([x, geo_e], dim=-1)))  # (B, I, N, 1)
             g = torch.cat([torch.ones_like(g[:, :, :1]), g[:, :, 1:]], dim=2)
             x = x0 + g * (x - x0)

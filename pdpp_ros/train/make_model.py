@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from pdpp_ros.config import to_dict
-from pdpp_ros.model.checkpoint import load_checkpoint
+from pdpp_ros.model.checkpoint import load_checkpoint, load_widened
 from pdpp_ros.model.config import TrainConfig
 from pdpp_ros.paths import PACKAGE_ROOT
 from pdpp_ros.schema import ShardDataset, ShardError, read_manifest
@@ -115,6 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="one set of joint candidates for every intention (PredictorConfig.shared_candidates)",
     )
     p.add_argument(
+        "--conflict-features",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the ego-path / agent-path timing inputs of the predictor (PredictorConfig.conflict_features)",
+    )
+    p.add_argument(
         "--target-scenes",
         type=int,
         default=2,
@@ -179,14 +185,15 @@ def ensure_denoiser(path: Path, stage1: Path, train, val, args: argparse.Namespa
     return den
 
 
-def init_from_model(src: Path, work: Path, candidates: str) -> Path:
+def init_from_model(src: Path, work: Path, candidates: str, conflict_features: bool = False) -> Path:
     """``WORK/init.pt``: a shared-encoder model from the trained checkpoint ``src``.
 
     The shared encoder is ``src``'s Stage 2 scene encoder (its only encoder when it already
     shares one), so ``src``'s predictor keeps the features it was trained on; the tokenizer
     starts as ``src``'s and is re-fitted on that encoder by Stage 1 (encoder frozen). ``src``'s
     denoiser (self-contained: it carries its own encoder) is written to ``WORK/denoiser.pt``
-    unless one is there.
+    unless one is there. ``conflict_features`` adds those inputs to a predictor without them
+    (zero weights, so the start predicts exactly what ``src`` does; ``load_widened``).
     """
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.train.denoiser import save_denoiser
@@ -196,10 +203,13 @@ def init_from_model(src: Path, work: Path, candidates: str) -> Path:
     cfg = old.config
     cfg.share_encoder = True
     cfg.predictor.candidates = candidates
+    cfg.predictor.conflict_features = cfg.predictor.conflict_features or conflict_features
     model = PDPP(cfg)
     model.encoder.load_state_dict((old.scene_encoder or old.encoder).state_dict())
     model.tokenizer.load_state_dict(old.tokenizer.state_dict())
-    model.predictor.load_state_dict(old.predictor.state_dict())
+    widened = load_widened(model.predictor, old.predictor.state_dict())
+    if widened:
+        print(f"[make_model] predictor inputs widened with zero weights: {', '.join(widened)}")
     out = work / "init.pt"
     model.save(out, kind="stage1", meta={"init_from": str(src), "init_from_meta": payload["meta"]})
     if old.denoiser is not None and not (work / "denoiser.pt").exists():
@@ -234,6 +244,7 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.max_val_samples = args.max_val_samples
     cfg.model.predictor.candidates = args.candidates
     cfg.model.predictor.shared_candidates = args.shared_candidates
+    cfg.model.predictor.conflict_features = args.conflict_features
     cfg.stage2.cf_weight = args.cf_weight
     cfg.stage2.cf_react_weight = args.cf_react_weight
     cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
@@ -303,7 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if args.init_from:
         start = PDPP.from_checkpoint(
-            load_checkpoint(init_from_model(Path(args.init_from), work, args.candidates))
+            load_checkpoint(
+                init_from_model(Path(args.init_from), work, args.candidates, args.conflict_features)
+            )
         )
         cfg1.model = start.config
         common_meta["init_from"] = str(args.init_from)
