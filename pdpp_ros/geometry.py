@@ -93,21 +93,31 @@ def kinematic_headings(
     ``psi_1 .. psi_T`` ``(..., T)`` in [-pi, pi).
     """
     xy = np.asarray(xy, dtype=np.float64)
-    start = np.broadcast_to(np.asarray(start_xy, dtype=np.float64), xy.shape[:-2] + (2,))
-    prev = np.concatenate([start[..., None, :], xy[..., :-1, :]], axis=-2)
-    step = xy - prev
-    dist = np.hypot(step[..., 0], step[..., 1])
-    theta = np.arctan2(step[..., 1], step[..., 0])
-    psi = np.broadcast_to(np.asarray(start_yaw, dtype=np.float64), xy.shape[:-2]).copy()
-    out = np.empty(xy.shape[:-1])
-    for t in range(xy.shape[-2]):
-        delta = wrap_angle(theta[..., t] - psi)
-        # modulo pi, into [-pi/2, pi/2]: the nearer of theta and theta + pi
-        delta = np.where(delta > np.pi / 2, delta - np.pi, np.where(delta < -np.pi / 2, delta + np.pi, delta))
-        limit = kappa_max * dist[..., t]
-        psi = wrap_angle(psi + np.clip(delta, -limit, limit))
-        out[..., t] = psi
-    return out
+    lead, n_t = xy.shape[:-2], xy.shape[-2]
+    start = np.broadcast_to(np.asarray(start_xy, dtype=np.float64), lead + (2,))
+    # Time first, so each step of the recursion works on one contiguous row, in place.
+    pts = np.moveaxis(xy, -2, 0)
+    prev = np.concatenate([start[None], pts[:-1]], 0)
+    sx, sy = pts[..., 0] - prev[..., 0], pts[..., 1] - prev[..., 1]
+    limit = kappa_max * np.sqrt(sx * sx + sy * sy)
+    neg_limit = -limit
+    theta = np.arctan2(sy, sx)
+    psi = np.array(np.broadcast_to(np.asarray(start_yaw, dtype=np.float64), lead))
+    out = np.empty((n_t,) + lead)
+    delta, turns = np.empty(lead), np.empty(lead)
+    for t in range(n_t):
+        # theta - psi modulo pi into [-pi/2, pi/2] (the nearer of theta and theta + pi): rint,
+        # not %, which is several times slower; psi is wrapped once at the end, not per step.
+        np.subtract(theta[t], psi, out=delta)
+        np.multiply(delta, 1.0 / np.pi, out=turns)
+        np.rint(turns, out=turns)
+        turns *= np.pi
+        delta -= turns
+        np.minimum(delta, limit[t], out=delta)
+        np.maximum(delta, neg_limit[t], out=delta)
+        psi += delta
+        out[t] = psi
+    return wrap_angle(np.moveaxis(out, 0, -1))
 
 
 def box_corners(center: Array, yaw: Array, length: Array, width: Array) -> Array:
