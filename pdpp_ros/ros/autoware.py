@@ -16,7 +16,8 @@ The message definitions ship as ``.msg`` text under ``pdpp_ros/ros/interfaces/``
 MCAP tool. Live, the node publishes it where ``autoware_perception_msgs`` is importable (a
 ROS 2 system with Autoware's messages): :func:`live_available`. Both paths build the message
 with the same :func:`build` from the same :class:`ObjectsData`, through a message factory
-(:func:`rclpy_factory`, :func:`rosbags_factory`).
+(:func:`rclpy_factory`, :func:`rosbags_factory`); bags get those bytes written directly
+(:mod:`.autoware_cdr`).
 """
 
 from __future__ import annotations
@@ -253,7 +254,13 @@ def objects_message(
     pred: Prediction, stamp: Any, frame_id: str, intention: int = 0, live: bool | None = None
 ) -> Any:
     """The ``PredictedObjects`` of ``pred``: an rclpy message where the package is importable
-    (``live`` None: :func:`live_available`), else a ``rosbags`` message (for bags)."""
-    use_rclpy = live_available() if live is None else live
-    new = rclpy_factory() if use_rclpy else rosbags_factory()
-    return build(objects_data(pred, intention), stamp, frame_id, new)
+    (``live`` None: :func:`live_available`), else its CDR bytes for bags
+    (:class:`~pdpp_ros.ros.autoware_cdr.SerializedMessage`, the bytes ``rosbags`` would write
+    for :func:`build`'s message with :func:`rosbags_factory`, at a fraction of the cost)."""
+    data = objects_data(pred, intention)
+    if live_available() if live is None else live:
+        return build(data, stamp, frame_id, rclpy_factory())
+    from pdpp_ros.ros.autoware_cdr import SerializedMessage, objects_cdr
+
+    uuids = [object_uuid(i) for i in data.ids.tolist()]
+    return SerializedMessage(OBJECTS_TYPE, objects_cdr(data, stamp, frame_id, uuids))

@@ -25,6 +25,7 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 from pdpp_ros.ros import autoware, convert, outputs
+from pdpp_ros.ros.autoware_cdr import SerializedMessage
 from pdpp_ros.ros.history import EGO_LENGTH_M, EGO_WIDTH_M, EgoState, TrackRows
 from pdpp_ros.ros.outputs import msg_class
 from pdpp_ros.schema import AgentClass, MapPolylines, WorldFrame
@@ -78,6 +79,8 @@ def _typestore():
 
 def msgtype_of(msg: Any) -> str:
     """``sensor_msgs/msg/PointCloud2`` for an rclpy message object (or a rosbags one)."""
+    if isinstance(msg, SerializedMessage):
+        return msg.msgtype
     if _is_rosbags(msg):
         return type(msg).__msgtype__
     module = type(msg).__module__.split(".")
@@ -135,7 +138,10 @@ def write_bag(
                 )
             elif conn.msgtype != msgtype:
                 raise BagError(f"{topic}: {msgtype} written to a {conn.msgtype} topic")
-            raw = ts.serialize_cdr(msg, msgtype) if _is_rosbags(msg) else serialize_message(msg)
+            if isinstance(msg, SerializedMessage):
+                raw = msg.raw
+            else:
+                raw = ts.serialize_cdr(msg, msgtype) if _is_rosbags(msg) else serialize_message(msg)
             writer.write(conn, _stamp_ns(stamp), raw)
     except BaseException:
         writer.close()

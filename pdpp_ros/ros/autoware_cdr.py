@@ -1,0 +1,110 @@
+"""Autoware ``PredictedObjects`` written straight to CDR bytes, for bags where the Autoware
+messages are not installed.
+
+Without ``autoware_perception_msgs`` the replay built the objects as ``rosbags`` dataclasses
+(about 3,000 of them per message: a pose, point and quaternion for each of ~1,000 path poses)
+and ``rosbags`` then serialised them, which was the costliest output of the replay. Here the
+same bytes come from the :class:`~pdpp_ros.ros.autoware.ObjectsData` arrays: the poses of a
+path are one ``float64`` block, the rest a few ``struct`` packs per object. The layout is
+ROS 2's little-endian CDR (XCDR1: a 4-byte encapsulation header, every primitive aligned to its
+size from the end of that header); ``test/test_autoware_cdr.py`` checks the bytes equal
+``rosbags``' serialisation of :func:`pdpp_ros.ros.autoware.build`'s message.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from pdpp_ros.ros.autoware import ObjectsData
+
+ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR, little endian
+_ZEROS_36 = bytes(36 * 8)
+
+
+@dataclass(frozen=True)
+class SerializedMessage:
+    """A message already in CDR bytes (``raw``, with its encapsulation header) of ``msgtype``:
+    ``pdpp_ros.ros.bags.write_bag`` writes the bytes as they are."""
+
+    msgtype: str
+    raw: bytes
+
+
+class _Writer:
+    """Appends CDR fields, aligning each to its size from the end of the encapsulation header."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(ENCAPSULATION)
+
+    def align(self, size: int) -> None:
+        pad = -(len(self.buf) - 4) % size
+        if pad:
+            self.buf += bytes(pad)
+
+    def pack(self, fmt: str, *values: Any, align: int) -> None:
+        self.align(align)
+        self.buf += struct.pack("<" + fmt, *values)
+
+    def doubles(self, block: bytes) -> None:
+        self.align(8)
+        self.buf += block
+
+    def string(self, text: str) -> None:
+        data = text.encode("utf-8") + b"\x00"
+        self.pack("I", len(data), align=4)
+        self.buf += data
+
+
+def objects_cdr(data: ObjectsData, stamp: Any, frame_id: str, uuids: list[bytes]) -> bytes:
+    """The CDR bytes of the ``PredictedObjects`` that ``autoware.build`` makes from ``data``
+    (``uuids`` the objects' 16-byte ids, ``stamp`` a ``builtin_interfaces/Time`` or seconds)."""
+    from pdpp_ros.ros.autoware import BOUNDING_BOX, _sec_nsec
+
+    m, n_scene, n_pose = data.paths.shape[:3]
+    # The poses as autoware.build computes them (the same numpy calls, so the same bits):
+    # position (x, y, 0), orientation (0, 0, sin(yaw/2), cos(yaw/2)).
+    xyyaw = np.concatenate([data.paths.reshape(-1, 3), data.state[:, :3]])
+    half = xyyaw[:, 2] / 2
+    poses = np.zeros((len(xyyaw), 7), "<f8")
+    poses[:, :2] = xyyaw[:, :2]
+    poses[:, 5], poses[:, 6] = np.sin(half), np.cos(half)
+    path_poses = poses[: m * n_scene * n_pose].reshape(m, n_scene, n_pose * 7)
+    initial = poses[m * n_scene * n_pose :]
+    step_ns = int(round(data.dt * 1e9))
+    step = struct.pack("<iI", step_ns // 1_000_000_000, step_ns % 1_000_000_000)
+    confidence = [float(c) for c in data.confidence.tolist()]
+    labels, sizes = data.labels.tolist(), data.size.tolist()
+
+    w = _Writer()
+    sec, nsec = _sec_nsec(stamp)
+    w.pack("iI", sec, nsec, align=4)
+    w.string(frame_id)
+    w.pack("I", m, align=4)
+    for i, (_, _, yaw, vx, vy) in enumerate(data.state.tolist()):
+        w.buf += uuids[i]
+        w.pack("f", 1.0, align=4)  # existence_probability
+        w.pack("I", 1, align=4)  # one classification
+        w.pack("B", int(labels[i]), align=1)
+        w.pack("f", 1.0, align=4)
+        w.doubles(initial[i].tobytes() + _ZEROS_36)  # initial pose + covariance
+        c, s = math.cos(yaw), math.sin(yaw)  # twist in the body frame, as autoware.build
+        w.doubles(struct.pack("<6d", c * vx + s * vy, -s * vx + c * vy, 0.0, 0.0, 0.0, 0.0) + _ZEROS_36)
+        w.doubles(bytes(6 * 8) + _ZEROS_36)  # acceleration + covariance
+        w.pack("I", n_scene, align=4)
+        for k in range(n_scene):
+            w.pack("I", n_pose, align=4)
+            w.doubles(path_poses[i, k].tobytes())
+            w.align(4)
+            w.buf += step
+            w.pack("f", confidence[k], align=4)
+        w.pack("B", BOUNDING_BOX, align=1)
+        w.pack("I", 0, align=4)  # footprint: no points
+        length, width, height = sizes[i]
+        w.doubles(struct.pack("<3d", float(length), float(width), float(height)))
+    return bytes(w.buf)
