@@ -51,3 +51,69 @@ def test_unknown_classes_use_their_constructor() -> None:
     assert not fastmsg.slots_match(Plain, ("x", "y", "z"))
     # a field missing from the caller's list means the fast path would leave it unset
     assert not fastmsg.slots_match(Point, ("x", "y"))
+
+
+def keyword_markers(stamp, frame_id, intent_xy, intent_prob, top_scenes, conflict_prob):
+    """prediction_markers as it was built before the clones (keyword constructors, setters)."""
+    from builtin_interfaces.msg import Time
+    from std_msgs.msg import ColorRGBA, Header
+    from visualization_msgs.msg import MarkerArray
+
+    from pdpp_ros.ros.convert import intention_colour
+
+    hdr = Header(stamp=Time(sec=stamp[0], nanosec=stamp[1]), frame_id=frame_id)
+    out = MarkerArray(markers=[Marker(header=hdr, action=Marker.DELETEALL)])
+    prob = np.asarray(intent_prob, np.float64)
+    alphas = 0.15 + 0.85 * prob / prob.max()
+    for k, (x, y) in enumerate(intent_xy):
+        ns, colour = f"intention_{k}", intention_colour(k, float(alphas[k]))
+        end = Marker(header=hdr, ns=ns, id=0, type=Marker.SPHERE, action=Marker.ADD)
+        end.pose.position.x, end.pose.position.y, end.pose.orientation.w = float(x), float(y), 1.0
+        end.scale.x = end.scale.y = end.scale.z = 0.6
+        end.color = colour
+        paths = top_scenes[k]
+        seg = np.stack([paths[:, :-1], paths[:, 1:]], axis=2).reshape(-1, 2)
+        line = Marker(header=hdr, ns=ns, id=1, type=Marker.LINE_LIST, action=Marker.ADD)
+        line.pose.orientation.w, line.scale.x, line.color = 1.0, 0.15, colour
+        line.points = [Point(x=float(a), y=float(b), z=0.0) for a, b in seg]
+        c = float(conflict_prob[k])
+        disc = Marker(header=hdr, ns=ns, id=2, type=Marker.CYLINDER, action=Marker.ADD)
+        disc.pose.position.x, disc.pose.position.y, disc.pose.orientation.w = float(x), float(y), 1.0
+        disc.scale.x = disc.scale.y = 1.2
+        disc.scale.z = 0.05
+        disc.color = ColorRGBA(r=c, g=1.0 - c, b=0.1, a=float(alphas[k]))
+        out.markers += [end, line, disc]
+    return out
+
+
+def test_prediction_markers_serialize_like_keyword_built_ones() -> None:
+    from builtin_interfaces.msg import Time
+    from visualization_msgs.msg import MarkerArray
+
+    from pdpp_ros.ros.convert import prediction_markers
+
+    rng = np.random.default_rng(4)
+    intent_xy = rng.normal(size=(6, 2)) * 20
+    prob = rng.dirichlet(np.ones(6))
+    scenes = rng.normal(size=(6, 9, 10, 2)) * 15
+    risk = rng.uniform(size=6)
+    stamp = Time(sec=12, nanosec=345)
+    fast = prediction_markers(stamp, "map", intent_xy, prob, scenes, conflict_prob=risk)
+    want = keyword_markers((12, 345), "map", intent_xy, prob, scenes, risk)
+
+    def wire(msg):  # through the serializer: the colours are float32 on the wire
+        return deserialize_message(serialize_message(msg), MarkerArray)
+
+    assert wire(fast) == wire(want) and len(fast.markers) == 19
+    # Clones own their lists: points added to one marker reach no other.
+    fast.markers[1].colors.append(fast.markers[1].color)
+    assert [len(m.colors) for m in fast.markers] == [0, 1] + [0] * 17
+
+
+def test_make_and_clone_fall_back_for_unknown_classes() -> None:
+    from geometry_msgs.msg import Vector3
+
+    assert fastmsg.make(Vector3, x=1.0, y=2.0, z=3.0) == Vector3(x=1.0, y=2.0, z=3.0)
+    m = Marker(ns="a", id=3)
+    c = fastmsg.clone(m, id=4)
+    assert (c.ns, c.id, m.id) == ("a", 4, 3)

@@ -18,7 +18,7 @@ from functools import lru_cache
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, Pose, PoseArray
+from geometry_msgs.msg import Point, Pose, PoseArray, Quaternion, Vector3
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from sensor_msgs.msg import PointCloud2, PointField
@@ -437,30 +437,29 @@ def prediction_markers(
     pmax = max(float(prob.max()) if len(prob) else 1.0, 1e-9)
     alphas = min_alpha + (1.0 - min_alpha) * prob / pmax
     hdr = header(stamp, frame_id)
-    for k, (x, y) in enumerate(np.asarray(intent_xy, np.float64)):
+    # One template, cloned per marker through the slots (rclpy's Marker() and setters cost
+    # ~0.1 ms each, most of this function's time before); every clone gets its own pose,
+    # scale, colour and points, and shares the untouched defaults.
+    template = Marker(header=hdr, action=Marker.ADD)
+
+    def marker(ns: str, id_: int, kind: int, x: float, y: float, scale: tuple, colour, **more) -> Marker:
+        pose = fastmsg.planar_poses(Pose, Point, Quaternion, [(x, y, 0.0, 1.0)])[0]
+        size = fastmsg.make(Vector3, x=scale[0], y=scale[1], z=scale[2])
+        return fastmsg.clone(template, ns=ns, id=id_, type=kind, pose=pose, scale=size, color=colour, **more)
+
+    size, width = float(point_size), float(line_width)
+    for k, (x, y) in enumerate(np.asarray(intent_xy, np.float64).tolist()):
         ns, colour = f"intention_{k}", intention_colour(k, float(alphas[k]))
-        end = Marker(header=hdr, ns=ns, id=0, type=Marker.SPHERE, action=Marker.ADD)
-        end.pose.position.x, end.pose.position.y = float(x), float(y)
-        end.pose.orientation.w = 1.0
-        end.scale.x = end.scale.y = end.scale.z = float(point_size)
-        end.color = colour
+        end = marker(ns, 0, Marker.SPHERE, x, y, (size, size, size), colour)
         paths = np.asarray(top_scenes[k], np.float64)  # (N, T, 2)
         seg = np.stack([paths[:, :-1], paths[:, 1:]], axis=2).reshape(-1, 2)  # segment end pairs
-        line = Marker(header=hdr, ns=ns, id=1, type=Marker.LINE_LIST, action=Marker.ADD)
-        line.pose.orientation.w = 1.0
-        line.scale.x = float(line_width)
-        line.color = colour
-        line.points = fastmsg.points(Point, seg.tolist())
+        points = fastmsg.points(Point, seg.tolist())
+        line = marker(ns, 1, Marker.LINE_LIST, 0.0, 0.0, (width, 0.0, 0.0), colour, points=points)
         out.markers += [end, line]
         if conflict_prob is not None and np.isfinite(conflict_prob[k]):
             c = float(np.clip(conflict_prob[k], 0.0, 1.0))
-            disc = Marker(header=hdr, ns=ns, id=2, type=Marker.CYLINDER, action=Marker.ADD)
-            disc.pose.position.x, disc.pose.position.y = float(x), float(y)
-            disc.pose.orientation.w = 1.0
-            disc.scale.x = disc.scale.y = 2.0 * float(point_size)
-            disc.scale.z = 0.05
-            disc.color = ColorRGBA(r=c, g=1.0 - c, b=0.1, a=float(alphas[k]))
-            out.markers.append(disc)
+            disc_colour = ColorRGBA(r=c, g=1.0 - c, b=0.1, a=float(alphas[k]))
+            out.markers.append(marker(ns, 2, Marker.CYLINDER, x, y, (2 * size, 2 * size, 0.05), disc_colour))
     return out
 
 

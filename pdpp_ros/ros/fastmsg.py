@@ -64,3 +64,41 @@ def planar_poses(pose: type, point: type, quaternion: type, rows: Iterable[Seque
         o._position, o._orientation, o._check_fields = p, q, False
         out.append(o)
     return out
+
+
+def make(cls: type, **fields: Any) -> Any:
+    """``cls(**fields)`` where ``fields`` are all of the class's fields, set through the slots
+    when :func:`slots_match` (values must already have the field's Python type)."""
+    if not slots_match(cls, tuple(fields)):
+        return cls(**fields)
+    obj = cls.__new__(cls)
+    for name, value in fields.items():
+        object.__setattr__(obj, "_" + name, value)
+    obj._check_fields = False
+    return obj
+
+
+def clone(template: Any, **fields: Any) -> Any:
+    """A message like ``template`` with ``fields`` replaced (values of the fields' Python types).
+
+    Fields not given are shared with ``template`` (nested messages included), except lists,
+    which start empty, so appending to one clone's ``points`` never reaches another. Replace
+    rather than mutate a shared nested message. Classes the fast path does not know are copied
+    with :func:`copy.copy` and set through their setters."""
+    cls = type(template)
+    declared = tuple(cls.get_fields_and_field_types())
+    if not slots_match(cls, declared):
+        import copy
+
+        obj = copy.copy(template)
+        for name, value in fields.items():
+            setattr(obj, name, value)
+        return obj
+    obj = cls.__new__(cls)
+    for name in declared:
+        value = fields[name] if name in fields else getattr(template, "_" + name)
+        if isinstance(value, list) and name not in fields:
+            value = []
+        object.__setattr__(obj, "_" + name, value)
+    obj._check_fields = False
+    return obj
