@@ -47,12 +47,26 @@ class JointPrediction:
     def ranked(self) -> tuple[Tensor, Tensor]:
         """(scenes (B, I, S, N, T, 2), probs (B, I, S)) sorted by selector probability, best first."""
         probs, order = best_first(self.scene_logits)
-        shape = order.shape + self.scenes.shape[3:]
-        idx = order.reshape(*order.shape, 1, 1, 1).expand(shape)
-        return self.scenes.gather(2, idx), probs.gather(2, order)
+        return pick_rows(self.scenes, order, 2), probs.gather(2, order)
 
     def scene_probs(self) -> Tensor:
         return self.scene_logits.softmax(-1)
+
+
+def pick_rows(values: Tensor, index: Tensor, dim: int) -> Tensor:
+    """``values`` (*L, K, *R) indexed along ``dim`` (= len(L)) by ``index`` (*L, *J): out[l, j]
+    = values[l, index[l, j]], shape (*L, *J, *R). The same as ``gather`` with the index expanded
+    over ``R``, as one ``index_select`` of flat rows: the graph backend then copies only the
+    rows it picks instead of materialising the expanded index (the costliest gathers of the
+    exported graph before)."""
+    lead, k = values.shape[:dim], values.shape[dim]
+    rest = values.shape[dim + 1 :]
+    n_lead = 1
+    for size in lead:
+        n_lead *= size
+    offset = torch.arange(n_lead, device=index.device).reshape(*lead, *([1] * (index.dim() - dim))) * k
+    flat = values.reshape(n_lead * k, -1).index_select(0, (index + offset).reshape(-1))
+    return flat.reshape(*index.shape, *rest)
 
 
 def segment_distance(points: Tensor, seg_a: Tensor, seg_b: Tensor) -> Tensor:
@@ -343,11 +357,17 @@ class ConditionalJointPredictor(nn.Module):
             beam_scores = torch.where(torch.isfinite(beam_scores), summed_lp, beam_scores)
 
         # Gather each candidate's chosen features and trajectories.
-        feat_idx = modes[..., None, None].expand(b, i, sc, n, 1, f)
-        chosen_feat = mode_features[:, :, None].expand(b, i, sc, n, m, f).gather(4, feat_idx)[..., 0, :]
+        # Row (b, i, n, mode) of the flattened marginals for every (b, i, candidate, n): one
+        # index_select each (see pick_rows; no expanded copy of the marginals in the graph).
+        agent_row = torch.arange(b * i, device=modes.device).reshape(b, i, 1, 1) * n + torch.arange(
+            n, device=modes.device
+        ).reshape(1, 1, 1, n)
+        rows_idx = (agent_row * m + modes).reshape(-1)  # (B * I * S * N,)
+        chosen_feat = (
+            mode_features.reshape(b * i * n * m, f).index_select(0, rows_idx).reshape(b, i, sc, n, f)
+        )
         summed = (chosen_feat * mask[:, None, None, :, None]).sum(dim=3)  # (B, I, S, F)
-        traj_idx = modes[..., None, None, None].expand(b, i, sc, n, 1, t, 2)
-        scenes = marginals[:, :, None].expand(b, i, sc, n, m, t, 2).gather(4, traj_idx)[..., 0, :, :]
+        scenes = marginals.reshape(-1, t * 2).index_select(0, rows_idx).reshape(b, i, sc, n, t, 2)
 
         global_ctx = self.global_proj(torch.cat([ctx.context[:, None].expand(-1, i, -1), tau], dim=-1))
         scene_logits = self.selector(summed, global_ctx, beam_scores)
