@@ -57,8 +57,12 @@ def test_prediction_messages_follow_the_table() -> None:
     for row, msg in msgs:
         if row.available:
             assert isinstance(msg, row.msg_class), row.key
-        else:  # a rosbags message for bags
-            assert type(msg).__msgtype__ == row.msgtype, row.key
+        else:  # CDR bytes for bags, decodable with the shipped definitions
+            assert msg.msgtype == row.msgtype, row.key
+            from pdpp_ros.ros import autoware
+
+            decoded = autoware.typestore().deserialize_cdr(msg.raw, row.msgtype)
+            assert len(decoded.objects) == pred.num_agents - 1
     got = dict((t.key, m) for t, m in msgs)
     cols = convert.cloud_fields(got["whatif"])
     rows = pred.rows()

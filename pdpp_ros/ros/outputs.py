@@ -99,7 +99,8 @@ def risk_message(pred: Prediction, stamp: Any, frame_id: str, **_: Any):
 
 def objects_message(pred: Prediction, stamp: Any, frame_id: str, objects_intention: int = 0, **_: Any):
     """Autoware ``PredictedObjects`` of one intention (CONTRACT.md v1.1; :mod:`.autoware`): an
-    rclpy message where ``autoware_perception_msgs`` is importable, else a ``rosbags`` one."""
+    rclpy message where ``autoware_perception_msgs`` is importable, else its CDR bytes for bags
+    (``autoware_cdr.SerializedMessage``)."""
     from pdpp_ros.ros import autoware
 
     return autoware.objects_message(pred, stamp, frame_id, objects_intention)

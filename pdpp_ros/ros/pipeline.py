@@ -445,7 +445,7 @@ class Pipeline:
                 [np.broadcast_to(cur_xy[:, None], scenes.shape[:2] + (n, 1, 2)), scenes], axis=-2
             )
             free = geometry.heading_from_motion(ext, np.broadcast_to(cur_yaw, scenes.shape[:3]))
-            yaw[:, :, walking] = free[:, :, walking, 1:]
+            yaw[:, :, walking] = geometry.wrap_angle(free[:, :, walking, 1:])
         tracks = snap.tracks  # the agents' world velocities at the current step, by id
         row_of = {int(i): r for r, i in enumerate(tracks.ids)}
         rows = np.array([row_of.get(int(i), 0) for i in sample.agent_id], np.int64)
@@ -456,7 +456,7 @@ class Pipeline:
             intent_xy=geometry.to_world(out["intent_xy"][0].astype(np.float64), origin),
             intent_prob=out["intent_prob"][0].astype(np.float64),
             scenes=scenes,
-            yaw=geometry.wrap_angle(yaw),
+            yaw=yaw,  # kinematic_headings wraps already
             scene_prob=scene_prob,
             agent_ids=sample.agent_id.copy(),
             origin=origin,
