@@ -266,3 +266,31 @@ def test_precut_map_prediction_equals_build_sample(tiny_model_path: Path) -> Non
     b = pipe.predict_snapshot(dataclasses.replace(snap, tiles=None))  # build_sample's own tiling
     np.testing.assert_array_equal(a.scenes, b.scenes)
     np.testing.assert_array_equal(a.intent_xy, b.intent_xy)
+
+
+def test_pedestrian_headings_face_their_motion(tiny_model_path: Path) -> None:
+    """CONTRACT.md: pedestrians may turn on the spot, so they face the direction of each step
+    (the last heading kept over steps under 5 cm), starting from their current pose."""
+    pipe = Pipeline.load(tiny_model_path)
+    checked = 0
+    for seed in range(6):
+        wm, frames = straight_stream(seconds=4.0, rate_hz=10.0, agents=5, seed=seed)
+        pipe = Pipeline.load(tiny_model_path)
+        snap = feed(pipe, frames)[-1]
+        pred = pipe.predict_snapshot(snap)
+        now = next(f for f in frames if f.stamp == snap.stamp)
+        row = {int(i): r for r, i in enumerate(now.ids)}
+        for k, agent in enumerate(pred.agent_ids):
+            r = row.get(int(agent))
+            if r is None or int(now.classes[r]) != 3:
+                continue
+            for i in range(pred.scenes.shape[0]):
+                for s in range(pred.scenes.shape[1]):
+                    prev, last = now.xy[r], float(now.yaw[r])
+                    for t, p in enumerate(pred.scenes[i, s, k]):
+                        if np.hypot(*(p - prev)) >= 0.05:
+                            last = float(np.arctan2(p[1] - prev[1], p[0] - prev[0]))
+                        prev = p
+                        assert abs(float(geometry.wrap_angle(pred.yaw[i, s, k, t] - last))) < 1e-4
+                        checked += 1
+    assert checked >= 100  # some pedestrians were predicted

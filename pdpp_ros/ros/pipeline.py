@@ -440,12 +440,12 @@ class Pipeline:
         kinematic = geometry.kinematic_headings(scenes, cur_xy, cur_yaw)
         yaw = kinematic.copy()
         walking = sample.agent_class[:n] == int(AgentClass.PEDESTRIAN)
-        if walking.any():
-            ext = np.concatenate(
-                [np.broadcast_to(cur_xy[:, None], scenes.shape[:2] + (n, 1, 2)), scenes], axis=-2
-            )
-            free = geometry.heading_from_motion(ext, np.broadcast_to(cur_yaw, scenes.shape[:3]))
-            yaw[:, :, walking] = geometry.wrap_angle(free[:, :, walking, 1:])
+        if walking.any():  # only the pedestrians' paths (the heading rule loops over steps)
+            ped = scenes[:, :, walking]
+            start = np.broadcast_to(cur_xy[walking, None], ped.shape[:3] + (1, 2))
+            ext = np.concatenate([start, ped], axis=-2)
+            free = geometry.heading_from_motion(ext, np.broadcast_to(cur_yaw[walking], ped.shape[:3]))
+            yaw[:, :, walking] = geometry.wrap_angle(free[..., 1:])
         tracks = snap.tracks  # the agents' world velocities at the current step, by id
         row_of = {int(i): r for r, i in enumerate(tracks.ids)}
         rows = np.array([row_of.get(int(i), 0) for i in sample.agent_id], np.int64)
