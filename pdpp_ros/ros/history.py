@@ -55,10 +55,10 @@ def sanitize_tracks(rows: TrackRows, ego_id: int) -> tuple[TrackRows, Counter]:
     keep = finite & good_class & not_ego
     # Duplicates: keep the first occurrence of each id among the otherwise good rows.
     idx = np.flatnonzero(keep)
-    _, first = np.unique(rows.ids[idx], return_index=True)
-    dup = len(idx) - len(first)
-    if dup:
-        reasons[REASON_DUPLICATE] += dup
+    ids = rows.ids[idx].tolist()
+    if len(set(ids)) < len(ids):  # np.unique only when there are duplicates (it costs more)
+        _, first = np.unique(rows.ids[idx], return_index=True)
+        reasons[REASON_DUPLICATE] += len(idx) - len(first)
         idx = np.sort(idx[first])
     return rows.take(idx), +reasons
 
