@@ -142,15 +142,25 @@ def polygons_intersect(a: Array, b: Array) -> Array:
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    separated = np.zeros(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=bool)
-    for poly in (a, b):
-        edges = np.roll(poly, -1, axis=-2) - poly
-        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # (..., E, 2)
-        pa = np.einsum("...ed,...vd->...ev", normals, a)
-        pb = np.einsum("...ed,...vd->...ev", normals, b)
-        gap = (pa.min(-1) > pb.max(-1) + 1e-12) | (pb.min(-1) > pa.max(-1) + 1e-12)
-        separated |= gap.any(-1)
-    return ~separated
+    lead = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+
+    def corners_first(poly: Array) -> tuple[Array, Array]:
+        """x and y (V, P) of the P polygons' V vertices: every step below is then elementwise
+        on whole rows instead of a reduction over a trailing axis of 4 (several times faster)."""
+        full = np.broadcast_to(poly, lead + poly.shape[-2:]).reshape(-1, *poly.shape[-2:])
+        return np.ascontiguousarray(full[..., 0].T), np.ascontiguousarray(full[..., 1].T)
+
+    ax, ay = corners_first(a)
+    bx, by = corners_first(b)
+    separated = np.zeros(ax.shape[1], dtype=bool)
+    for px, py in ((ax, ay), (bx, by)):
+        nx = -(np.roll(py, -1, axis=0) - py)[:, None]  # (E, 1, P): the edge normals
+        ny = (np.roll(px, -1, axis=0) - px)[:, None]
+        pa = nx * ax + ny * ay  # (E, V, P): every vertex on every normal
+        pb = nx * bx + ny * by
+        gap = (pa.min(1) > pb.max(1) + 1e-12) | (pb.min(1) > pa.max(1) + 1e-12)
+        separated |= gap.any(0)
+    return ~separated.reshape(lead)
 
 
 def point_segment_distance(points: Array, seg_a: Array, seg_b: Array) -> Array:

@@ -62,7 +62,10 @@ def agent_shapes(
 
 
 def _boxes_overlap_aabb(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
-    return ((lo_a <= hi_b + _EPS) & (lo_b <= hi_a + _EPS)).all(-1)
+    """Whether axis-aligned boxes (..., 2) overlap (broadcast); x and y compared separately (a
+    reduction over a trailing axis of 2 is several times slower than one more ``&``)."""
+    x = (lo_a[..., 0] <= hi_b[..., 0] + _EPS) & (lo_b[..., 0] <= hi_a[..., 0] + _EPS)
+    return x & (lo_a[..., 1] <= hi_b[..., 1] + _EPS) & (lo_b[..., 1] <= hi_a[..., 1] + _EPS)
 
 
 def disc_hits_box(
