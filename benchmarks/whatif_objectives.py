@@ -4,7 +4,9 @@ each Stage 2 objective learns on the same simulated data (CONTRACT.md what-if me
 Arms (same data, same Stage 1, same steps; only the Stage 2 objective differs):
   factual  L_SUP under k* only (the paper's supervised term)
   cfs      + counterfactual supervision (L_SUP under k_cf against the simulated future)
-  whatif   + paired modes, the reaction loss and shared candidates (what ``make model`` trains)
+  whatif   + paired modes, the reaction loss and shared candidates
+  conflict + the predictor's conflict features (``PredictorConfig.conflict_features``; the
+           Stage 1 model widened with zero weights): what ``make model`` trains
 
 The data are 160 simulated samples (seed 41, 3 counterfactual goals each, as
 ``test/test_cf_supervision.py``), scored on those training pairs: this measures what each
@@ -17,6 +19,7 @@ the shipped models). One torch thread, so figures repeat exactly.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 import tempfile
@@ -29,6 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pdpp_ros.evaluate.evaluation import EvalConfig, evaluate  # noqa: E402
+from pdpp_ros.model.checkpoint import load_widened  # noqa: E402
 from pdpp_ros.model.config import (  # noqa: E402
     EncoderConfig,
     ModelConfig,
@@ -56,12 +60,25 @@ def config(epochs: int, seed: int) -> TrainConfig:
     return cfg
 
 
+def with_conflict_features(model: PDPP) -> PDPP:
+    """``model`` with the conflict inputs added (zero weights: the same predictions at first)."""
+    cfg = copy.deepcopy(model.config)
+    cfg.predictor.conflict_features = True
+    wide = PDPP(cfg)
+    wide.encoder.load_state_dict(model.encoder.state_dict())
+    wide.tokenizer.load_state_dict(model.tokenizer.state_dict())
+    load_widened(wide.predictor, model.predictor.state_dict())
+    return wide
+
+
 def train_arm(arm: str, stage1: Path, data: ShardDataset, out: Path, epochs: int, seed: int) -> dict:
     cfg = config(epochs, seed)
     model = load_stage1_into(str(stage1))
+    if arm == "conflict":
+        model = with_conflict_features(model)
     if arm != "factual":
         cfg.stage2.cf_weight, cfg.stage2.cf_react_weight = 1.0, 5.0
-    if arm == "whatif":
+    if arm in ("whatif", "conflict"):
         cfg.stage2.cf_paired_modes, cfg.stage2.cf_reaction_weight = True, 2.0
         model.config.predictor.shared_candidates = True
     cfg.model = model.config
@@ -75,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--arms", default="factual,cfs,whatif,conflict")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -86,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config(4, 0)
         torch.manual_seed(0)
         Stage1Trainer(PDPP.from_config(cfg.model), cfg, data, tmp / "s1.pt", show_progress=False).fit()
-        rows: dict[str, list[dict]] = {"factual": [], "cfs": [], "whatif": []}
+        rows: dict[str, list[dict]] = {arm: [] for arm in args.arms.split(",")}
         for seed in seeds:
             for arm in rows:
                 r = train_arm(arm, tmp / "s1.pt", data, tmp / f"{arm}_{seed}.pt", args.epochs, seed)
