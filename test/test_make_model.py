@@ -25,6 +25,8 @@ def test_make_model_ships_a_refinable_ckd_model_and_resumes(tmp_path, capsys) ->
     assert set(payload["meta"]["timing_s_this_invocation"]) == {"data", "stage1", "denoiser", "stage2"}
     model = load_model(out)
     assert model.denoiser is not None
+    pred_cfg = model.config.predictor  # make model's what-if options (its defaults)
+    assert pred_cfg.shared_candidates and pred_cfg.shared_ranking and pred_cfg.conflict_features
     batch = collate([ShardDataset(work / "sim_val")[i] for i in range(4)])
     plain, refined = model.predict(batch), model.predict(batch, refine=True)
     assert torch.isfinite(refined.scenes).all()
@@ -61,6 +63,8 @@ def test_make_model_init_from_a_trained_model_shares_its_stage2_encoder(tmp_path
     shipped = load_model(out)
     assert shipped.scene_encoder is None and shipped.config.share_encoder
     assert shipped.config.predictor.candidates == "diverse"
+    # the conflict inputs are there (added with zero weights where the source had none)
+    assert shipped.config.predictor.conflict_features and shipped.config.predictor.shared_ranking
     src_enc = (src.scene_encoder or src.encoder).state_dict()
     for k, v in shipped.encoder.state_dict().items():
         assert torch.equal(v, src_enc[k]), k

@@ -78,3 +78,25 @@ def test_the_selector_trains_towards_a_given_candidate(batch) -> None:
     best = best_scenes(pred, batch.future, batch.future_mask)[:, 0]
     want_free = float(-(logits.log_softmax(-1).gather(1, best.clamp(min=0)[:, None])[:, 0])[has].mean())
     assert math.isclose(free["selector"], want_free, rel_tol=1e-5)
+
+
+def test_shared_ranking_puts_the_same_combination_on_top_under_every_intention(batch) -> None:
+    """PredictorConfig.shared_ranking: the scene probabilities are the softmax of the selector
+    logits averaged over the intentions (the same weights without it give per-intention ones),
+    so the most likely scene is one combination of modes for every token, each token still
+    moving it with its own marginals."""
+    ranked = tiny_model(5, shared_candidates=True, shared_ranking=True).eval()
+    free = tiny_model(5, shared_candidates=True).eval()
+    intents = torch.randn(batch.batch_size, 4, 2) * 8.0
+    with torch.no_grad():
+        a = ranked.decode(ranked.encode(batch), intents)
+        b = free.decode(free.encode(batch), intents)
+        w = ranked.whatif(batch, intents=intents)
+    assert not torch.allclose(b.scene_logits, b.scene_logits[:, :1].expand_as(b.scene_logits))
+    torch.testing.assert_close(a.scene_logits, b.scene_logits.mean(1, keepdim=True).expand_as(a.scene_logits))
+    torch.testing.assert_close(a.scenes, b.scenes)  # trajectories untouched
+    top = a.scene_logits.argmax(-1)  # (B, I)
+    assert torch.equal(top, top[:, :1].expand_as(top))
+    # whatif's ranked scenes: scene 0 of every intention is that combination's trajectories
+    for i in range(4):
+        torch.testing.assert_close(w.scenes[:, i, 0], a.scenes[torch.arange(batch.batch_size), i, top[:, 0]])

@@ -87,6 +87,11 @@ class PredictorConfig:
     # predictor.conflict_features). Whether an agent yields depends on that timing, which the
     # endpoint geometry alone does not give (False: the paper's inputs, checkpoints before it).
     conflict_features: bool = False
+    # shared_ranking (with shared_candidates): every intention ranks the shared candidates by the
+    # selector logits averaged over the intentions, so "the most likely scene" is the same
+    # combination of behaviours under every token and what changes between two intentions is
+    # how each behaviour moves (the paired-mode reaction), not which behaviour is on top.
+    shared_ranking: bool = False
     conflict_length_m: float = 4.0  # gaps enter as exp(-gap / length)
 
     def __post_init__(self) -> None:

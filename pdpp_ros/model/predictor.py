@@ -371,6 +371,8 @@ class ConditionalJointPredictor(nn.Module):
 
         global_ctx = self.global_proj(torch.cat([ctx.context[:, None].expand(-1, i, -1), tau], dim=-1))
         scene_logits = self.selector(summed, global_ctx, beam_scores)
+        if cfg.shared_candidates and cfg.shared_ranking:
+            scene_logits = scene_logits.mean(1, keepdim=True).expand_as(scene_logits)
         return JointPrediction(
             marginals=marginals,
             marginal_logits=marginal_logits,

@@ -115,6 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="one set of joint candidates for every intention (PredictorConfig.shared_candidates)",
     )
     p.add_argument(
+        "--shared-ranking",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the shipped model ranks the shared candidates by the intention-averaged selector "
+        "(PredictorConfig.shared_ranking; set at shipping, Stage 2 trains per intention)",
+    )
+    p.add_argument(
         "--conflict-features",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -379,6 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     out = Path(args.out)
     shipped = PDPP.from_checkpoint(best)
+    pred_cfg = shipped.config.predictor
+    pred_cfg.shared_ranking = bool(args.shared_ranking and pred_cfg.shared_candidates)
     if denoiser is not None and shipped.denoiser is None:  # a supervised Stage 2 ran without it
         shipped.attach_denoiser(denoiser, denoiser.config_dict())
     shipped.save(out, meta=shipped_meta)
