@@ -141,6 +141,12 @@ def build_parser() -> argparse.ArgumentParser:
         "starting points of Stage 2 and the denoiser (see init_from_model)",
     )
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--ship-by",
+        default="val_min_ade",
+        help="the validation figure (lower is better) that picks the shipped epoch between the kept "
+        "best and the last one, e.g. val_react_err for the what-if reaction error",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -371,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
     t_stage2 = time.perf_counter() - t0
 
     # The shipped file: the best Stage 2 weights with Stage 1's history added to the metadata.
-    best = pick_best(stage2)
+    best = pick_best(stage2, args.ship_by)
     s1_meta = load_checkpoint(stage1)["meta"]
     shipped_meta = dict(best["meta"])
     shipped_meta["stage1"] = {
