@@ -320,6 +320,39 @@ def test_ego_conflicts_box_by_box() -> None:
     np.testing.assert_allclose(clearance, [0.0, 0.35, 0.0], atol=1e-12)
 
 
+def test_ego_conflicts_path_minimum_keeps_overlaps_and_each_paths_nearest() -> None:
+    """One path of three boxes (a 4 m x 2 m car at x = 0, 10, 20 heading +x): at box 0 a
+    pedestrian (radius 0.5) stands on the ego (its disc is nearer than 0 by its radius, which
+    must not hide box 2's contact); at box 1 a car 3 m off the side; at box 2 a car overlapping
+    the ego's nose by 0.1 m (its centre 1.9 m out, so only a bound >= -0.34 m keeps it).
+    ``path_minimum`` keeps every overlap and the path's nearest distance (0); a second path
+    with nothing close keeps its own nearest (box 4: the car 3 m off the side)."""
+    ego = (
+        np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [50.0, 0.0], [60.0, 0.0], [70.0, 0.0]]),
+        np.zeros(6),
+        2.0,
+        1.0,
+    )
+    far = [200.0, 200.0]
+    ped_xy = [[0.0, 0.0], far, far, far, far, far]
+    car_xy = [far, [10.0, 5.0], [23.9, 0.0], far, [60.0, 5.0], far]
+    others = Others(
+        xy=np.stack([np.array(ped_xy), np.array(car_xy)], 1),
+        yaw=np.zeros((6, 2)),
+        hl=np.array([0.5, 2.0]),
+        hw=np.array([0.5, 1.0]),
+        ped=np.array([True, False]),
+    )
+    none = Segments(np.zeros((0, 2)), np.zeros((0, 2)))
+    full = ego_conflicts(ego, others, none, 30.0, steps=3)
+    lean = ego_conflicts(ego, others, none, 30.0, steps=3, path_minimum=True)
+    np.testing.assert_array_equal(full[0], [True, False, True, False, False, False])
+    np.testing.assert_array_equal(lean[0], full[0])
+    np.testing.assert_allclose(full[1], [0.0, 3.0, 0.0, 30.0, 3.0, 30.0], atol=1e-12)
+    np.testing.assert_allclose(lean[1].reshape(2, 3).min(-1), [0.0, 3.0], atol=1e-12)
+    assert (lean[1] >= full[1] - 1e-12).all()  # a box's own figure may only be too large
+
+
 def test_hard_segments_keep_good_polylines_only() -> None:
     """Consecutive points make segments, a single point a degenerate one; a polyline with a
     non-finite value, a wrong shape or no points is dropped, and the ones after it are kept."""

@@ -172,13 +172,16 @@ def _corners_xy(
     return cx, cy
 
 
+_NEXT_CORNER = np.array([1, 2, 3, 0])  # each corner's successor: np.roll(-1) without its overhead
+
+
 def _boxes_intersect(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
     """:func:`pdpp_ros.geometry.polygons_intersect` of V pairs of boxes given as corner arrays
     (4, V): the same edge normals, projections and 1e-12 tolerance (touching intersects)."""
     separated = np.zeros(ax.shape[1], bool)
     for px, py in ((ax, ay), (bx, by)):
-        nx = -(np.roll(py, -1, axis=0) - py)[:, None]  # (E, 1, V): edge normals
-        ny = (np.roll(px, -1, axis=0) - px)[:, None]
+        nx = -(py[_NEXT_CORNER] - py)[:, None]  # (E, 1, V): edge normals
+        ny = (px[_NEXT_CORNER] - px)[:, None]
         pa = nx * ax + ny * ay  # (E, 4, V): every corner of a on every normal
         pb = nx * bx + ny * by
         gap = (pa.min(1) > pb.max(1) + 1e-12) | (pb.min(1) > pa.max(1) + 1e-12)
@@ -315,6 +318,7 @@ def ego_conflicts(
     segments: Segments,
     horizon: float,
     steps: int = 1,
+    path_minimum: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Whether each of K ego boxes overlaps another agent or a hard segment, and its distance
     to the nearest of them (capped at ``horizon``).
@@ -325,6 +329,11 @@ def ego_conflicts(
     the ego box is at least the boxes' distance (the centre is in the other's box) and at most it
     plus the other's bounding radius; a segment's distance to the ego's centre, likewise, within
     the ego's bounding radius. Returns overlap (K,) bool and clearance (K,).
+
+    ``path_minimum``: only each path's smallest clearance is wanted (the risk's per-scene
+    figure), so a pair needs the exact test only when it can be nearer than the path's best upper
+    bound, not its own box's: fewer pairs. The overlaps stay exact (a touching pair is within
+    every bound); a box's clearance may then be too large, never its path's minimum.
     """
     exy, eyaw, ehl, ehw = ego
     k = len(exy)
@@ -345,18 +354,24 @@ def ego_conflicts(
         kk, qq = _near_segments(exy, steps, bound, segments, horizon)
         centre_m = segment_distance(exy[kk], segments.a[qq], segments.b[qq])
         np.minimum.at(upper, kk, centre_m)
-        keep = centre_m - bound <= upper[kk] + 1e-9
+    slack = 1e-9
+    if path_minimum and k:
+        # Not below 0: a pedestrian's disc over one box must not drop another box's contacts.
+        upper = np.repeat(np.maximum(upper.reshape(-1, steps).min(-1), 0.0), steps)
+        slack = 1e-6  # wider than the exact tests' tolerances: a touching pair always stays
+    if len(segments.a) and k:
+        keep = centre_m - bound <= upper[kk] + slack
         kq = (kk[keep], qq[keep])
     overlap = np.zeros(k, bool)
     clearance = np.full(k, float(horizon))
-    kk, mm = np.nonzero(near - np.hypot(others.hl, others.hw) <= upper[:, None] + 1e-9)
+    kk, mm = np.nonzero(near - np.hypot(others.hl, others.hw) <= upper[:, None] + slack)
     if len(kk):
         hit, d = _agent_terms(ego, (cos, sin), others, kk, mm, near[kk, mm])
-        np.logical_or.at(overlap, kk, hit)
+        overlap[kk[hit]] = True  # an index set, repeats and all (no ufunc.at needed)
         np.minimum.at(clearance, kk, d)
     if len(kq[0]):
         hit, d = _map_terms(ego, segments.a, segments.b, *kq)
-        np.logical_or.at(overlap, kq[0], hit)
+        overlap[kq[0][hit]] = True
         np.minimum.at(clearance, kq[0], d)
     return overlap, clearance
 
@@ -413,7 +428,9 @@ def intention_risk(
     oxy = scenes[:, :, 1:].transpose(0, 1, 3, 2, 4).reshape(k, n_agent - 1, 2)
     oyaw = headings[:, :, 1:].transpose(0, 1, 3, 2).reshape(k, n_agent - 1)
     others = Others(oxy, oyaw, hl[1:], hw[1:], ped[1:])
-    overlap, clearance = ego_conflicts(ego, others, segments, config.clearance_horizon_m, n_step)
+    overlap, clearance = ego_conflicts(
+        ego, others, segments, config.clearance_horizon_m, n_step, path_minimum=True
+    )
     overlap = overlap.reshape(n_int, n_scene, n_step)
     clearance = clearance.reshape(n_int, n_scene, n_step)
     scene_conflict = overlap.any(-1)
