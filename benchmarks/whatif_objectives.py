@@ -19,7 +19,6 @@ the shipped models). One torch thread, so figures repeat exactly.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 import tempfile
@@ -32,7 +31,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pdpp_ros.evaluate.evaluation import EvalConfig, evaluate  # noqa: E402
-from pdpp_ros.model.checkpoint import load_widened  # noqa: E402
 from pdpp_ros.model.config import (  # noqa: E402
     EncoderConfig,
     ModelConfig,
@@ -44,7 +42,7 @@ from pdpp_ros.model.pdpp import PDPP, load_model  # noqa: E402
 from pdpp_ros.schema import DataConfig, ShardDataset, write_shards  # noqa: E402
 from pdpp_ros.sim import generate_samples  # noqa: E402
 from pdpp_ros.train.stage1 import Stage1Trainer  # noqa: E402
-from pdpp_ros.train.stage2 import Stage2Trainer, load_stage1_into  # noqa: E402
+from pdpp_ros.train.stage2 import Stage2Trainer, load_stage1_into, with_conflict_features  # noqa: E402
 
 KEYS = ("RE_ratio", "SS", "cos", "cf_minADE_kcf_reacting", "cf_minADE_kfac_reacting")
 
@@ -58,17 +56,6 @@ def config(epochs: int, seed: int) -> TrainConfig:
         predictor=PredictorConfig(token_dim=32, hidden=64, mode_feature_dim=8, selector_hidden=32),
     )
     return cfg
-
-
-def with_conflict_features(model: PDPP) -> PDPP:
-    """``model`` with the conflict inputs added (zero weights: the same predictions at first)."""
-    cfg = copy.deepcopy(model.config)
-    cfg.predictor.conflict_features = True
-    wide = PDPP(cfg)
-    wide.encoder.load_state_dict(model.encoder.state_dict())
-    wide.tokenizer.load_state_dict(model.tokenizer.state_dict())
-    load_widened(wide.predictor, model.predictor.state_dict())
-    return wide
 
 
 def train_arm(arm: str, stage1: Path, data: ShardDataset, out: Path, epochs: int, seed: int) -> dict:

@@ -10,7 +10,13 @@ seed and epochs, so rows compare):
 * ``k_intent`` (Table IV, top): K_intent 1 (GT token) / 6 / 12 / 18, each with its own Stage 1;
 * ``token_source`` (Table IV, bottom): Stage 1 ranking / Stage 1 random / GT + noise;
 * ``p_cf`` (Table V, top): 0 / 0.25 / 0.5 / 0.75;
-* ``teacher`` (Table V, bottom): none / EMA only / EMA + Denoiser(U) / EMA + SGD.
+* ``teacher`` (Table V, bottom): none / EMA only / EMA + Denoiser(U) / EMA + SGD;
+* ``cfs`` (Table III + "+CFS", issue 12): the component ladder and two rows more, on training
+  data simulated with counterfactual goals (a budget with ``train_counterfactuals``, e.g.
+  ``cfs``): + CFS (Stage 2 also supervised under k_cf against the simulated future) and + the
+  what-if objective (paired modes, the reaction loss, shared candidates, the conflict features:
+  what ``make model`` trains), with the what-if metrics (RE_ratio, SS, cos) beside the paper's.
+  ``--seeds 0,1`` runs it at two seeds (data, Stage 1 and Stage 2 seeded alike).
 
 Rows are scored by :func:`pdpp_ros.evaluate.evaluation.evaluate` under the GT token on the
 validation split (oracle metrics, as in the paper), plus the f-metrics and the counterfactual
@@ -38,7 +44,7 @@ from pdpp_ros.schema import ShardDataset, write_shards
 from pdpp_ros.train.ckd import CKD, CKDConfig
 
 CF_KEYS = ("pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
-LADDERS = ("components", "k_intent", "token_source", "p_cf", "teacher")
+LADDERS = ("components", "k_intent", "token_source", "p_cf", "teacher", "cfs")
 
 
 @dataclass
@@ -57,6 +63,7 @@ class Budget:
     seed: int = 0
     note: str = ""  # anything the tables must state about how this budget was run
     target_scenes: int = 0  # CKDConfig.target_scenes: denoiser targets per batch (0 = all scenes)
+    train_counterfactuals: int = 0  # alternative ego goals simulated per training sample (the cfs ladder)
 
 
 BUDGETS = {
@@ -70,6 +77,9 @@ BUDGETS = {
     "ladders": Budget("ladders", 1500, 600, 2, 6, 6, 4, 1e-3, 32, target_scenes=2),
     # The paper's protocol: DLP-sized split, 20 epochs per stage, AdamW 1e-4 (a GPU job).
     "paper": Budget("paper", 51750, 5750, 3, 20, 20, 20, 1e-4, 64),
+    # Table III + CFS: the training set simulated with 3 counterfactual goals per sample (2.4x the
+    # simulator's cost) and more Stage 2 steps than `ladders`, so the what-if rows can learn.
+    "cfs": Budget("cfs", 1500, 400, 3, 4, 4, 6, 1e-3, 32, target_scenes=2, train_counterfactuals=3),
 }
 
 
@@ -82,18 +92,34 @@ class Run:
     teacher: str = "ema_sgd"
     p_cf: float = 0.5
     token_source: str = "ranking"
+    objective: str = "paper"  # "paper"; "cfs": + counterfactual supervision; "whatif": make model's
 
     def key(self) -> str:
-        return f"k{self.k_intent}_sgd{int(self.use_sgd)}_{self.teacher}_p{self.p_cf:g}_{self.token_source}"
+        key = f"k{self.k_intent}_sgd{int(self.use_sgd)}_{self.teacher}_p{self.p_cf:g}_{self.token_source}"
+        return key if self.objective == "paper" else f"{key}_{self.objective}"
 
 
 FULL = Run()
 JS = Run(use_sgd=False, teacher="none", p_cf=0.0)
 JS_SGD = Run(teacher="none", p_cf=0.0)
+OBJECTIVES = ("paper", "cfs", "whatif")
 
 
 def ladder_rows(name: str) -> list[tuple[str | None, list[tuple[str, Run, str]]]]:
     """Sections of (label, run, which row of the evaluation) for one ladder."""
+    if name == "cfs":
+        (_, rows), *_ = ladder_rows("components")
+        plain = [r for r in rows if r[2] != "pdpp_refined"]
+        return [
+            (
+                None,
+                plain
+                + [
+                    ("+ JS + SGD + CKD + CFS", replace(FULL, objective="cfs"), "pdpp"),
+                    ("+ JS + SGD + CKD + what-if objective", replace(FULL, objective="whatif"), "pdpp"),
+                ],
+            )
+        ]
     if name == "components":
         return [
             (
@@ -161,6 +187,7 @@ TITLES = {
     "token_source": "Table IV (bottom): counterfactual token source",
     "p_cf": "Table V (top): counterfactual sampling probability",
     "teacher": "Table V (bottom): teacher configuration",
+    "cfs": 'Table III + "+CFS": counterfactual supervision and the what-if objective',
 }
 
 
@@ -189,7 +216,12 @@ class AblationRunner:
         if not (train_dir / "manifest.json").exists() or not (val_dir / "manifest.json").exists():
             from pdpp_ros.sim import generate_samples
         if not (train_dir / "manifest.json").exists():
-            samples = self._timed("data train", lambda: generate_samples(b.train_samples, seed=b.seed))
+            samples = self._timed(
+                "data train",
+                lambda: generate_samples(
+                    b.train_samples, seed=b.seed, counterfactuals=b.train_counterfactuals
+                ),
+            )
             write_shards(samples, train_dir, _data_config(samples))
         if not (val_dir / "manifest.json").exists():
             samples = self._timed(
@@ -250,9 +282,24 @@ class AblationRunner:
         out = self.work / f"stage2_{run.key()}.pt"
         if out.exists():
             return out
+        if run.objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {run.objective!r}; choose from {OBJECTIVES}")
+        if run.objective != "paper" and not self.budget.train_counterfactuals:
+            raise ValueError(
+                f"objective {run.objective!r} needs training data with counterfactual goals: "
+                f"budget {self.budget.name!r} has train_counterfactuals = 0 (use the cfs budget)"
+            )
         train, val = self.data()
         model = load_stage1_into(str(self.stage1(run.k_intent)))
         cfg = self.train_config(self.budget.stage2_epochs, run.k_intent)
+        if run.objective != "paper":  # make_model's settings (--cf-weight 1, reacting pairs x2)
+            cfg.stage2.cf_weight, cfg.stage2.cf_react_weight = 1.0, 2.0
+        if run.objective == "whatif":
+            from pdpp_ros.train.stage2 import with_conflict_features
+
+            model = with_conflict_features(model)
+            cfg.stage2.cf_paired_modes, cfg.stage2.cf_reaction_weight = True, 2.0
+            model.config.predictor.shared_candidates = True  # from the beam, as every row here
         cfg.model = model.config
         ckd_cfg = CKDConfig(
             use_sgd=run.use_sgd,
@@ -292,7 +339,7 @@ class AblationRunner:
         model = load_model(path)
         config = EvalConfig(intention="gt", seed=self.budget.seed, refine=refine)
         res = self._timed(f"eval {key}", lambda: evaluate(model, val, config, progress=self.progress))
-        out = {"rows": res.rows, "counterfactual": res.counterfactual}
+        out = {"rows": res.rows, "counterfactual": res.counterfactual, "whatif": res.whatif}
         cache.write_text(json.dumps(out, indent=1))
         self.results[key] = out
         return out
@@ -327,6 +374,22 @@ class AblationRunner:
                         k: cf[k] for k in ("pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query") if k in cf
                     }
                     cf_parts.append(f"*{label}*\n\n" + counterfactual_table(pick))
+        whatif = {}
+        for _, rows in ladder_rows(name) if name == "cfs" else ():
+            for label, run, which in rows:
+                block = self.evaluate(run)["whatif"] if which == "pdpp" else None
+                if block:
+                    whatif[label] = block
+        if whatif:
+            from pdpp_ros.evaluate.tables import whatif_table
+
+            lines += [
+                "",
+                "What-if metrics of the same runs (CONTRACT.md v1.1; every (validation sample, "
+                "alternative goal) pair):",
+                "",
+                whatif_table(whatif),
+            ]
         if cf_parts:
             lines += [
                 "",
@@ -344,8 +407,12 @@ def _data_config(samples):
     return DataConfig()
 
 
-def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, command: str) -> str:
-    b = runner.budget
+def report_head(
+    budget: Budget, ladders: Sequence[str], command: str, seeds: Sequence[int] | None = None
+) -> list[str]:
+    """The report's title, command, budget and conventions (``seeds``: one run per seed)."""
+    b = budget
+    seed_text = f"seed {b.seed}" if not seeds else f"seeds {', '.join(map(str, seeds))} (one run each)"
     head = [
         "# Ablations on simulated data (paper Tables III-V)",
         "",
@@ -355,7 +422,7 @@ def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, comm
         f"simulator (seeds {b.seed} / {b.seed + 1000}, {b.val_counterfactuals} alternative ego goals "
         f"per validation sample), Stage 1 {b.stage1_epochs} epochs, denoiser {b.denoiser_epochs} "
         f"epochs, Stage 2 {b.stage2_epochs} epochs, AdamW lr {b.lr:g} (cosine), batch {b.batch_size}, "
-        f"seed {b.seed}"
+        f"{seed_text}"
         + (
             f", denoiser targets (SGD consistency, teacher refinement) for {b.target_scenes} random "
             "scenes of the 6 per batch (an unbiased estimate of the paper's mean over all scenes, "
@@ -374,10 +441,70 @@ def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, comm
         "model's marginals. Ladders run: " + ", ".join(ladders) + ".",
         "",
     ]
+    return head
+
+
+def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, command: str) -> str:
+    head = report_head(runner.budget, ladders, command)
     body = [runner.ladder_markdown(name) for name in ladders]
     timings = ["", "Wall-clock seconds per run (2-core CPU shared with other jobs of this session):", ""]
     timings += [f"- {k}: {v:.0f}" for k, v in runner.timings.items()] or ["- (all cached)"]
     text = "\n".join(head) + "\n" + "\n\n".join(body) + "\n" + "\n".join(timings) + "\n"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    return text
+
+
+def seed_summary(runners: Sequence[AblationRunner], ladder: str) -> str:
+    """One table over the seeds: per row the mean and each seed's value of minADE, mAP and, where
+    the runs have them, the what-if figures (RE_ratio, SS, cos)."""
+    keys = [("rows", "minADE"), ("rows", "minOR"), ("rows", "mAP")]
+    keys += [("whatif", "RE_ratio"), ("whatif", "SS"), ("whatif", "cos")]
+    head = "| Setting | " + " | ".join(k for _, k in keys) + " |"
+    lines = [head, "|---|" + "---:|" * len(keys)]
+    for _, rows in ladder_rows(ladder):
+        for label, run, which in rows:
+            refine = which == "pdpp_refined"
+            cells = []
+            for part, key in keys:
+                values = []
+                for r in runners:
+                    res = r.evaluate(run, refine)
+                    block = (
+                        res["rows"].get("pdpp" if refine else which) if part == "rows" else res.get("whatif")
+                    )
+                    value = (block or {}).get(key) if part == "rows" or which == "pdpp" else None
+                    values.append(float("nan") if value is None else float(value))
+                if all(v != v for v in values):
+                    cells.append("")
+                    continue
+                mean = sum(values) / len(values)
+                cells.append(f"{mean:.3f} ({', '.join(f'{v:.3f}' for v in values)})")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_seed_report(
+    runners: Sequence[AblationRunner], ladders: Sequence[str], out: Path, command: str
+) -> str:
+    """:func:`write_report` for several seeds: the budget once, then per ladder one summary over
+    the seeds (mean, then each seed in brackets) and each seed's full tables."""
+    seeds = [r.budget.seed for r in runners]
+    parts = []
+    for name in ladders:
+        parts.append(
+            f"## {TITLES[name]}: seeds {', '.join(map(str, seeds))}\n\n"
+            "Mean over the seeds, each seed in brackets (oracle metrics under the GT token; what-if "
+            "figures over every validation pair; the seed sets the data, Stage 1 and Stage 2):\n\n"
+            + seed_summary(runners, name)
+        )
+        for r in runners:
+            parts.append(f"### Seed {r.budget.seed}\n\n" + r.ladder_markdown(name).split("\n", 1)[1].lstrip())
+    head = "\n".join(report_head(runners[0].budget, ladders, command, seeds)).rstrip()
+    timings = ["", "Wall-clock seconds per run (2-core CPU):", ""]
+    for r in runners:
+        timings += [f"- seed {r.budget.seed}, {k}: {v:.0f}" for k, v in r.timings.items()]
+    text = head + "\n\n" + "\n\n".join(parts) + "\n" + "\n".join(timings) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
     return text
@@ -398,22 +525,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--note", default="", help="a remark printed with the budget in the report")
-    args = p.parse_args(list(argv) if argv is not None else None)
-    ladders = (
-        list(LADDERS) if args.ladders == "all" else [s.strip() for s in args.ladders.split(",") if s.strip()]
+    p.add_argument(
+        "--seeds",
+        default=None,
+        help="comma-separated seeds (default: the budget's); each seed is its own run (data, "
+        "Stage 1, Stage 2) in WORK_s<seed>, reported seed by seed with the what-if figures side by side",
     )
+    args = p.parse_args(list(argv) if argv is not None else None)
+    budget = BUDGETS[args.budget]
+    if args.ladders == "all":  # the cfs ladder only where the budget simulates counterfactual goals
+        ladders = [name for name in LADDERS if name != "cfs" or budget.train_counterfactuals]
+    else:
+        ladders = [s.strip() for s in args.ladders.split(",") if s.strip()]
     for name in ladders:
         if name not in LADDERS:
             p.error(f"unknown ladder {name!r}; choose from {', '.join(LADDERS)}")
+    if "cfs" in ladders and not budget.train_counterfactuals:
+        p.error(
+            f"the cfs ladder trains on counterfactual goals: budget {budget.name!r} has none"
+            " (use --budget cfs)"
+        )
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    budget = BUDGETS[args.budget]
     if args.note:
         budget = replace(budget, note=args.note)
     work = Path(args.work or f"runs/ablations_{budget.name}")
-    runner = AblationRunner(budget, work, progress=not args.no_progress)
     command = "python -m pdpp_ros.train.ablations " + shlex.join(sys.argv[1:] if argv is None else list(argv))
-    write_report(runner, ladders, Path(args.out), command.strip())
+    if args.seeds is None:
+        runner = AblationRunner(budget, work, progress=not args.no_progress)
+        write_report(runner, ladders, Path(args.out), command.strip())
+    else:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+        runners = [
+            AblationRunner(
+                replace(budget, seed=seed), work.with_name(f"{work.name}_s{seed}"), not args.no_progress
+            )
+            for seed in seeds
+        ]
+        write_seed_report(runners, ladders, Path(args.out), command.strip())
     print(f"wrote {args.out}")
     return 0
 

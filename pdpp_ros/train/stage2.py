@@ -267,3 +267,26 @@ def load_stage1_into(model_path: str, share_encoder: bool | None = None):
             )
     payload["state_dict"] = state
     return PDPP.from_checkpoint(payload)
+
+
+def with_conflict_features(model):
+    """``model`` (a :class:`PDPP`) with the predictor's conflict inputs added
+    (``PredictorConfig.conflict_features``) as zero weights: it predicts exactly what ``model``
+    does until training moves them (``checkpoint.load_widened``). A model that has them already
+    comes back as it is."""
+    import copy
+
+    from pdpp_ros.model.checkpoint import load_widened
+    from pdpp_ros.model.pdpp import PDPP
+
+    if model.config.predictor.conflict_features:
+        return model
+    cfg = copy.deepcopy(model.config)
+    cfg.predictor.conflict_features = True
+    wide = PDPP(cfg)
+    own = {k: v for k, v in model.state_dict().items() if not k.startswith("predictor.")}
+    result = wide.load_state_dict(own, strict=False)
+    if result.unexpected_keys or any(not k.startswith("predictor.") for k in result.missing_keys):
+        raise ValueError(f"with_conflict_features: state does not fit: {result}")
+    load_widened(wide.predictor, model.predictor.state_dict())
+    return wide
