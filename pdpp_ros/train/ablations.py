@@ -215,22 +215,15 @@ class AblationRunner:
         train_dir, val_dir = self.work / "data" / "train", self.work / "data" / "val"
         if not (train_dir / "manifest.json").exists() or not (val_dir / "manifest.json").exists():
             from pdpp_ros.sim import generate_samples
+        # generate_samples is lazy: the simulation runs inside write_shards, so time that.
         if not (train_dir / "manifest.json").exists():
-            samples = self._timed(
-                "data train",
-                lambda: generate_samples(
-                    b.train_samples, seed=b.seed, counterfactuals=b.train_counterfactuals
-                ),
-            )
-            write_shards(samples, train_dir, _data_config(samples))
+            samples = generate_samples(b.train_samples, seed=b.seed, counterfactuals=b.train_counterfactuals)
+            self._timed("data train", lambda: write_shards(samples, train_dir, _data_config(samples)))
         if not (val_dir / "manifest.json").exists():
-            samples = self._timed(
-                "data val",
-                lambda: generate_samples(
-                    b.val_samples, seed=b.seed + 1000, counterfactuals=b.val_counterfactuals
-                ),
+            val_samples = generate_samples(
+                b.val_samples, seed=b.seed + 1000, counterfactuals=b.val_counterfactuals
             )
-            write_shards(samples, val_dir, _data_config(samples))
+            self._timed("data val", lambda: write_shards(val_samples, val_dir, _data_config(val_samples)))
         return ShardDataset(train_dir), ShardDataset(val_dir)
 
     def train_config(self, epochs: int, k_intent: int = 6) -> TrainConfig:
