@@ -497,6 +497,8 @@ def write_seed_report(
     timings = ["", "Wall-clock seconds per run (2-core CPU):", ""]
     for r in runners:
         timings += [f"- seed {r.budget.seed}, {k}: {v:.0f}" for k, v in r.timings.items()]
+    if len(timings) == 3:
+        timings.append("- (all cached: the runs that trained them logged their times)")
     text = head + "\n\n" + "\n\n".join(parts) + "\n" + "\n".join(timings) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
