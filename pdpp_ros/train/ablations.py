@@ -449,7 +449,7 @@ def write_report(runner: AblationRunner, ladders: Sequence[str], out: Path, comm
 
 
 def seed_summary(runners: Sequence[AblationRunner], ladder: str) -> str:
-    """One table over the seeds: per row the mean and each seed's value of minADE, mAP and, where
+    """One table over the seeds: per row the mean and each seed's value of minADE, minOR, mAP and, where
     the runs have them, the what-if figures (RE_ratio, SS, cos)."""
     keys = [("rows", "minADE"), ("rows", "minOR"), ("rows", "mAP")]
     keys += [("whatif", "RE_ratio"), ("whatif", "SS"), ("whatif", "cos")]
