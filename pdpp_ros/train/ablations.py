@@ -270,7 +270,7 @@ class AblationRunner:
 
     def stage2(self, run: Run) -> Path:
         from pdpp_ros.train.denoiser import load_denoiser
-        from pdpp_ros.train.stage2 import Stage2Trainer, load_stage1_into
+        from pdpp_ros.train.stage2 import Stage2Trainer, load_stage1_into, with_conflict_features
 
         out = self.work / f"stage2_{run.key()}.pt"
         if out.exists():
@@ -288,8 +288,6 @@ class AblationRunner:
         if run.objective != "paper":  # make_model's settings (--cf-weight 1, reacting pairs x2)
             cfg.stage2.cf_weight, cfg.stage2.cf_react_weight = 1.0, 2.0
         if run.objective == "whatif":
-            from pdpp_ros.train.stage2 import with_conflict_features
-
             model = with_conflict_features(model)
             cfg.stage2.cf_paired_modes, cfg.stage2.cf_reaction_weight = True, 2.0
             model.config.predictor.shared_candidates = True  # from the beam, as every row here
