@@ -279,6 +279,13 @@ def test_cli_prints_tables_and_writes_json(files, capsys):
     assert payload["rows"]["ground_truth"]["samples"] == 20 and payload["rows"]["ground_truth"]["minADE"] == 0
     assert tuple(payload["whatif"]) == WHATIF_KEYS and payload["whatif"]["pairs"] > 0
     assert isinstance(payload["whatif"]["pairs"], int)
+    # the groups split the pooled block: their agents and reacting agents add up to its shares
+    groups = payload["whatif_groups"]
+    assert groups and all(name.endswith((" moving", " still")) for name in groups)
+    agents = sum(g["agents"] for g in groups.values())
+    reacting = sum(g["agents_reacting"] for g in groups.values())
+    assert reacting / agents == pytest.approx(payload["whatif"]["reacting_agent_share"])
+    assert "by group of agents" in text
     assert "What-if metrics" in text and "RE/RE0" in text and "Ground truth" in text
     assert set(METRICS) <= set(payload["rows"]["cv"])
     assert {"pdpp_cf_token", "pdpp_factual_token", "parkdiffusion_dagger", "cv"} <= set(

@@ -181,3 +181,42 @@ def test_bad_shapes_name_the_field():
     ones = np.ones(fac.shape[:3], bool)
     with pytest.raises(ValueError, match="scenes_cf"):
         pair_terms(sf, pf, sc[:, :, :2], pc, fac, ones, cf, ones, amask)
+
+
+def test_groups_split_the_figures_by_class_and_motion():
+    """Agent 1 (a moving car in both pairs) reacts in pair 0 and is predicted at half its
+    reaction; agent 2 (a standing pedestrian) holds in both pairs and is predicted to drift
+    0.2 m sideways in pair 1 only. By hand: cars 2 agents, 1 reacting, RE 0.375 of RE0 0.75,
+    cos 1, no holding car; pedestrians 2 agents, none reacting, SS (0 + 0.2) / 2."""
+    fac, cf, amask = make_pairs()
+    sf, pf, sc, pc = predictor(fac, cf, "half")
+    sc[1, 1, 2, :, 1] += 0.2  # the likelier scene (index 1) of pair 1
+    fmask, cmask = np.ones(fac.shape[:3], bool), np.ones(cf.shape[:3], bool)
+    agent_class = np.array([[1, 1, 3, 1]] * 2)  # CONTRACT.md numbering: 1 car, 3 pedestrian
+    velocity = np.zeros((2, 4, 2))
+    velocity[:, 1] = [-1.0, 0.0]  # 1 m/s: moving
+    velocity[:, 2] = [0.3, 0.2]  # 0.36 m/s: standing
+    groups = W.agent_groups(agent_class, velocity)
+    assert groups[0, 1] == "car moving" and groups[0, 2] == "pedestrian still"
+    acc = WhatIfAccumulator()
+    acc.add(pair_terms(sf, pf, sc, pc, fac, fmask, cf, cmask, amask), groups=groups)
+    out = acc.group_summary()
+    assert set(out) == {"car moving", "pedestrian still"}  # the ego and the padding take no part
+    car, ped = out["car moving"], out["pedestrian still"]
+    assert (car["agents"], car["agents_reacting"], ped["agents"], ped["agents_reacting"]) == (2, 1, 2, 0)
+    assert car["reacting_share"] == 0.5 and car["RE0_share"] == 1.0 and ped["RE0_share"] == 0.0
+    assert car["RE"] == pytest.approx(0.375) and car["RE0"] == pytest.approx(0.75)
+    assert car["RE_ratio"] == pytest.approx(0.5) and car["cos"] == pytest.approx(1.0)
+    assert np.isnan(car["SS"]) and np.isnan(ped["RE"]) and np.isnan(ped["cos"])
+    assert ped["SS"] == pytest.approx(0.1)
+    # the pooled block is unchanged by grouping
+    assert acc.summary()["RE_ratio"] == pytest.approx(0.5) and acc.summary()["SS"] == pytest.approx(0.1)
+
+
+def test_groups_of_the_wrong_shape_are_refused():
+    fac, cf, amask = make_pairs()
+    terms = pair_terms(
+        *predictor(fac, cf, "copy"), fac, np.ones(fac.shape[:3], bool), cf, np.ones(cf.shape[:3], bool), amask
+    )
+    with pytest.raises(ValueError, match="groups"):
+        WhatIfAccumulator().add(terms, groups=np.array([["car moving"] * 3] * 2, object))

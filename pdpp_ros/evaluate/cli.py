@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pdpp_ros.evaluate import tables
 from pdpp_ros.evaluate.evaluation import INTENTIONS, EvalConfig, evaluate
+from pdpp_ros.evaluate.whatif import MOVING_MPS
 from pdpp_ros.paths import default_model_path
 
 INTENTION_TEXT = {
@@ -141,6 +142,9 @@ def eval_main(argv: list[str]) -> int:
                 "the ego's factual and counterfactual endpoints, CONTRACT.md v1.1):"
             )
             print(tables.whatif_table({"pdpp": result.whatif}, style=style))
+            if result.whatif_groups:
+                print(f"\nThe same by group of agents (class; moving: faster than {MOVING_MPS} m/s now):")
+                print(tables.whatif_group_table(result.whatif_groups, style=style))
     elif not args.no_counterfactual:
         print("\n(no counterfactual futures in this data: generate it with --counterfactuals K)")
     if args.json is not None:

@@ -52,7 +52,7 @@ from pdpp_ros.evaluate.scoring import (
     intention_index,
     score_rows,
 )
-from pdpp_ros.evaluate.whatif import WhatIfAccumulator, pair_terms, whatif_tokens
+from pdpp_ros.evaluate.whatif import WhatIfAccumulator, agent_groups, pair_terms, whatif_tokens
 from pdpp_ros.schema import Sample, SceneBatch, collate
 
 CF_ROWS = ("cv", "parkdiffusion_dagger", "pdpp_factual_token", "pdpp_cf_token", "pdpp_cf_query")
@@ -88,6 +88,8 @@ class EvalResult:
     counterfactual_reacting: dict[str, dict[str, float]] | None = None  # reacting pairs only
     also: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)  # {intention: rows}
     whatif: dict[str, float] | None = None  # the what-if block (pdpp_ros.evaluate.whatif)
+    # the same per group of agents (class x moving at the current step): where the error sits
+    whatif_groups: dict[str, dict[str, float]] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-safe dict (NaN, e.g. a metric with no scored sample, becomes null)."""
@@ -98,6 +100,8 @@ class EvalResult:
             out["counterfactual_reacting"] = _clean(self.counterfactual_reacting)
         if self.whatif is not None:
             out["whatif"] = _clean({"whatif": self.whatif})["whatif"]
+        if self.whatif_groups is not None:
+            out["whatif_groups"] = _clean(self.whatif_groups)
         if self.also:
             out["also"] = {
                 name: {"intention": name, "rows": _clean(rows)} for name, rows in self.also.items()
@@ -107,7 +111,7 @@ class EvalResult:
 
 def _clean(rows: dict[str, dict[str, float]]) -> dict[str, dict[str, float | int | None]]:
     def value(name: str, v: float) -> float | int | None:
-        if name in ("samples", "pairs"):  # counts
+        if name in ("samples", "pairs", "agents", "agents_reacting"):  # counts
             return int(v)
         return None if v != v else float(v)
 
@@ -264,7 +268,8 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
                 cf_over["future_mask"],
                 pair["agent_mask"],
                 mcfg,
-            )
+            ),
+            groups=agent_groups(pair["agent_class"], pair["current"][..., 4:6]),
         )
         reacting = reacting_pairs(
             arrays["future"][b],
@@ -316,6 +321,7 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
         counterfactual_reacting=react_out,
         also={intent: summaries[intent] for intent in intentions[1:]},
         whatif=whatif_acc.summary() if seen_cf else None,
+        whatif_groups=whatif_acc.group_summary() if seen_cf else None,
     )
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-from pdpp_ros.evaluate.whatif import WHATIF_KEYS
+from pdpp_ros.evaluate.whatif import GROUP_KEYS, WHATIF_KEYS
 
 ORACLE = ("minADE", "minFDE", "minMR", "minOR", "mAP", "mAP_hit")
 FINAL = ("fADE", "fFDE", "fMR", "fOR")
@@ -65,6 +65,11 @@ HEADERS = {
     "cf_minADE_kfac": "cf minADE k_fac [m]",
     "cf_minADE_kcf_reacting": "reacting: k_cf [m]",
     "cf_minADE_kfac_reacting": "reacting: k_fac [m]",
+    # what-if by group of agents (whatif_group_table)
+    "agents": "agents",
+    "agents_reacting": "reacting",
+    "reacting_share": "reacting share",
+    "RE0_share": "share of RE0",
 }
 ROW_NAMES = {
     "cv": "Constant velocity",
@@ -258,6 +263,22 @@ def ladder_table(
             titles[len(rows)] = title
         rows.extend(block)
     return format_table(rows, columns, style=style, first_header=first_header, digits=digits, sections=titles)
+
+
+def whatif_group_table(groups: RowsByKey, style: str = "markdown", digits: int = 3) -> str:
+    """The what-if figures per group of agents (``EvalResult.whatif_groups``, rows by group
+    name, :data:`pdpp_ros.evaluate.whatif.GROUP_KEYS`): where the reaction error sits. Groups
+    are parts of one predictor, not rivals, so no cell is bold."""
+    rows = [(name, values) for name, values in groups.items()]
+    return format_table(
+        rows,
+        GROUP_KEYS,
+        style=style,
+        groups=[("agents", GROUP_KEYS[:4]), ("reaction", GROUP_KEYS[4:])],
+        digits=digits,
+        first_header="Agents",
+        highlight=False,
+    )
 
 
 def whatif_table(

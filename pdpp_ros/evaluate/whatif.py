@@ -28,6 +28,13 @@ have at least one step known in both futures; "steps" are those steps. The cosin
 the predicted reaction at that step is zero (no direction predicted). All pooled means are over
 agents (or pairs) of the whole set, not per pair first; a figure with nothing to average is NaN
 (``null`` in JSON). The ego itself never counts: its change is the intervention.
+
+Where the error sits (not in CONTRACT.md; ``pdpp-eval``'s ``whatif_groups``): the same figures
+per group of agents, by class and by whether the agent moves at the current step
+(:func:`agent_groups`): ``agents`` and ``agents_reacting`` of the group, ``reacting_share``
+(reacting over the group's agents), ``RE0_share`` (the group's part of the summed RE0 of all
+groups: what fixing it would win), ``RE``, ``RE0``, ``RE_ratio``, ``cos`` over its reacting
+agents and ``SS`` over its holding ones.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pdpp_ros.evaluate.metrics import MetricConfig, displacement_errors, mean_over_agents, top_scene
+from pdpp_ros.schema import AgentClass
 
 WHATIF_KEYS = (
     "pairs",
@@ -52,6 +60,30 @@ WHATIF_KEYS = (
     "cf_minADE_kcf_reacting",
     "cf_minADE_kfac_reacting",
 )
+
+
+GROUP_KEYS = (
+    "agents",
+    "agents_reacting",
+    "reacting_share",
+    "RE0_share",
+    "RE",
+    "RE0",
+    "RE_ratio",
+    "SS",
+    "cos",
+)
+MOVING_MPS = 0.5  # an agent faster than this at the current step "moves" (the ego's own floor)
+
+
+def agent_groups(agent_class: np.ndarray, velocity: np.ndarray, moving_mps: float = MOVING_MPS) -> np.ndarray:
+    """(P, N) group names such as ``"car moving"`` / ``"pedestrian still"`` from the agents'
+    class (P, N) and current velocity (P, N, 2): moving when faster than ``moving_mps``."""
+    names = {int(c): c.name.lower() for c in AgentClass}
+    cls = np.asarray(agent_class).astype(int)
+    speed = np.linalg.norm(np.asarray(velocity, np.float64)[..., :2], axis=-1)
+    kind = np.array([names.get(int(c), "unknown") for c in cls.ravel()], dtype=object).reshape(cls.shape)
+    return kind + np.where(speed > moving_mps, " moving", " still").astype(object)
 
 
 def last_valid_position(future: np.ndarray, future_mask: np.ndarray) -> np.ndarray:
@@ -178,12 +210,17 @@ class WhatIfAccumulator:
     """Pools :func:`pair_terms` over batches; :meth:`summary` gives the ``whatif`` block."""
 
     sums: dict[str, float] = field(default_factory=dict)
+    group_sums: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def _add(self, name: str, value: float) -> None:
         self.sums[name] = self.sums.get(name, 0.0) + float(value)
 
-    def add(self, terms: dict[str, np.ndarray]) -> None:
+    def add(self, terms: dict[str, np.ndarray], groups: np.ndarray | None = None) -> None:
+        """Pool one batch's :func:`pair_terms`; ``groups`` (P, N) names each agent's group
+        (:func:`agent_groups`) for :meth:`group_summary`."""
         reacting, holding = terms["reacting"], terms["holding"]
+        if groups is not None:
+            self._add_groups(terms, np.asarray(groups))
         pair_reacting = terms["pair_reacting"]
         self._add("pairs", len(pair_reacting))
         self._add("pairs_reacting", pair_reacting.sum())
@@ -197,6 +234,50 @@ class WhatIfAccumulator:
             for suffix, sel in (("", np.isfinite(value)), ("_reacting", np.isfinite(value) & pair_reacting)):
                 self._add(name + suffix, value[sel].sum())
                 self._add(name + suffix + "_n", sel.sum())
+
+    def _add_groups(self, terms: dict[str, np.ndarray], groups: np.ndarray) -> None:
+        considered, reacting, holding = terms["considered"], terms["reacting"], terms["holding"]
+        if groups.shape != considered.shape:
+            raise ValueError(f"whatif: groups has shape {groups.shape}, want {considered.shape}")
+        for name in np.unique(groups[considered]):
+            mine = groups == name
+            sums = self.group_sums.setdefault(str(name), {})
+            react, hold = mine & reacting, mine & holding
+            for key, value in (
+                ("agents", (mine & considered).sum()),
+                ("agents_reacting", react.sum()),
+                ("agents_holding", hold.sum()),
+                ("re", terms["re"][react].sum()),
+                ("r0", terms["r0"][react].sum()),
+                ("cos", terms["cos"][react].sum()),
+                ("ss", terms["ss"][hold].sum()),
+            ):
+                sums[key] = sums.get(key, 0.0) + float(value)
+
+    def group_summary(self) -> dict[str, dict[str, float | int]]:
+        """``{group: {key: value}}`` for every key of :data:`GROUP_KEYS` (groups sorted by name)."""
+        total_r0 = sum(g.get("r0", 0.0) for g in self.group_sums.values())
+        out: dict[str, dict[str, float | int]] = {}
+        for name in sorted(self.group_sums):
+            g = self.group_sums[name]
+
+            def ratio(num: float, den: float) -> float:
+                return num / den if den > 0 else float("nan")
+
+            n_react = g.get("agents_reacting", 0.0)
+            re, re0 = ratio(g.get("re", 0.0), n_react), ratio(g.get("r0", 0.0), n_react)
+            out[name] = {
+                "agents": int(g.get("agents", 0)),
+                "agents_reacting": int(n_react),
+                "reacting_share": ratio(n_react, g.get("agents", 0.0)),
+                "RE0_share": ratio(g.get("r0", 0.0), total_r0),
+                "RE": re,
+                "RE0": re0,
+                "RE_ratio": re / re0 if re0 > 0 else float("nan"),
+                "SS": ratio(g.get("ss", 0.0), g.get("agents_holding", 0.0)),
+                "cos": ratio(g.get("cos", 0.0), n_react),
+            }
+        return out
 
     def summary(self) -> dict[str, float | int]:
         """``{key: value}`` for every key of :data:`WHATIF_KEYS` (NaN where nothing to average)."""
