@@ -49,6 +49,12 @@ def model_seconds(g: Graph) -> float:
     return float(status[1].get("model_ms", "nan")) / 1e3 if status else float("nan")
 
 
+def received_ego(g: Graph) -> int:
+    """Odometry messages the node has taken, from diagnostics (0 before the first)."""
+    status = g.last_status()
+    return int(status[1].get("received_ego", 0)) if status else 0
+
+
 def fresh_status(g: Graph, timeout: float = 30.0) -> dict[str, str]:
     """The values of a diagnostics message sent after this call."""
     seen = len(g.received["diag"])
@@ -68,8 +74,12 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
             assert g.wait_for_node(60.0), node.log()
             stamps = []
             for k, f in enumerate(frames[: HISTORY + WARMUP]):
-                # Warm-up: one frame at a time, each trigger's prediction waited for.
+                # Warm-up: one frame at a time, each taken by the node before the next (eleven
+                # back to back can overflow keep-last 10 on a starved CPU: CI lost the first
+                # odometry once, and the first trigger never came), each trigger's prediction
+                # waited for.
                 stamps.append(convert.to_nsec(publish_frame(g, f).header.stamp))
+                assert g.spin_until(lambda n=k + 1: received_ego(g) >= n, 60.0), g.last_status()
                 want = k + 1 - HISTORY
                 assert g.spin_until(lambda w=want: len(g.received["whatif"]) >= w, 60.0), node.log()
             assert g.spin_until(lambda: np.isfinite(model_seconds(g)), 30.0), g.last_status()
@@ -87,7 +97,7 @@ def test_slow_model_does_not_block_inputs(tmp_path) -> None:
             # executor blocked by inference would lose inputs, and these counts would stall).
             assert g.spin_until(
                 lambda: (
-                    int(g.last_status()[1].get("received_ego", 0)) == len(frames)
+                    received_ego(g) == len(frames)
                     and int(g.last_status()[1].get("received_tracks", 0)) == len(frames)
                 ),
                 60.0,
