@@ -198,3 +198,23 @@ def test_factual_rollout_of_a_cut_sample_reproduces_its_factual_future_exactly()
         got = Recording.stack(single.run(tf * sub, sub)[1:])
         np.testing.assert_array_equal(got.xy, run.recording.xy[:, c + 1 : c + 1 + tf])
         np.testing.assert_array_equal(got.mask, run.recording.mask[:, c + 1 : c + 1 + tf])
+
+
+def test_pedestrian_reads_an_ego_six_seconds_away_and_waits_for_it(lot_and_planner, ego_plans):
+    """Others read where the ego is heading ~5.6 s ahead (``Kinematics.ego_lookahead_s``): a
+    pedestrian about to cross with the ego 18 m (6 s) short of its crossing waits instead of
+    stepping out just in front of it, and crosses at once when the ego turns off before it."""
+    lot, planner = lot_and_planner
+    crossing = planner.ped_cross(spot_at(lot, 50.0, -1), np.random.default_rng(1))
+    ped = spec(1, crossing, cls=AgentClass.PEDESTRIAN, hold=4.0)
+    rec_pass, w_pass = simulate([spec(0, ego_plans["straight"]), ped], 16.0)
+    rec_turn, w_turn = simulate([spec(0, ego_plans["turn_left"]), ped], 16.0)
+    assert_no_overlap(rec_pass, w_pass)
+    assert_no_overlap(rec_turn, w_turn)
+    at_hold = int(round(4.0 / DT))
+    gap = crossing.xy[0, 0] - rec_pass.xy[0, at_hold, 0]
+    assert 15.0 < gap < 21.0 and speeds(rec_pass, 0)[at_hold] > 2.5  # the ego is ~6 s away
+    at_7s = int(round(7.0 / DT))
+    walked_pass, walked_turn = progress(rec_pass, w_pass, 1)[at_7s], progress(rec_turn, w_turn, 1)[at_7s]
+    assert walked_pass < 1.0, walked_pass  # it waits at the edge of the aisle ...
+    assert walked_turn > 2.0, walked_turn  # ... and walks when the ego turns off before it

@@ -40,7 +40,10 @@ class Kinematics:
     contact_margin: float = 0.3  # m around a vehicle's box that counts as about to touch
     contact_lookahead_s: float = 0.5  # the box is checked this far ahead along the path
     lookahead_s: tuple[float, ...] = (0.7, 1.4, 2.1)  # where others are predicted on their paths
-    ego_lookahead_s: tuple[float, ...] = (2.8, 3.5, 4.2)  # ... and the ego, further (its intent is read)
+    # ... and the ego, further (its intent is read): to 5.6 s, about 14 m at a lot's 2.5 m/s, where
+    # drivers and pedestrians see a car slow to turn in (up to 4.2 s, fewer than one non-ego agent
+    # in ten reacted to a changed ego goal: issue 12)
+    ego_lookahead_s: tuple[float, ...] = (2.8, 3.5, 4.2, 4.9, 5.6)
     step_aside_m: float = 0.7
     step_aside_rate: float = 0.8  # m/s
     step_aside_range_m: float = 3.0
