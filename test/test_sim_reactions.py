@@ -110,6 +110,21 @@ def ego_plans(lot_and_planner):
     return plans
 
 
+def crossing_runs(lot_and_planner, ego_plans, hold: float):
+    """A pedestrian crossing AISLE at x ~ 55 m from ``hold`` s on, simulated with the ego driving
+    straight through its crossing and with the ego turning off before it (nobody touches in
+    either): (crossing path, (recording, world) straight, (recording, world) turning)."""
+    lot, planner = lot_and_planner
+    crossing = planner.ped_cross(spot_at(lot, 50.0, -1), np.random.default_rng(1))
+    ped = spec(1, crossing, cls=AgentClass.PEDESTRIAN, hold=hold)
+    runs = []
+    for plan in ("straight", "turn_left"):
+        rec, world = simulate([spec(0, ego_plans[plan]), ped], 16.0)
+        assert_no_overlap(rec, world)
+        runs.append((rec, world))
+    return crossing, runs[0], runs[1]
+
+
 def test_oncoming_car_yields_to_an_ego_turning_across_its_lane_and_not_to_one_going_straight(
     lot_and_planner, ego_plans
 ):
@@ -156,14 +171,8 @@ def test_car_waits_behind_an_ego_that_stops_to_park(lot_and_planner, ego_plans):
 def test_pedestrian_pauses_for_an_ego_that_will_pass_in_front_and_walks_on_when_it_turns_away(
     lot_and_planner, ego_plans
 ):
-    lot, planner = lot_and_planner
-    crossing = planner.ped_cross(spot_at(lot, 50.0, -1), np.random.default_rng(1))
+    crossing, (rec_pass, w_pass), (rec_turn, w_turn) = crossing_runs(lot_and_planner, ego_plans, hold=6.0)
     assert abs(crossing.xy[0, 0] - crossing.xy[-1, 0]) < 1.0  # straight across the aisle, x ~ 55 m
-    ped = spec(1, crossing, cls=AgentClass.PEDESTRIAN, hold=6.0)
-    rec_pass, w_pass = simulate([spec(0, ego_plans["straight"]), ped], 16.0)
-    rec_turn, w_turn = simulate([spec(0, ego_plans["turn_left"]), ped], 16.0)
-    assert_no_overlap(rec_pass, w_pass)
-    assert_no_overlap(rec_turn, w_turn)
     at_10s = int(round(10.0 / DT))
     walked_pass, walked_turn = progress(rec_pass, w_pass, 1)[at_10s], progress(rec_turn, w_turn, 1)[at_10s]
     assert walked_turn - walked_pass > 2.0, (walked_pass, walked_turn)
@@ -204,13 +213,7 @@ def test_pedestrian_reads_an_ego_six_seconds_away_and_waits_for_it(lot_and_plann
     """Others read where the ego is heading ~5.6 s ahead (``Kinematics.ego_lookahead_s``): a
     pedestrian about to cross with the ego 18 m (6 s) short of its crossing waits instead of
     stepping out just in front of it, and crosses at once when the ego turns off before it."""
-    lot, planner = lot_and_planner
-    crossing = planner.ped_cross(spot_at(lot, 50.0, -1), np.random.default_rng(1))
-    ped = spec(1, crossing, cls=AgentClass.PEDESTRIAN, hold=4.0)
-    rec_pass, w_pass = simulate([spec(0, ego_plans["straight"]), ped], 16.0)
-    rec_turn, w_turn = simulate([spec(0, ego_plans["turn_left"]), ped], 16.0)
-    assert_no_overlap(rec_pass, w_pass)
-    assert_no_overlap(rec_turn, w_turn)
+    crossing, (rec_pass, w_pass), (rec_turn, w_turn) = crossing_runs(lot_and_planner, ego_plans, hold=4.0)
     at_hold = int(round(4.0 / DT))
     gap = crossing.xy[0, 0] - rec_pass.xy[0, at_hold, 0]
     assert 15.0 < gap < 21.0 and speeds(rec_pass, 0)[at_hold] > 2.5  # the ego is ~6 s away
