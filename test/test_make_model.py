@@ -75,3 +75,20 @@ def test_make_model_init_from_a_trained_model_shares_its_stage2_encoder(tmp_path
         assert torch.equal(v, src.denoiser.state_dict()[k]), k
     payload = load_checkpoint(out)
     assert payload["meta"]["init_from"] == str(src_path) and payload["meta"]["objective"] == "full"
+
+
+def test_make_model_records_the_seed_of_the_data_it_was_given(tmp_path) -> None:
+    """With --train-data / --val-data the checkpoint says which simulated data trained it (their
+    manifests' seed and goals), not the seed options of the command, which made nothing."""
+    from pdpp_ros.sim.dataset import write_dataset
+
+    write_dataset(tmp_path / "train", 32, seed=7, counterfactuals=2, workers=1, progress=False)
+    write_dataset(tmp_path / "val", 8, seed=8, counterfactuals=1, workers=1, progress=False)
+    out = tmp_path / "m.pt"
+    args = ["--train-data", str(tmp_path / "train"), "--val-data", str(tmp_path / "val")]
+    args += ["--epochs1", "1", "--epochs2", "1", "--denoiser-epochs", "1", "--batch-size", "16"]
+    args += ["--max-val-samples", "8", "--no-progress", "--work", str(tmp_path / "w"), "--out", str(out)]
+    assert make_model.main(args) == 0
+    meta = load_checkpoint(out)["meta"]
+    assert (meta["train_seed"], meta["train_counterfactuals"], meta["train_source"]) == (7, 2, "sim")
+    assert (meta["val_seed"], meta["val_counterfactuals"]) == (8, 1)

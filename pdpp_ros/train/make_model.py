@@ -151,6 +151,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def data_origin(path: Path) -> dict:
+    """The ``meta`` of a shard directory's manifest (``source``, and for simulated data ``seed``
+    and ``counterfactuals``); empty when the manifest has none."""
+    meta = read_manifest(path).get("meta", {})
+    return dict(meta) if isinstance(meta, dict) else {}
+
+
 def ensure_dataset(
     path: Path, samples: int, seed: int, counterfactuals: int, workers: int, progress: bool
 ) -> None:
@@ -309,14 +316,18 @@ def main(argv: list[str] | None = None) -> int:
     t_data = time.perf_counter() - t_start
     train, val = ShardDataset(train_dir), ShardDataset(val_dir)
     objective = objective_name(args)
+    train_origin, val_origin = data_origin(train_dir), data_origin(val_dir)
     common_meta = {
         "made_by": "python -m pdpp_ros.train.make_model "
         + " ".join(argv if argv is not None else sys.argv[1:]),
         "budget": args.budget,
-        "train_seed": args.train_seed,
-        "val_seed": args.val_seed,
-        "train_counterfactuals": args.train_counterfactuals,
-        "val_counterfactuals": args.val_counterfactuals,
+        # what the data are, from their manifests: with --train-data / --val-data the seed and
+        # counterfactual options of this command did not make them
+        "train_seed": train_origin.get("seed"),
+        "val_seed": val_origin.get("seed"),
+        "train_counterfactuals": train_origin.get("counterfactuals"),
+        "val_counterfactuals": val_origin.get("counterfactuals"),
+        "train_source": train_origin.get("source"),
     }
 
     stage1 = work / "stage1.pt"
