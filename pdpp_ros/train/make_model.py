@@ -151,10 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def data_origin(path: Path) -> dict:
-    """The ``meta`` of a shard directory's manifest (``source``, and for simulated data ``seed``
-    and ``counterfactuals``); empty when the manifest has none."""
-    meta = read_manifest(path).get("meta", {})
+def data_origin(data: ShardDataset) -> dict:
+    """The ``meta`` of a data set's manifest (``source``, and for simulated data ``seed`` and
+    ``counterfactuals``); empty when the manifest has none."""
+    meta = data.manifest.get("meta", {})
     return dict(meta) if isinstance(meta, dict) else {}
 
 
@@ -316,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     t_data = time.perf_counter() - t_start
     train, val = ShardDataset(train_dir), ShardDataset(val_dir)
     objective = objective_name(args)
-    train_origin, val_origin = data_origin(train_dir), data_origin(val_dir)
+    train_origin, val_origin = data_origin(train), data_origin(val)
     common_meta = {
         "made_by": "python -m pdpp_ros.train.make_model "
         + " ".join(argv if argv is not None else sys.argv[1:]),
