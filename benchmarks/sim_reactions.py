@@ -43,8 +43,10 @@ def reaction_counts(samples) -> tuple[int, int, int, int]:
 
 
 def lookahead_grid(longest: float) -> tuple[float, ...]:
-    """2.8, 3.5, ... s up to ``longest`` (the default's spacing)."""
-    return tuple(float(t) for t in np.round(np.arange(2.8, longest + 1e-6, 0.7), 2))
+    """The default's grid (first value, spacing) continued or cut to end at ``longest``."""
+    default = Kinematics().ego_lookahead_s
+    first, step = default[0], default[1] - default[0]
+    return tuple(float(t) for t in np.round(np.arange(first, longest + 1e-6, step), 2))
 
 
 def main() -> None:
