@@ -107,6 +107,30 @@ def test_a_cf_supervised_step_trains_every_pair_under_its_k_cf(cf_data, stage1):
     )
 
 
+def test_the_readout_reaction_term_adds_its_weighted_loss_on_the_most_likely_scenes_modes(cf_data, stage1):
+    cfg = _config(1)
+    cfg.stage2.cf_weight = 1.0
+    cfg.stage2.cf_reaction_weight = 2.0
+    model = load_stage1_into(str(stage1))
+    model.config.predictor.shared_candidates = True
+    cfg.model = model.config
+    trainer = Stage2Trainer(model, cfg, cf_data, stage1.with_name("s2_readout.pt"), show_progress=False)
+    trainer.model.eval()  # no dropout: the two steps below see the same prediction
+    batch = trim_padding(cf_data.batch(np.arange(32)))
+    without = trainer.supervised_step(batch)
+    assert not any(k.startswith("readout_") for k in without.sup_logs)
+    trainer.config.stage2.cf_reaction_readout_weight = 3.0
+    step = trainer.supervised_step(batch)
+    logs = step.sup_logs
+    assert logs["readout_react_base"] > 0  # the batch has reacting agents
+    torch.testing.assert_close(
+        step.sup_loss - without.sup_loss, torch.tensor(3.0 * logs["readout_react_loss"]), rtol=1e-4, atol=1e-4
+    )
+    # The readout term scores the modes of the top scene, not the factual winners: on a model
+    # that has not learnt to rank, they differ somewhere, and so do the two errors.
+    assert logs["readout_react_err"] != logs["react_err"]
+
+
 def test_cf_supervision_learns_the_reactions_factual_training_cannot(
     cf_data, stage1, tmp_path, one_torch_thread
 ):

@@ -12,6 +12,7 @@ import torch
 from pdpp_ros.model.config import Stage2LossConfig
 from pdpp_ros.model.predictor import JointPrediction
 from pdpp_ros.train.losses import best_modes, reaction_loss, stage2_supervised_loss
+from pdpp_ros.train.stage2 import readout_modes
 
 T = 4
 
@@ -121,3 +122,52 @@ def test_reaction_loss_is_the_mean_reaction_error_of_reacting_plus_holding_agent
     # a pair with weight 0 teaches nothing
     zero, _ = loss_with(torch.zeros(1, 1))
     assert float(zero) == 0.0
+
+
+def test_readout_modes_are_the_most_likely_scenes_and_their_reaction_is_the_one_the_metric_reads():
+    # Agent 1 has two marginals; the factual future lies on mode 0 (the WTA winner), but the
+    # selector ranks the scene with mode 1 first, so mode 1 is what the what-if metrics read.
+    # Under k_cf mode 0 moves +1 m in x, mode 1 does not move; the truth moves -1 m.
+    n, m = 2, 2
+    fac = np.zeros((1, 1, n, m, T, 2))
+    fac[0, 0, 1, 0] = _line(0, 0, 1.0)
+    fac[0, 0, 1, 1] = _line(0, 3, 1.0)
+    cf = fac.copy()
+    cf[0, 0, 1, 0] = _line(1, 0, 1.0)
+    y_fac = np.zeros((1, n, T, 2))
+    y_fac[0, 1] = _line(0, 0, 1.0)
+    y_cf = y_fac.copy()[:, None]
+    y_cf[0, 0, 1] = _line(-1, 0, 1.0)
+    mask = np.ones((1, n, T), dtype=bool)
+    agent_mask = np.array([[True, True]])
+
+    def with_scenes(marginals: np.ndarray) -> JointPrediction:
+        pred = _prediction(marginals, agent_mask)
+        pred.scene_modes = torch.tensor([[[[0, 0], [0, 1], [0, 0]]]])  # (B, I, S, N)
+        pred.scene_logits = torch.tensor([[[0.2, 1.5, float("-inf")]]])
+        return pred
+
+    p_fac, p_cf = with_scenes(fac), with_scenes(cf)
+    readout = readout_modes(p_fac)
+    assert readout.tolist() == [[[0, 1]]]
+    f = torch.tensor(y_fac, dtype=torch.float32)
+    wta = best_modes(p_fac, f, torch.tensor(mask))[:, 0]
+    assert wta.tolist() == [[0, 0]]
+
+    def react_err(modes: torch.Tensor) -> float:
+        _, logs = reaction_loss(
+            p_fac,
+            p_cf,
+            modes,
+            f,
+            torch.tensor(mask),
+            torch.tensor(y_cf, dtype=torch.float32),
+            torch.tensor(mask[:, None]),
+            torch.ones(1, 1),
+            0.5,
+        )
+        return logs["react_err"]
+
+    # WTA mode: predicted +1, true -1 -> 2 m per step; readout mode: predicted 0 -> 1 m per step
+    assert math.isclose(react_err(wta), 2.0, rel_tol=1e-4)
+    assert math.isclose(react_err(readout[:, 0]), 1.0, rel_tol=1e-4)

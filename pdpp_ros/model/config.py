@@ -158,6 +158,10 @@ class Stage2LossConfig:
     cf_paired_modes: bool = False
     # lambda_react: weight of the reaction loss |r_hat - r| on those paired marginals (0: off).
     cf_reaction_weight: float = 0.0
+    # The same reaction loss on the marginals of the most likely factual scene: the ones the
+    # what-if metrics and a planner read (the WTA mode above is the most likely one in only part
+    # of the agents, and the other modes' reactions are otherwise untrained). 0: off.
+    cf_reaction_readout_weight: float = 0.0
 
 
 @dataclass

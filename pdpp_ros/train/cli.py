@@ -67,6 +67,12 @@ def stage2_parser() -> argparse.ArgumentParser:
         "--cf-reaction-weight", type=float, default=None, help="λ_react of the reaction loss (default 0: off)"
     )
     g.add_argument(
+        "--cf-reaction-readout-weight",
+        type=float,
+        default=None,
+        help="the reaction loss on the most likely scene's marginals (default 0: off)",
+    )
+    g.add_argument(
         "--candidates", choices=("beam", "diverse"), default=None, help="how the joint candidates are built"
     )
     g.add_argument(
@@ -134,6 +140,7 @@ def build_stage2_trainer(args: argparse.Namespace):
         "cf_same_token_weight",
         "cf_paired_modes",
         "cf_reaction_weight",
+        "cf_reaction_readout_weight",
     ):
         if getattr(args, name) is not None:
             setattr(cfg.stage2, name, getattr(args, name))

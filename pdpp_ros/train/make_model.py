@@ -103,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="λ_react: the reaction loss on those paired marginals (0: off)",
     )
     p.add_argument(
+        "--cf-reaction-readout-weight",
+        type=float,
+        default=0.0,
+        help="the same reaction loss on the marginals of the most likely scene, which the what-if "
+        "metrics read (Stage2LossConfig.cf_reaction_readout_weight; 0: off)",
+    )
+    p.add_argument(
         "--candidates",
         choices=("beam", "diverse"),
         default="diverse",
@@ -270,6 +277,7 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
     cfg.stage2.cf_paired_modes = args.cf_paired_modes
     cfg.stage2.cf_reaction_weight = args.cf_reaction_weight
+    cfg.stage2.cf_reaction_readout_weight = args.cf_reaction_readout_weight
     return cfg
 
 

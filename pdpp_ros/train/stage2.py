@@ -95,6 +95,14 @@ def last_valid_xy(future: Tensor, mask: Tensor) -> Tensor:
     return torch.where(mask.any(-1, keepdim=True), xy, torch.zeros_like(xy))
 
 
+def readout_modes(pred: JointPrediction) -> Tensor:
+    """(B, I, N) the marginal each agent takes in the most likely scene of each intention (the
+    scene the what-if metrics read); no gradient flows through the choice."""
+    top = pred.scene_logits.detach().argmax(-1)  # (B, I)
+    n = pred.scene_modes.shape[-1]
+    return pred.scene_modes.gather(2, top[..., None, None].expand(-1, -1, 1, n))[:, :, 0]
+
+
 def counterfactual_pairs(
     batch: SceneBatch, tokens: IntentTokens, gt_index: Tensor, cfg
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -208,6 +216,21 @@ class Stage2Trainer(Trainer):
                 )
                 loss = loss + cfg.cf_reaction_weight * r_loss
                 logs.update(r_logs)
+            if cfg.cf_reaction_readout_weight > 0:
+                top_modes = readout_modes(pred)[:, 0]
+                t_loss, t_logs = reaction_loss(
+                    pred,
+                    pred_cf,
+                    top_modes,
+                    batch.future,
+                    batch.future_mask,
+                    batch.cf_future,
+                    batch.cf_future_mask,
+                    weight,
+                    cfg.cf_react_m,
+                )
+                loss = loss + cfg.cf_reaction_readout_weight * t_loss
+                logs.update({f"readout_{k}": v for k, v in t_logs.items()})
         logs["cf_pairs"] = float((weight > 0).sum())
         logs["cf_reacting"] = float((react & (weight > 0)).sum())
         return Stage2Step(
