@@ -107,8 +107,9 @@ def job_reactions(
     run, job, draws: int, jitter_s: float, rng: np.random.Generator, config: DataConfig, sim, routes=None
 ):
     """Reactions of every agent present at t0 under ``draws + 1`` draws of the hidden times (draw
-    0 unchanged): returns (r (D, K, A, T, 2), known (D, K, A, T), considered agents (A,) bool),
-    or None when no goal moves the ego's endpoint by more than ``sim.cf_min_shift_m``."""
+    0 unchanged): returns (r (D, K, A, T, 2), known (D, K, A, T), considered agents (A,) bool,
+    the ego's endpoint at T_f under each goal in draw 0 (K, 2)), or None when no goal moves the
+    ego's endpoint by more than ``sim.cf_min_shift_m``."""
     world, tf = run.world, config.future_steps
     snap = run.snapshots[job.step]
     t0 = float(snap.t[0])
@@ -159,7 +160,7 @@ def job_reactions(
     here = recorded.mask[:, c].copy()
     here &= np.hypot(*(recorded.xy[:, c] - recorded.xy[0, c]).T) <= config.radius_m
     here[0] = False  # the ego's change is the intervention
-    return r, known, here
+    return r, known, here, xy[0, keep, 0, -1]
 
 
 def floor_terms(r: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -180,6 +181,33 @@ def floor_terms(r: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return best, r0, reacting
 
 
+def clusters(ends: np.ndarray, radius_m: float) -> np.ndarray:
+    """(K,) cluster label of each goal: single linkage of ego endpoints closer than ``radius_m``."""
+    k = len(ends)
+    label = np.arange(k)
+    near = np.hypot(*(ends[:, None] - ends[None]).transpose(2, 0, 1)) < radius_m
+    for _ in range(k):
+        label = np.array([label[near[i]].min() for i in range(k)])
+    return label
+
+
+def token_terms(r: np.ndarray, known: np.ndarray, ends: np.ndarray, radius_m: float):
+    """The floor of a predictor that sees only the ego's endpoint: goals whose endpoints lie within
+    ``radius_m`` of each other (the same token) get one reaction, the medoid of theirs.
+    r (1, K, A, T, 2), known (1, K, A, T) of one draw; returns best, r0, reacting (K, A) and
+    whether each goal shares its cluster (K,)."""
+    label = clusters(ends, radius_m)
+    k, a = r.shape[1], r.shape[2]
+    best, r0, reacting = np.zeros((k, a)), np.zeros((k, a)), np.zeros((k, a), bool)
+    for lab in np.unique(label):
+        idx = np.flatnonzero(label == lab)
+        # the members of a cluster as the "draws" of floor_terms (one goal axis)
+        b, z, rc = floor_terms(r[0, idx][:, None], known[0, idx][:, None])
+        best[idx], r0[idx], reacting[idx] = b[:, 0], z[:, 0], rc[:, 0]
+    shared = np.array([(label == label[i]).sum() > 1 for i in range(k)])
+    return best, r0, reacting, shared
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seed", type=int, default=13, help="simulator seed (cf_test: 13)")
@@ -193,7 +221,16 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also draw where each cruising vehicle goes (the exit or a free spot ahead, uniformly)",
     )
+    p.add_argument(
+        "--token-m",
+        type=float,
+        default=None,
+        help="instead: the floor of an endpoint-conditioned predictor, goals whose ego endpoints at "
+        "T_f lie within this many metres sharing one reaction (use with more --counterfactuals)",
+    )
     args = p.parse_args(argv)
+    if args.token_m is not None:
+        return token_main(args)
     config, sim = DataConfig(), SimConfig()
     jitters = [float(x) for x in args.jitter.split(",")]
     sums = {j: defaultdict(float) for j in jitters}
@@ -216,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
                 out = job_reactions(run, job, args.draws, jitter, rng, config, sim, routes)
                 if out is None:
                     break
-                r, known, here = out
+                r, known, here, _ = out
                 best, r0, reacting = floor_terms(r[:, :, here], known[:, :, here])
                 s = sums[jitter]
                 for g in np.unique(groups[here]):
@@ -253,6 +290,43 @@ def main(argv: list[str] | None = None) -> int:
             if n:
                 share, floor = r0 / total_r0, err / r0
                 print(f"  {g:18s} reacting {int(n):6d}  RE0 share {share:.3f}  floor RE_ratio {floor:.3f}")
+    return 0
+
+
+def token_main(args) -> int:
+    config, sim = DataConfig(), SimConfig()
+    s: dict[str, float] = defaultdict(float)
+    start = time.perf_counter()
+    done = 0
+    for episode in range(args.episodes):
+        run = run_episode(args.seed, episode, None, sim, config)
+        if run is None:
+            continue
+        for job in _sample_jobs(run, args.seed, episode, args.counterfactuals, config, sim):
+            out = job_reactions(run, job, 0, 0.0, np.random.default_rng(0), config, sim)
+            if out is None:
+                continue
+            r, known, here, ends = out
+            best, r0, reacting, shared = token_terms(r[:, :, here], known[:, :, here], ends, args.token_m)
+            done += 1
+            s["goals"] += len(ends)
+            s["goals_shared"] += shared.sum()
+            for name, sel in (("all", reacting), ("shared", reacting & shared[:, None])):
+                s[name + "|n"] += sel.sum()
+                s[name + "|err"] += best[sel].sum()
+                s[name + "|r0"] += r0[sel].sum()
+    seconds = time.perf_counter() - start
+    print(
+        f"seed {args.seed}, {args.episodes} episodes, {done} samples, up to {args.counterfactuals} goals "
+        f"each, {seconds:.0f} s; goals sharing their endpoint cell (< {args.token_m:g} m): "
+        f"{s['goals_shared'] / max(s['goals'], 1):.3f} of {int(s['goals'])}"
+    )
+    for name in ("all", "shared"):
+        if s[name + "|r0"] > 0:
+            print(
+                f"  {name:6s} reacting (goal, agent) {int(s[name + '|n']):6d}  "
+                f"floor RE_ratio {s[name + '|err'] / s[name + '|r0']:.3f}"
+            )
     return 0
 
 
