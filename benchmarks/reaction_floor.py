@@ -234,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     config, sim = DataConfig(), SimConfig()
     jitters = [float(x) for x in args.jitter.split(",")]
     sums = {j: defaultdict(float) for j in jitters}
+    s_routes: dict[str, float] = defaultdict(float)
     start = time.perf_counter()
     jobs_done = 0
     for episode in range(args.episodes):
@@ -245,6 +246,13 @@ def main(argv: list[str] | None = None) -> int:
             if not job.alternatives:
                 continue
             routes = other_routes(run, job, sim) if args.routes else None
+            if routes is not None:
+                speed_now = np.hypot(*run.recording.velocity[:, job.step].T)
+                vehicles = run.recording.mask[:, job.step] & ~run.world.is_ped & (speed_now > 1.0)
+                vehicles[0] = False
+                s_routes["vehicles"] += vehicles.sum()
+                s_routes["drawn"] += len(routes)
+                s_routes["options"] += sum(len(v) for v in routes.values())
             cls = run.world.cls
             speed = np.hypot(*run.recording.velocity[:, job.step].T)
             groups = np.array([group_name(c, s) for c, s in zip(cls, speed, strict=True)])
@@ -275,6 +283,12 @@ def main(argv: list[str] | None = None) -> int:
         f"seed {args.seed}, {args.episodes} episodes, {jobs_done} samples with goals, "
         f"{args.draws} jittered draws each{', routes drawn too' if args.routes else ''}, {seconds:.0f} s"
     )
+    if args.routes and s_routes["vehicles"]:
+        print(
+            f"routes: {s_routes['drawn'] / s_routes['vehicles']:.3f} of the vehicles moving faster than "
+            f"1 m/s had other destinations drawn ({s_routes['options'] / max(s_routes['drawn'], 1):.1f} "
+            "on average beside their own)"
+        )
     for jitter in jitters:
         s = sums[jitter]
         ratio = s["all|err"] / s["all|r0"] if s["all|r0"] > 0 else float("nan")
