@@ -33,6 +33,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pdpp_ros.evaluate.evaluation import batch_arrays, iterate_batches, take  # noqa: E402
+from pdpp_ros.evaluate.whatif import _top as top_scene  # noqa: E402
 from pdpp_ros.evaluate.whatif import last_valid_position, pair_terms, whatif_tokens  # noqa: E402
 from pdpp_ros.model.backend import load_predictor  # noqa: E402
 from pdpp_ros.shards import ShardDataset  # noqa: E402
@@ -56,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     model = load_predictor(Path(args.model), "torch", device="cpu")
     data = ShardDataset(args.data)
     s: dict[str, float] = defaultdict(float)
+    gains: list[np.ndarray] = []
 
     def pool(name: str, t: dict, reacting: np.ndarray) -> None:
         s[name + "|re"] += t["re"][reacting].sum()
@@ -81,6 +83,16 @@ def main(argv: list[str] | None = None) -> int:
 
         metric = terms(sc[b, k_fac], pr[b, k_fac], sc[b, k_cf], pr[b, k_cf])
         reacting = metric["reacting"]
+        # the gain of each reacting agent's predicted reaction along its true one
+        known_steps = fm & cfm & pair["agent_mask"][..., None]
+        r_true = np.where(known_steps[..., None], cff[..., :2] - fut[..., :2], 0.0)
+        r_pred = np.where(known_steps[..., None], top_scene(sc[b, k_cf], pr[b, k_cf]), 0.0) - np.where(
+            known_steps[..., None], top_scene(sc[b, k_fac], pr[b, k_fac]), 0.0
+        )
+        dot = (r_true * r_pred).sum((-1, -2))
+        size2 = (r_true * r_true).sum((-1, -2))
+        peak = np.linalg.norm(r_true, axis=-1).max(-1)
+        gains.append(np.stack([dot[reacting] / size2[reacting], peak[reacting]], -1))
         s["n"] += reacting.sum()
         s["r0"] += metric["r0"][reacting].sum()
         pool("metric", metric, reacting)
@@ -139,6 +151,17 @@ def main(argv: list[str] | None = None) -> int:
         f"model {args.model}; data {args.data}; {int(s['n'])} reacting agents, RE0 {s['r0'] / s['n']:.3f} m"
     )
     print(f"  reacting agents whose k_cf is k_fac (no reaction predictable): {s['same_token'] / s['n']:.3f}")
+    g = np.concatenate(gains)
+    print(
+        f"  gain of the predicted reaction along the true one (r_hat . r / |r|^2): median "
+        f"{np.median(g[:, 0]):.2f}; < 0.1 (almost none): {(g[:, 0] < 0.1).mean():.2f}, "
+        f"> 0.5: {(g[:, 0] > 0.5).mean():.2f}"
+    )
+    for lo, hi in ((0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, np.inf)):
+        sel = (g[:, 1] >= lo) & (g[:, 1] < hi)
+        if sel.any():
+            median = np.median(g[sel, 0])
+            print(f"    peak reaction {lo:g}-{hi:g} m: {int(sel.sum())} agents, median gain {median:.2f}")
     print("RE_ratio by readout:")
     for name in ("metric", "exact endpoints", "factual-WTA mode", "mode-mean", "best scene pair"):
         print(f"  {name:18s} {s[name + '|re'] / s['r0']:.3f}")
