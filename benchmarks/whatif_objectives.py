@@ -7,6 +7,9 @@ Arms (same data, same Stage 1, same steps; only the Stage 2 objective differs):
   whatif   + paired modes, the reaction loss and shared candidates
   conflict + the predictor's conflict features (``PredictorConfig.conflict_features``; the
            Stage 1 model widened with zero weights): what ``make model`` trains
+  readout  + the reaction loss on the most likely scene's marginals as well
+           (``Stage2LossConfig.cf_reaction_readout_weight``, at the reaction loss's weight): what
+           the shipped model's last round added
 
 The data are 160 simulated samples (seed 41, 3 counterfactual goals each, as
 ``test/test_cf_supervision.py``), scored on those training pairs: this measures what each
@@ -61,13 +64,15 @@ def config(epochs: int, seed: int) -> TrainConfig:
 def train_arm(arm: str, stage1: Path, data: ShardDataset, out: Path, epochs: int, seed: int) -> dict:
     cfg = config(epochs, seed)
     model = load_stage1_into(str(stage1))
-    if arm == "conflict":
+    if arm in ("conflict", "readout"):
         model = with_conflict_features(model)
     if arm != "factual":
         cfg.stage2.cf_weight, cfg.stage2.cf_react_weight = 1.0, 5.0
-    if arm in ("whatif", "conflict"):
+    if arm in ("whatif", "conflict", "readout"):
         cfg.stage2.cf_paired_modes, cfg.stage2.cf_reaction_weight = True, 2.0
         model.config.predictor.shared_candidates = True
+    if arm == "readout":
+        cfg.stage2.cf_reaction_readout_weight = cfg.stage2.cf_reaction_weight
     cfg.model = model.config
     torch.manual_seed(seed)
     Stage2Trainer(model, cfg, data, out, show_progress=False).fit()
