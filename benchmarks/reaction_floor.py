@@ -36,8 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pdpp_ros.schema import AgentClass, DataConfig  # noqa: E402
 from pdpp_ros.sim.counterfactual import divergence  # noqa: E402
 from pdpp_ros.sim.planner import Planner  # noqa: E402
-from pdpp_ros.sim.routing import LanePosition  # noqa: E402
-from pdpp_ros.sim.samples import _sample_jobs, run_episode  # noqa: E402
+from pdpp_ros.sim.samples import _sample_jobs, agent_lane, run_episode  # noqa: E402
 from pdpp_ros.sim.traffic import SimConfig  # noqa: E402
 from pdpp_ros.sim.world import Recording  # noqa: E402
 
@@ -45,20 +44,6 @@ REACT_M = 0.5  # CONTRACT.md's react threshold
 MOVING_MPS = 0.5  # pdpp_ros.evaluate.whatif's moving/still split
 ROUTE_SPOTS = 6  # at most this many free spots (nearest ahead) as other destinations of a car
 REVEAL_M = 4.0  # a route that leaves the car's path within this would have shown in its braking
-
-
-def agent_lane(world, state, lot, row: int) -> LanePosition | None:
-    """Where agent ``row`` is on a straight lane part of its path (None in turns, manoeuvres)."""
-    path = world.paths[row]
-    s = float(state.s[row])
-    if s >= path.length - 1e-6:
-        return None
-    idx = int(np.clip(np.searchsorted(path.s, s, side="right") - 1, 0, len(path.s) - 1))
-    aisle = int(path.lane_aisle[idx])
-    if aisle < 0 or (idx + 1 < len(path.s) and path.lane_aisle[idx + 1] != aisle):
-        return None
-    x, y, *_ = world.path_pose(np.array([row]), np.array([s]))
-    return LanePosition(aisle, lot.aisles[aisle].along(np.array([x[0], y[0]])), int(path.lane_dir[idx]))
 
 
 def other_routes(run, job, sim) -> dict[int, list]:
@@ -81,7 +66,7 @@ def other_routes(run, job, sim) -> dict[int, list]:
             continue
         if speed[row] < 1.0 or speed[row] < before[row] - 0.3:
             continue
-        lane = agent_lane(world, snap, lot, row)
+        lane = agent_lane(world, lot, row, float(snap.s[row]))
         if lane is None:
             continue
         here = rec.xy[row, c]
@@ -208,6 +193,13 @@ def token_terms(r: np.ndarray, known: np.ndarray, ends: np.ndarray, radius_m: fl
     return best, r0, reacting, shared
 
 
+def pool(sums: dict[str, float], name: str, sel: np.ndarray, best: np.ndarray, r0: np.ndarray) -> None:
+    """Add the selected (draw, goal, agent) terms to ``sums`` under ``name``."""
+    sums[name + "|n"] += sel.sum()
+    sums[name + "|err"] += best[sel].sum()
+    sums[name + "|r0"] += r0[sel].sum()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seed", type=int, default=13, help="simulator seed (cf_test: 13)")
@@ -265,14 +257,8 @@ def main(argv: list[str] | None = None) -> int:
                 best, r0, reacting = floor_terms(r[:, :, here], known[:, :, here])
                 s = sums[jitter]
                 for g in np.unique(groups[here]):
-                    sel = reacting & (groups[here] == g)[None, None]
-                    s[g + "|n"] += sel.sum()
-                    s[g + "|err"] += best[sel].sum()
-                    s[g + "|r0"] += r0[sel].sum()
-                sel = reacting
-                s["all|n"] += sel.sum()
-                s["all|err"] += best[sel].sum()
-                s["all|r0"] += r0[sel].sum()
+                    pool(s, g, reacting & (groups[here] == g)[None, None], best, r0)
+                pool(s, "all", reacting, best, r0)
                 # reacting in the recorded draw but not in every draw (or the reverse)
                 s["flip"] += (reacting.any(0) & ~reacting.all(0)).sum()
                 s["react_any"] += reacting.any(0).sum()
@@ -325,10 +311,8 @@ def token_main(args) -> int:
             done += 1
             s["goals"] += len(ends)
             s["goals_shared"] += shared.sum()
-            for name, sel in (("all", reacting), ("shared", reacting & shared[:, None])):
-                s[name + "|n"] += sel.sum()
-                s[name + "|err"] += best[sel].sum()
-                s[name + "|r0"] += r0[sel].sum()
+            pool(s, "all", reacting, best, r0)
+            pool(s, "shared", reacting & shared[:, None], best, r0)
     seconds = time.perf_counter() - start
     print(
         f"seed {args.seed}, {args.episodes} episodes, {done} samples, up to {args.counterfactuals} goals "

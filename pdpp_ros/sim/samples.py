@@ -21,19 +21,24 @@ from pdpp_ros.sim.traffic import Episode, SimConfig, build_episode
 from pdpp_ros.sim.world import Recording, World, WorldState
 
 
-def ego_lane(world: World, lot: Lot) -> LanePosition | None:
-    """Where the ego is on a straight lane part of its path (None during turns and manoeuvres)."""
-    path = world.paths[0]
-    s = float(world.state.s[0])
+def agent_lane(world: World, lot: Lot, row: int, s: float) -> LanePosition | None:
+    """Where agent ``row`` at arc length ``s`` of its path is on a straight lane part of it (None
+    during turns and manoeuvres)."""
+    path = world.paths[row]
     if s >= path.length - 1e-6:
         return None
     idx = int(np.clip(np.searchsorted(path.s, s, side="right") - 1, 0, len(path.s) - 1))
     aisle = int(path.lane_aisle[idx])
     if aisle < 0 or (idx + 1 < len(path.s) and path.lane_aisle[idx + 1] != aisle):
         return None
-    x, y, *_ = world.path_pose(np.array([0]), np.array([s]))
+    x, y, *_ = world.path_pose(np.array([row]), np.array([s]))
     lot_aisle = lot.aisles[aisle]
     return LanePosition(aisle, lot_aisle.along(np.array([x[0], y[0]])), int(path.lane_dir[idx]))
+
+
+def ego_lane(world: World, lot: Lot) -> LanePosition | None:
+    """Where the ego is now on a straight lane part of its path (None during turns and manoeuvres)."""
+    return agent_lane(world, lot, 0, float(world.state.s[0]))
 
 
 def agent_tracks(world: World, xy, yaw, vel, mask, current: int) -> AgentTracks:

@@ -202,11 +202,12 @@ class Stage2Trainer(Trainer):
             )
             loss = loss + cfg.cf_weight * cf_loss
             logs.update({f"cf_{k}": v for k, v in cf_logs.items()})
-            if cfg.cf_reaction_weight > 0:
-                r_loss, r_logs = reaction_loss(
+
+            def reaction_of(modes: Tensor) -> tuple[Tensor, dict[str, float]]:
+                return reaction_loss(
                     pred,
                     pred_cf,
-                    fac_modes,
+                    modes,
                     batch.future,
                     batch.future_mask,
                     batch.cf_future,
@@ -214,21 +215,13 @@ class Stage2Trainer(Trainer):
                     weight,
                     cfg.cf_react_m,
                 )
+
+            if cfg.cf_reaction_weight > 0:
+                r_loss, r_logs = reaction_of(fac_modes)
                 loss = loss + cfg.cf_reaction_weight * r_loss
                 logs.update(r_logs)
             if cfg.cf_reaction_readout_weight > 0:
-                top_modes = readout_modes(pred)[:, 0]
-                t_loss, t_logs = reaction_loss(
-                    pred,
-                    pred_cf,
-                    top_modes,
-                    batch.future,
-                    batch.future_mask,
-                    batch.cf_future,
-                    batch.cf_future_mask,
-                    weight,
-                    cfg.cf_react_m,
-                )
+                t_loss, t_logs = reaction_of(readout_modes(pred)[:, 0])
                 loss = loss + cfg.cf_reaction_readout_weight * t_loss
                 logs.update({f"readout_{k}": v for k, v in t_logs.items()})
         logs["cf_pairs"] = float((weight > 0).sum())
