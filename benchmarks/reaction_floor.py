@@ -33,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pdpp_ros.evaluate.whatif import agent_groups  # noqa: E402
 from pdpp_ros.schema import AgentClass, DataConfig  # noqa: E402
 from pdpp_ros.sim.counterfactual import divergence  # noqa: E402
 from pdpp_ros.sim.planner import Planner  # noqa: E402
@@ -41,7 +42,6 @@ from pdpp_ros.sim.traffic import SimConfig  # noqa: E402
 from pdpp_ros.sim.world import Recording  # noqa: E402
 
 REACT_M = 0.5  # CONTRACT.md's react threshold
-MOVING_MPS = 0.5  # pdpp_ros.evaluate.whatif's moving/still split
 ROUTE_SPOTS = 6  # at most this many free spots (nearest ahead) as other destinations of a car
 REVEAL_M = 4.0  # a route that leaves the car's path within this would have shown in its braking
 
@@ -81,11 +81,6 @@ def other_routes(run, job, sim) -> dict[int, list]:
         if ok:
             out[row] = ok
     return out
-
-
-def group_name(cls: int, speed: float) -> str:
-    kind = AgentClass(int(cls)).name.lower() if int(cls) in {int(c) for c in AgentClass} else "unknown"
-    return f"{kind} {'moving' if speed > MOVING_MPS else 'still'}"
 
 
 def job_reactions(
@@ -193,6 +188,18 @@ def token_terms(r: np.ndarray, known: np.ndarray, ends: np.ndarray, radius_m: fl
     return best, r0, reacting, shared
 
 
+def sample_jobs(args, config: DataConfig, sim: SimConfig):
+    """(episode, run, job) of every sample with alternative goals in ``args.episodes`` episodes of
+    ``args.seed``, cut as ``pdpp-data sim`` cuts them."""
+    for episode in range(args.episodes):
+        run = run_episode(args.seed, episode, None, sim, config)
+        if run is None:
+            continue
+        for job in _sample_jobs(run, args.seed, episode, args.counterfactuals, config, sim):
+            if job.alternatives:
+                yield episode, run, job
+
+
 def pool(sums: dict[str, float], name: str, sel: np.ndarray, best: np.ndarray, r0: np.ndarray) -> None:
     """Add the selected (draw, goal, agent) terms to ``sums`` under ``name``."""
     sums[name + "|n"] += sel.sum()
@@ -229,41 +236,32 @@ def main(argv: list[str] | None = None) -> int:
     s_routes: dict[str, float] = defaultdict(float)
     start = time.perf_counter()
     jobs_done = 0
-    for episode in range(args.episodes):
-        run = run_episode(args.seed, episode, None, sim, config)
-        if run is None:
-            continue
-        jobs = _sample_jobs(run, args.seed, episode, args.counterfactuals, config, sim)
-        for job in jobs:
-            if not job.alternatives:
-                continue
-            routes = other_routes(run, job, sim) if args.routes else None
-            if routes is not None:
-                speed_now = np.hypot(*run.recording.velocity[:, job.step].T)
-                vehicles = run.recording.mask[:, job.step] & ~run.world.is_ped & (speed_now > 1.0)
-                vehicles[0] = False
-                s_routes["vehicles"] += vehicles.sum()
-                s_routes["drawn"] += len(routes)
-                s_routes["options"] += sum(len(v) for v in routes.values())
-            cls = run.world.cls
-            speed = np.hypot(*run.recording.velocity[:, job.step].T)
-            groups = np.array([group_name(c, s) for c, s in zip(cls, speed, strict=True)])
-            for jitter in jitters:
-                rng = np.random.default_rng([args.rng_seed, episode, job.step, int(jitter * 1000)])
-                out = job_reactions(run, job, args.draws, jitter, rng, config, sim, routes)
-                if out is None:
-                    break
-                r, known, here, _ = out
-                best, r0, reacting = floor_terms(r[:, :, here], known[:, :, here])
-                s = sums[jitter]
-                for g in np.unique(groups[here]):
-                    pool(s, g, reacting & (groups[here] == g)[None, None], best, r0)
-                pool(s, "all", reacting, best, r0)
-                # reacting in the recorded draw but not in every draw (or the reverse)
-                s["flip"] += (reacting.any(0) & ~reacting.all(0)).sum()
-                s["react_any"] += reacting.any(0).sum()
-            else:
-                jobs_done += 1
+    for episode, run, job in sample_jobs(args, config, sim):
+        routes = other_routes(run, job, sim) if args.routes else None
+        if routes is not None:
+            speed_now = np.hypot(*run.recording.velocity[:, job.step].T)
+            vehicles = run.recording.mask[:, job.step] & ~run.world.is_ped & (speed_now > 1.0)
+            vehicles[0] = False
+            s_routes["vehicles"] += vehicles.sum()
+            s_routes["drawn"] += len(routes)
+            s_routes["options"] += sum(len(v) for v in routes.values())
+        groups = agent_groups(run.world.cls[None], run.recording.velocity[None, :, job.step])[0]
+        for jitter in jitters:
+            rng = np.random.default_rng([args.rng_seed, episode, job.step, int(jitter * 1000)])
+            out = job_reactions(run, job, args.draws, jitter, rng, config, sim, routes)
+            if out is None:
+                break
+            r, known, here, _ = out
+            best, r0, reacting = floor_terms(r[:, :, here], known[:, :, here])
+            s = sums[jitter]
+            for g in np.unique(groups[here]):
+                pool(s, g, reacting & (groups[here] == g)[None, None], best, r0)
+            pool(s, "all", reacting, best, r0)
+            # reacting in the recorded draw but not in every draw (or the reverse)
+            s["flip"] += (reacting.any(0) & ~reacting.all(0)).sum()
+            s["react_any"] += reacting.any(0).sum()
+        else:
+            jobs_done += 1
     seconds = time.perf_counter() - start
     print(
         f"seed {args.seed}, {args.episodes} episodes, {jobs_done} samples with goals, "
@@ -298,21 +296,17 @@ def token_main(args) -> int:
     s: dict[str, float] = defaultdict(float)
     start = time.perf_counter()
     done = 0
-    for episode in range(args.episodes):
-        run = run_episode(args.seed, episode, None, sim, config)
-        if run is None:
+    for _, run, job in sample_jobs(args, config, sim):
+        out = job_reactions(run, job, 0, 0.0, np.random.default_rng(0), config, sim)
+        if out is None:
             continue
-        for job in _sample_jobs(run, args.seed, episode, args.counterfactuals, config, sim):
-            out = job_reactions(run, job, 0, 0.0, np.random.default_rng(0), config, sim)
-            if out is None:
-                continue
-            r, known, here, ends = out
-            best, r0, reacting, shared = token_terms(r[:, :, here], known[:, :, here], ends, args.token_m)
-            done += 1
-            s["goals"] += len(ends)
-            s["goals_shared"] += shared.sum()
-            pool(s, "all", reacting, best, r0)
-            pool(s, "shared", reacting & shared[:, None], best, r0)
+        r, known, here, ends = out
+        best, r0, reacting, shared = token_terms(r[:, :, here], known[:, :, here], ends, args.token_m)
+        done += 1
+        s["goals"] += len(ends)
+        s["goals_shared"] += shared.sum()
+        pool(s, "all", reacting, best, r0)
+        pool(s, "shared", reacting & shared[:, None], best, r0)
     seconds = time.perf_counter() - start
     print(
         f"seed {args.seed}, {args.episodes} episodes, {done} samples, up to {args.counterfactuals} goals "

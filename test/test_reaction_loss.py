@@ -34,6 +34,22 @@ def _prediction(marginals: np.ndarray, agent_mask: np.ndarray) -> JointPredictio
     )
 
 
+def _reaction(p_fac, p_cf, modes, y_fac, y_cf, mask, pair_weight):
+    """reaction_loss on numpy futures: y_fac (1, N, T, 2), y_cf (1, 1, N, T, 2), one mask (1, N, T)
+    for both, react threshold 0.5 m."""
+    return reaction_loss(
+        p_fac,
+        p_cf,
+        modes,
+        torch.tensor(y_fac, dtype=torch.float32),
+        torch.tensor(mask),
+        torch.tensor(y_cf, dtype=torch.float32),
+        torch.tensor(mask[:, None]),
+        pair_weight,
+        0.5,
+    )
+
+
 def _line(x0: float, y: float, dx: float) -> np.ndarray:
     return np.stack([x0 + dx * np.arange(1, T + 1), np.full(T, y)], axis=-1)
 
@@ -100,17 +116,7 @@ def test_reaction_loss_is_the_mean_reaction_error_of_reacting_plus_holding_agent
     assert modes.tolist()[0][1:3] == [1, 0]
 
     def loss_with(pair_weight: torch.Tensor):
-        return reaction_loss(
-            p_fac,
-            p_cf,
-            modes,
-            f,
-            torch.tensor(mask),
-            torch.tensor(y_cf, dtype=torch.float32),
-            torch.tensor(mask[:, None]),
-            pair_weight,
-            0.5,
-        )
+        return _reaction(p_fac, p_cf, modes, y_fac, y_cf, mask, pair_weight)
 
     loss, logs = loss_with(torch.ones(1, 1))
     # agent 1: true reaction -t, predicted -0.5 t  ->  error 0.5 t, mean over t = 1..4: 1.25
@@ -155,18 +161,7 @@ def test_readout_modes_are_the_most_likely_scenes_and_their_reaction_is_the_one_
     assert wta.tolist() == [[0, 0]]
 
     def react_err(modes: torch.Tensor) -> float:
-        _, logs = reaction_loss(
-            p_fac,
-            p_cf,
-            modes,
-            f,
-            torch.tensor(mask),
-            torch.tensor(y_cf, dtype=torch.float32),
-            torch.tensor(mask[:, None]),
-            torch.ones(1, 1),
-            0.5,
-        )
-        return logs["react_err"]
+        return _reaction(p_fac, p_cf, modes, y_fac, y_cf, mask, torch.ones(1, 1))[1]["react_err"]
 
     # WTA mode: predicted +1, true -1 -> 2 m per step; readout mode: predicted 0 -> 1 m per step
     assert math.isclose(react_err(wta), 2.0, rel_tol=1e-4)
