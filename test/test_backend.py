@@ -56,6 +56,14 @@ def models(tmp: Path) -> list[tuple[str, PDPP]]:
     out.append(
         ("tiny_conflict", tiny_model(4, shared_candidates=True, token_gate=True, conflict_features=True))
     )
+    adapted = tiny_model(
+        6, shared_candidates=True, candidates="diverse", conflict_features=True, adapter_layers=2
+    )
+    with torch.no_grad():  # adapters that compute something (they start as the identity)
+        for block in adapted.predictor.adapters:
+            for layer in (block.attn.out_proj, block.mlp[-1]):
+                layer.weight.normal_(0.0, 0.5)
+    out.append(("tiny_adapter", adapted))
     if default_model_path().exists():
         out.append(("shipped", load_model(default_model_path())))
     return out

@@ -148,21 +148,30 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return payload
 
 
-def load_widened(module: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
+def load_widened(
+    module: torch.nn.Module, state: dict[str, torch.Tensor], new_modules: tuple[str, ...] = ()
+) -> list[str]:
     """Load ``state`` into ``module`` where some 2-D weights of ``module`` have more input columns.
 
     A widened weight gets the old columns first and zeros in the new ones, so the module computes
     exactly what the old one did until training moves the new inputs' weights (how a model gains
     inputs appended at the end, e.g. ``PredictorConfig.conflict_features``, from a trained one).
-    Every other tensor must match in shape and name. Returns the widened keys.
+    Keys under one of ``new_modules`` (prefixes such as ``"adapters."``) may be missing from
+    ``state``: they keep the module's own initialisation, which must make them the identity (the
+    predictor's adapter blocks). Every other tensor must match in shape and name. Returns the
+    widened keys.
     """
     own = module.state_dict()
-    if set(own) != set(state):
-        missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    missing = sorted(k for k in set(own) - set(state) if not k.startswith(new_modules))
+    extra = sorted(set(state) - set(own))
+    if missing or extra:
         raise ValueError(f"state does not fit the module: missing {missing}, unexpected {extra}")
     widened = []
     merged = {}
     for key, new in own.items():
+        if key not in state:
+            merged[key] = new
+            continue
         old = state[key]
         if old.shape == new.shape:
             merged[key] = old

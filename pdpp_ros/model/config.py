@@ -93,6 +93,13 @@ class PredictorConfig:
     # how each behaviour moves (the paired-mode reaction), not which behaviour is on top.
     shared_ranking: bool = False
     conflict_length_m: float = 4.0  # gaps enter as exp(-gap / length)
+    # adapter_layers: pre-norm residual blocks (attention over the conditioned agents of an
+    # intention, then an MLP on [feature; token geometry]) after the interaction layer, their
+    # output projections zero at the start: a trained predictor gains them and predicts exactly
+    # what it did until training moves them (capacity for the reactions, which a warm-started
+    # predictor underfits; 0: none, every checkpoint made before the twelfth session).
+    adapter_layers: int = 0
+    adapter_hidden: int = 512  # width of each block's MLP
 
     def __post_init__(self) -> None:
         if self.candidates not in ("beam", "diverse"):
@@ -175,6 +182,9 @@ class OptimConfig:
     grad_clip: float = 5.0  # max gradient norm (0 disables)
     warmup_steps: int = 0  # linear warm-up before the cosine decay
     min_lr_ratio: float = 0.01  # the cosine decays to lr * min_lr_ratio
+    # lr x this for the predictor's adapter blocks (PredictorConfig.adapter_layers): added to a
+    # trained predictor they start at zero and have further to go than the weights around them
+    adapter_lr_scale: float = 1.0
 
 
 @dataclass

@@ -208,6 +208,31 @@ class ExposureGate(nn.Module):
         return features * self.gate_net(torch.cat([features, exposure[..., None]], dim=-1))
 
 
+class AdapterBlock(nn.Module):
+    """A pre-norm residual block over the conditioned agents of each intention: x + attn(LN x),
+    then x + MLP([LN x; token geometry]). Both output projections start at zero, so a new block
+    is exactly the identity and a trained predictor gains it without changing what it predicts
+    (``PredictorConfig.adapter_layers``)."""
+
+    def __init__(self, hidden: int, geo_dim: int, mlp_hidden: int, heads: int = 4) -> None:
+        super().__init__()
+        self.norm_attn = nn.LayerNorm(hidden)
+        self.attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        self.norm_mlp = nn.LayerNorm(hidden)
+        self.mlp = nn.Sequential(
+            nn.Linear(hidden + geo_dim, mlp_hidden), nn.ReLU(), nn.Linear(mlp_hidden, hidden)
+        )
+        for layer in (self.attn.out_proj, self.mlp[-1]):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, x: Tensor, geo: Tensor, padding: Tensor) -> Tensor:
+        """x (R, N, H), geo (R, N, G), padding (R, N) True where no agent -> (R, N, H)."""
+        a = self.norm_attn(x)
+        x = x + self.attn(a, a, a, key_padding_mask=padding, need_weights=False)[0]
+        return x + self.mlp(torch.cat([self.norm_mlp(x), geo], dim=-1))
+
+
 class ConditionalJointPredictor(nn.Module):
     """(:class:`SceneContext`, intents (B, I, 2)) -> :class:`JointPrediction`."""
 
@@ -243,6 +268,9 @@ class ConditionalJointPredictor(nn.Module):
             nn.TransformerEncoder(layer, cfg.interaction_layers, enable_nested_tensor=False)
             if cfg.interaction_layers > 0
             else None
+        )
+        self.adapters = nn.ModuleList(
+            AdapterBlock(cfg.hidden, geo_dim, cfg.adapter_hidden) for _ in range(cfg.adapter_layers)
         )
         m, t, f = cfg.num_modes, future_steps, cfg.mode_feature_dim
         self.marginal_head = nn.Sequential(
@@ -312,6 +340,13 @@ class ConditionalJointPredictor(nn.Module):
             g = torch.sigmoid(self.token_gate(torch.cat([x, geo_e], dim=-1)))  # (B, I, N, 1)
             g = torch.cat([torch.ones_like(g[:, :, :1]), g[:, :, 1:]], dim=2)
             x = x0 + g * (x - x0)
+        if len(self.adapters):
+            rows = x.reshape(b * i, n, -1)
+            geo_rows = geo_e.reshape(b * i, n, -1)
+            padding = ~mask[:, None].expand(b, i, n).reshape(b * i, n)
+            for block in self.adapters:
+                rows = block(rows, geo_rows, padding)
+            x = rows.reshape(b, i, n, -1)
         x = x * mask[:, None, :, None]
 
         m, t, f = cfg.num_modes, self.future_steps, cfg.mode_feature_dim

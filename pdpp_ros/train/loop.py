@@ -199,10 +199,14 @@ class Trainer:
         if val_data is not None:
             self._check_data(val_data, "validation")
         self.loss_module = _LossForward(self, self.trainable_modules())
-        params = [p for p in self.loss_module.parameters() if p.requires_grad]
-        if not params:
+        named = [(n, p) for n, p in self.loss_module.named_parameters() if p.requires_grad]
+        if not named:
             raise ValueError(f"{self.stage}: nothing to train (no trainable parameters)")
-        self.optimizer = torch.optim.AdamW(params, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
+        adapter = [p for n, p in named if ".adapters." in n]
+        groups = [{"params": [p for n, p in named if ".adapters." not in n]}]
+        if adapter:
+            groups.append({"params": adapter, "lr": config.optim.lr * config.optim.adapter_lr_scale})
+        self.optimizer = torch.optim.AdamW(groups, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
         self.sampler: torch.utils.data.DistributedSampler | None = None
         if self.dist.enabled:
             self.sampler = torch.utils.data.DistributedSampler(

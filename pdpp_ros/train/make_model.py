@@ -135,6 +135,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="the ego-path / agent-path timing inputs of the predictor (PredictorConfig.conflict_features)",
     )
     p.add_argument(
+        "--adapter-layers",
+        type=int,
+        default=0,
+        help="residual blocks after the predictor's interaction layer (PredictorConfig.adapter_layers; "
+        "with --init-from they are added to the start's predictor as the identity)",
+    )
+    p.add_argument(
+        "--adapter-lr-scale",
+        type=float,
+        default=1.0,
+        help="the adapter blocks' learning rate as a multiple of --lr (OptimConfig.adapter_lr_scale)",
+    )
+    p.add_argument(
         "--target-scenes",
         type=int,
         default=2,
@@ -212,7 +225,9 @@ def ensure_denoiser(path: Path, stage1: Path, train, val, args: argparse.Namespa
     return den
 
 
-def init_from_model(src: Path, work: Path, candidates: str, conflict_features: bool = False) -> Path:
+def init_from_model(
+    src: Path, work: Path, candidates: str, conflict_features: bool = False, adapter_layers: int = 0
+) -> Path:
     """``WORK/init.pt``: a shared-encoder model from the trained checkpoint ``src``.
 
     The shared encoder is ``src``'s Stage 2 scene encoder (its only encoder when it already
@@ -220,7 +235,8 @@ def init_from_model(src: Path, work: Path, candidates: str, conflict_features: b
     starts as ``src``'s and is re-fitted on that encoder by Stage 1 (encoder frozen). ``src``'s
     denoiser (self-contained: it carries its own encoder) is written to ``WORK/denoiser.pt``
     unless one is there. ``conflict_features`` adds those inputs to a predictor without them
-    (zero weights, so the start predicts exactly what ``src`` does; ``load_widened``).
+    (zero weights, so the start predicts exactly what ``src`` does; ``load_widened``), and
+    ``adapter_layers`` more than ``src`` has adds adapter blocks, likewise the identity at first.
     """
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.train.denoiser import save_denoiser
@@ -231,10 +247,11 @@ def init_from_model(src: Path, work: Path, candidates: str, conflict_features: b
     cfg.share_encoder = True
     cfg.predictor.candidates = candidates
     cfg.predictor.conflict_features = cfg.predictor.conflict_features or conflict_features
+    cfg.predictor.adapter_layers = max(cfg.predictor.adapter_layers, adapter_layers)
     model = PDPP(cfg)
     model.encoder.load_state_dict((old.scene_encoder or old.encoder).state_dict())
     model.tokenizer.load_state_dict(old.tokenizer.state_dict())
-    widened = load_widened(model.predictor, old.predictor.state_dict())
+    widened = load_widened(model.predictor, old.predictor.state_dict(), new_modules=("adapters.",))
     if widened:
         print(f"[make_model] predictor inputs widened with zero weights: {', '.join(widened)}")
     out = work / "init.pt"
@@ -266,12 +283,14 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg = TrainConfig()
     cfg.optim.epochs = epochs
     cfg.optim.lr = args.lr
+    cfg.optim.adapter_lr_scale = args.adapter_lr_scale
     cfg.optim.batch_size = args.batch_size
     cfg.seed = args.seed
     cfg.max_val_samples = args.max_val_samples
     cfg.model.predictor.candidates = args.candidates
     cfg.model.predictor.shared_candidates = args.shared_candidates
     cfg.model.predictor.conflict_features = args.conflict_features
+    cfg.model.predictor.adapter_layers = args.adapter_layers
     cfg.stage2.cf_weight = args.cf_weight
     cfg.stage2.cf_react_weight = args.cf_react_weight
     cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
@@ -347,7 +366,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.init_from:
         start = PDPP.from_checkpoint(
             load_checkpoint(
-                init_from_model(Path(args.init_from), work, args.candidates, args.conflict_features)
+                init_from_model(
+                    Path(args.init_from), work, args.candidates, args.conflict_features, args.adapter_layers
+                )
             )
         )
         cfg1.model = start.config

@@ -1,0 +1,110 @@
+"""The predictor's adapter blocks (``PredictorConfig.adapter_layers``): a trained predictor gains
+them and predicts exactly what it did (``load_widened(..., new_modules=("adapters.",))``); once
+they carry weight they change the predictions, padded agents still change nothing, and training
+on simulated data moves every adapter parameter."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from model_support import synthetic_samples, tiny_model
+
+from pdpp_ros.model.checkpoint import load_widened
+from pdpp_ros.model.config import TrainConfig
+from pdpp_ros.model.pdpp import PDPP
+from pdpp_ros.schema import DataConfig, ShardDataset, collate, write_shards
+from pdpp_ros.sim import generate_samples
+from pdpp_ros.train.stage2 import Stage2Trainer
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def with_adapters(model: PDPP, layers: int = 2) -> PDPP:
+    cfg = copy.deepcopy(model.config)
+    cfg.predictor.adapter_layers = layers
+    out = PDPP(cfg).eval()
+    out.encoder.load_state_dict(model.encoder.state_dict())
+    out.tokenizer.load_state_dict(model.tokenizer.state_dict())
+    load_widened(out.predictor, model.predictor.state_dict(), new_modules=("adapters.",))
+    return out
+
+
+def randomise_outputs(model: PDPP, seed: int = 0) -> None:
+    """Give the adapters' zero output projections weights, so the blocks compute something."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for block in model.predictor.adapters:
+            for layer in (block.attn.out_proj, block.mlp[-1]):
+                layer.weight.copy_(torch.randn(layer.weight.shape, generator=gen) * 0.5)
+                layer.bias.copy_(torch.randn(layer.bias.shape, generator=gen) * 0.5)
+
+
+def test_gained_adapters_predict_what_the_model_did_until_they_carry_weight() -> None:
+    base = tiny_model(0, conflict_features=True, shared_candidates=True, candidates="diverse").eval()
+    grown = with_adapters(base)
+    assert len(grown.predictor.adapters) == 2
+    assert sum(p.numel() for p in grown.predictor.parameters()) > sum(
+        p.numel() for p in base.predictor.parameters()
+    )
+    batch = collate(synthetic_samples(6, seed=1))
+    a, b = base.predict(batch, return_marginals=True), grown.predict(batch, return_marginals=True)
+    for name in ("scenes", "scene_prob", "marginals", "marginal_prob", "intent_xy"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=1e-6, rtol=0)
+    randomise_outputs(grown)
+    c = grown.predict(batch, return_marginals=True)
+    assert float((c.marginals - a.marginals).abs().max()) > 1e-2
+
+
+def test_adapter_keys_may_be_missing_only_when_named_new() -> None:
+    base = tiny_model(0)
+    grown = PDPP(copy.deepcopy(base.config))
+    grown.config.predictor.adapter_layers = 1
+    grown = PDPP(grown.config)
+    with pytest.raises(ValueError, match="missing"):
+        load_widened(grown.predictor, base.predictor.state_dict())
+    state = dict(base.predictor.state_dict())
+    state.pop("film.bias")  # a key outside the new modules stays required
+    with pytest.raises(ValueError, match="film.bias"):
+        load_widened(grown.predictor, state, new_modules=("adapters.",))
+
+
+def test_padded_agents_do_not_reach_real_ones_through_the_adapters() -> None:
+    model = with_adapters(tiny_model(5, conflict_features=True))
+    randomise_outputs(model, seed=3)
+    samples = synthetic_samples(4, seed=7)
+    tight = collate(samples)
+    padded = collate(samples, num_agents=tight.agent_mask.shape[1] + 5)
+    intents = torch.tensor([[[4.0, 1.0], [-3.0, 6.0]]] * 4)
+    a = model.predict(tight, intents, return_marginals=True)
+    b = model.predict(padded, intents, return_marginals=True)
+    n = tight.agent_mask.shape[1]
+    real = tight.agent_mask[:, None, :, None, None, None]
+    torch.testing.assert_close((a.marginals * real), (b.marginals[:, :, :n] * real), atol=1e-5, rtol=0)
+
+
+def test_stage2_training_on_simulated_data_moves_every_adapter_parameter(tmp_path) -> None:
+    write_shards(generate_samples(48, seed=21, counterfactuals=2), tmp_path / "sim", DataConfig())
+    data = ShardDataset(tmp_path / "sim")
+    model = with_adapters(tiny_model(2, conflict_features=True)).train()
+    start = {k: v.clone() for k, v in model.predictor.adapters.state_dict().items()}
+    cfg = TrainConfig()
+    cfg.model = model.config
+    cfg.optim.epochs = 2
+    cfg.optim.batch_size = 8
+    cfg.optim.lr = 3e-3
+    cfg.stage2.cf_weight = 1.0
+    cfg.stage2.cf_reaction_weight = 2.0
+    cfg.optim.adapter_lr_scale = 4.0
+    trainer = Stage2Trainer(model, cfg, data, tmp_path / "s2.pt", show_progress=False)
+    adapter_ids = {id(p) for p in model.predictor.adapters.parameters()}
+    by_lr = {g["initial_lr"]: {id(p) for p in g["params"]} for g in trainer.optimizer.param_groups}
+    assert by_lr == {
+        3e-3: {id(p) for p in model.stage2_modules().parameters()} - adapter_ids,
+        3e-3 * 4.0: adapter_ids,
+    }
+    trainer.fit()
+    moved = {k: float((v - start[k]).abs().max()) for k, v in model.predictor.adapters.state_dict().items()}
+    still = [k for k, d in moved.items() if d == 0.0]
+    assert not still, f"adapter parameters training never moved: {still}"
