@@ -3,7 +3,8 @@
 For ``I`` ego intentions per sample, all decoded in one pass:
 token MLP tau_k -> FiLM on each agent's context h_i -> exposure gate e_i (geometry of agent i
 against the ego-to-token segment l_k) applied by a small gating network -> a Transformer layer
-over the conditioned agents of each intention -> M marginal futures per agent, each with a logit
+over the conditioned agents of each intention (and ``adapter_layers`` residual blocks, which a
+trained predictor can gain as the identity) -> M marginal futures per agent, each with a logit
 and a compact per-mode feature -> beam search over the top-R marginals -> K_scene joint
 candidates -> the scene selector's probabilities.
 """
