@@ -108,3 +108,20 @@ def test_stage2_training_on_simulated_data_moves_every_adapter_parameter(tmp_pat
     moved = {k: float((v - start[k]).abs().max()) for k, v in model.predictor.adapters.state_dict().items()}
     still = [k for k, d in moved.items() if d == 0.0]
     assert not still, f"adapter parameters training never moved: {still}"
+
+
+def test_make_model_start_with_adapters_predicts_what_its_source_did(tmp_path) -> None:
+    from node_support import save_tiny_model
+
+    from pdpp_ros.model.pdpp import load_model
+    from pdpp_ros.train.make_model import init_from_model
+
+    src = save_tiny_model(tmp_path / "src.pt", seed=4, denoiser=True)
+    start = load_model(init_from_model(src, tmp_path / "work", "beam", adapter_layers=2))
+    source = load_model(src)
+    assert start.config.predictor.adapter_layers == 2 and len(start.predictor.adapters) == 2
+    batch = collate(synthetic_samples(5, seed=9))
+    intents = torch.tensor([[[5.0, 0.0], [2.0, 4.0], [-1.0, -3.0]]] * 5)
+    a, b = source.predict(batch, intents), start.predict(batch, intents)
+    torch.testing.assert_close(a.scenes, b.scenes, atol=1e-6, rtol=0)
+    torch.testing.assert_close(a.scene_prob, b.scene_prob, atol=1e-6, rtol=0)
