@@ -125,3 +125,75 @@ def test_make_model_start_with_adapters_predicts_what_its_source_did(tmp_path) -
     a, b = source.predict(batch, intents), start.predict(batch, intents)
     torch.testing.assert_close(a.scenes, b.scenes, atol=1e-6, rtol=0)
     torch.testing.assert_close(a.scene_prob, b.scene_prob, atol=1e-6, rtol=0)
+
+
+def loop_path_features(ego_path, agent, vel, dt=0.4, length=4.0):
+    """The four conflict features of one agent against an ego path [(x, y), ...] at 0, dt, ...,
+    written out with loops and math (the straight-line reference of test_conflict_features,
+    for any path)."""
+    import math
+
+    steps = len(ego_path) - 1
+    agent_at = [(agent[0] + vel[0] * k * dt, agent[1] + vel[1] * k * dt) for k in range(steps + 1)]
+    same = [math.dist(e, a) for e, a in zip(ego_path, agent_at, strict=True)]
+    k_same = min(range(len(same)), key=lambda k: same[k])
+    best, k_ego, k_agent = math.inf, 0, 0
+    for i, e in enumerate(ego_path):
+        for j, a in enumerate(agent_at):
+            if math.dist(e, a) < best:
+                best, k_ego, k_agent = math.dist(e, a), i, j
+    return [
+        math.exp(-same[k_same] / length),
+        k_same / steps,
+        math.exp(-best / length),
+        (k_ego - k_agent) / steps,
+    ]
+
+
+def test_path_features_see_the_turn_into_a_slot_the_straight_line_misses() -> None:
+    from pdpp_ros.model.predictor import conflict_features, path_conflict_features
+
+    # The ego drives 6 m ahead and turns left into a slot at (6, 4); a pedestrian stands at (6, 2)
+    # in the slot's mouth. The straight line (0, 0) -> (6, 4) passes 1.66 m from it; the driven
+    # path runs through it.
+    path = [(0.75 * k, 0.0) for k in range(9)] + [(6.0, 2.0), (6.0, 4.0)]
+    pos = torch.tensor([[[0.0, 0.0], [6.0, 2.0]]], dtype=torch.float64)
+    vel = torch.zeros(1, 2, 2, dtype=torch.float64)
+    ego = torch.tensor([[path]], dtype=torch.float64)  # (1, 1, 11, 2)
+    got = path_conflict_features(pos, vel, ego, 0.4, 4.0)[0, 0, 1].tolist()
+    assert got == pytest.approx(loop_path_features(path, (6.0, 2.0), (0.0, 0.0)), abs=1e-12)
+    assert got[0] == pytest.approx(1.0) and got[1] == pytest.approx(0.9)  # through it at 3.6 s
+    straight = conflict_features(pos, vel, torch.tensor([[[6.0, 4.0]]], dtype=torch.float64), 10, 0.4, 4.0)
+    assert float(straight[0, 0, 1, 2]) < 0.7  # the straight line never comes within 1.4 m
+
+
+def test_ego_path_adapters_read_the_egos_predicted_future() -> None:
+    base = with_adapters(tiny_model(8, conflict_features=True))
+    cfg = copy.deepcopy(base.config)
+    cfg.predictor.adapter_ego_path = True
+    model = PDPP(cfg).eval()
+    model.encoder.load_state_dict(base.encoder.state_dict())
+    model.tokenizer.load_state_dict(base.tokenizer.state_dict())
+    widened = load_widened(model.predictor, base.predictor.state_dict())
+    assert widened == ["adapters.0.mlp.0.weight", "adapters.1.mlp.0.weight"]
+    batch = collate(synthetic_samples(3, seed=4))
+    intents = torch.tensor([[[6.0, 1.0], [1.0, 5.0]]] * 3)
+    # zero adapters: the same predictions as without the ego-path inputs, and the first decoding
+    # (the head on the features before the adapters) is the final one
+    ref = base.predict(batch, intents, return_marginals=True)
+    torch.testing.assert_close(model.predict(batch, intents, return_marginals=True).marginals, ref.marginals)
+    seen = []
+    hook = model.predictor.adapters[0].mlp[0].register_forward_hook(lambda mod, inp, out: seen.append(inp[0]))
+    model.predict(batch, intents)
+    hook.remove()
+    fed = seen[0].reshape(3, 2, -1, seen[0].shape[-1])[..., -4:]  # (B, I, N, 4)
+    ctx = model.encode(batch)
+    for bi in range(3):
+        for k in range(2):
+            best = int(ref.marginal_prob[bi, k, 0].argmax())
+            path = [tuple(ctx.agent_pos[bi, 0].tolist())] + [
+                tuple(p) for p in ref.marginals[bi, k, 0, best].tolist()
+            ]
+            for a in range(int(batch.agent_mask[bi].sum())):
+                want = loop_path_features(path, ctx.agent_pos[bi, a].tolist(), ctx.agent_vel[bi, a].tolist())
+                assert fed[bi, k, a].tolist() == pytest.approx(want, abs=1e-5), (bi, k, a)

@@ -57,7 +57,12 @@ def models(tmp: Path) -> list[tuple[str, PDPP]]:
         ("tiny_conflict", tiny_model(4, shared_candidates=True, token_gate=True, conflict_features=True))
     )
     adapted = tiny_model(
-        6, shared_candidates=True, candidates="diverse", conflict_features=True, adapter_layers=2
+        6,
+        shared_candidates=True,
+        candidates="diverse",
+        conflict_features=True,
+        adapter_layers=2,
+        adapter_ego_path=True,
     )
     with torch.no_grad():  # adapters that compute something (they start as the identity)
         for block in adapted.predictor.adapters:

@@ -100,6 +100,11 @@ class PredictorConfig:
     # predictor underfits; 0: none, every checkpoint made before the twelfth session).
     adapter_layers: int = 0
     adapter_hidden: int = 512  # width of each block's MLP
+    # adapter_ego_path: the adapters also see the conflict features against the ego's own most
+    # likely future under the token (from a first decoding of the same head) instead of the
+    # straight line to it: the way it drives into a slot, around a corner (4 more inputs, zero
+    # weights when added to trained adapters).
+    adapter_ego_path: bool = False
 
     def __post_init__(self) -> None:
         if self.candidates not in ("beam", "diverse"):

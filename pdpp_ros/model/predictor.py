@@ -96,12 +96,22 @@ def conflict_features(
     the closest gap between the two paths at any times, and (t_ego - t_agent) / horizon at it
     (do the paths cross, and who gets there first). No gradient: inputs are geometry only.
     """
-    pos, vel, intents = pos.detach(), vel.detach(), intents.detach()
-    n_t = steps + 1
-    frac = torch.arange(n_t, device=pos.device, dtype=pos.dtype) / steps  # (T+1,)
+    pos, intents = pos.detach(), intents.detach()
+    frac = torch.arange(steps + 1, device=pos.device, dtype=pos.dtype) / steps  # (T+1,)
     ego0 = pos[:, 0]  # (B, 2)
     ego = ego0[:, None, None] + (intents - ego0[:, None])[:, :, None] * frac[:, None]  # (B, I, T+1, 2)
-    agent = pos[:, :, None] + vel[:, :, None] * (frac * steps * dt)[:, None]  # (B, N, T+1, 2)
+    return path_conflict_features(pos, vel, ego, dt, length_m)
+
+
+def path_conflict_features(pos: Tensor, vel: Tensor, ego_path: Tensor, dt: float, length_m: float) -> Tensor:
+    """:func:`conflict_features` for any ego path: ``ego_path`` (B, I, T+1, 2) the ego's
+    positions at times 0, dt, ..., T dt under each intention (e.g. its predicted future,
+    ``PredictorConfig.adapter_ego_path``), each agent on its constant-velocity path. (B, I, N, 4)."""
+    pos, vel, ego = pos.detach(), vel.detach(), ego_path.detach()
+    n_t = ego.shape[2]
+    steps = n_t - 1
+    times = torch.arange(n_t, device=pos.device, dtype=pos.dtype) * dt
+    agent = pos[:, :, None] + vel[:, :, None] * times[:, None]  # (B, N, T+1, 2)
     same = (ego[:, :, None] - agent[:, None]).norm(dim=-1)  # (B, I, N, T+1)
     gap_same, t_same = same.min(-1)
     cross = (ego[:, :, None, :, None] - agent[:, None, :, None]).norm(dim=-1)  # (B, I, N, T+1, T+1)
@@ -271,7 +281,10 @@ class ConditionalJointPredictor(nn.Module):
             else None
         )
         self.adapters = nn.ModuleList(
-            AdapterBlock(cfg.hidden, geo_dim, cfg.adapter_hidden) for _ in range(cfg.adapter_layers)
+            AdapterBlock(
+                cfg.hidden, geo_dim + (CONFLICT_FEATURES if cfg.adapter_ego_path else 0), cfg.adapter_hidden
+            )
+            for _ in range(cfg.adapter_layers)
         )
         m, t, f = cfg.num_modes, future_steps, cfg.mode_feature_dim
         self.marginal_head = nn.Sequential(
@@ -287,6 +300,26 @@ class ConditionalJointPredictor(nn.Module):
         b, i, n, _ = x.shape
         flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
         return self.interaction(x.reshape(b * i, n, -1), src_key_padding_mask=~flat_mask).reshape(b, i, n, -1)
+
+    def _decode(self, x: Tensor, ctx: SceneContext) -> tuple[Tensor, Tensor, Tensor]:
+        """Conditioned agent features x (B, I, N, H) -> (marginals (B, I, N, M, T, 2) ego-frame
+        positions, marginal_logits (B, I, N, M), mode_features (B, I, N, M, F))."""
+        b, i, n = x.shape[:3]
+        m, t, f = self.cfg.num_modes, self.future_steps, self.cfg.mode_feature_dim
+        pos, mask = ctx.agent_pos, ctx.agent_mask
+        out = self.marginal_head(x).reshape(b, i, n, m, 2 * t + 1 + f)
+        steps = out[..., : 2 * t].reshape(b, i, n, m, t, 2)
+        local = steps.cumsum(dim=-2) * self.scale / t  # per-step residual displacements, agent frame, metres
+        cos, sin = ctx.agent_heading[..., 0], ctx.agent_heading[..., 1]  # (B, N)
+        c, s = cos[:, None, :, None, None], sin[:, None, :, None, None]  # (B, 1, N, 1, 1)
+        world = torch.stack(
+            [c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1
+        )
+        # Residual on constant velocity: an untrained head already predicts CV, training learns the rest.
+        horizon = torch.arange(1, t + 1, device=pos.device, dtype=pos.dtype) * self.dt
+        cv = pos[:, :, None] + ctx.agent_vel[:, :, None] * horizon[:, None]  # (B, N, T, 2)
+        marginals = (world + cv[:, None, :, None]) * mask[:, None, :, None, None, None]
+        return marginals, out[..., 2 * t], out[..., 2 * t + 1 :]
 
     def forward(self, ctx: SceneContext, intents: Tensor) -> JointPrediction:
         if intents.dim() != 3 or intents.shape[-1] != 2 or intents.shape[0] != ctx.context.shape[0]:
@@ -342,6 +375,23 @@ class ConditionalJointPredictor(nn.Module):
             g = torch.cat([torch.ones_like(g[:, :, :1]), g[:, :, 1:]], dim=2)
             x = x0 + g * (x - x0)
         if len(self.adapters):
+            if cfg.adapter_ego_path:
+                # The ego's most likely future under each token from a first decoding: how it
+                # meets each agent along the way it will drive, not the straight line.
+                with torch.no_grad():  # geometry input only, as the straight-line features
+                    first, first_logits, _ = self._decode(x * mask[:, None, :, None], ctx)
+                best = first_logits[:, :, 0].argmax(-1)  # (B, I)
+                ego_future = first[:, :, 0].gather(
+                    2, best[:, :, None, None, None].expand(b, i, 1, *first.shape[-2:])
+                )
+                ego_path = torch.cat([pos[:, None, :1].expand(b, i, 1, 2), ego_future[:, :, 0]], dim=2)
+                geo_e = torch.cat(
+                    [
+                        geo_e,
+                        path_conflict_features(pos, ctx.agent_vel, ego_path, self.dt, cfg.conflict_length_m),
+                    ],
+                    dim=-1,
+                )
             rows = x.reshape(b * i, n, -1)
             geo_rows = geo_e.reshape(b * i, n, -1)
             padding = ~mask[:, None].expand(b, i, n).reshape(b * i, n)
@@ -349,21 +399,8 @@ class ConditionalJointPredictor(nn.Module):
                 rows = block(rows, geo_rows, padding)
             x = rows.reshape(b, i, n, -1)
         x = x * mask[:, None, :, None]
-
+        marginals, marginal_logits, mode_features = self._decode(x, ctx)
         m, t, f = cfg.num_modes, self.future_steps, cfg.mode_feature_dim
-        out = self.marginal_head(x).reshape(b, i, n, m, 2 * t + 1 + f)
-        steps = out[..., : 2 * t].reshape(b, i, n, m, t, 2)
-        local = steps.cumsum(dim=-2) * self.scale / t  # per-step residual displacements, agent frame, metres
-        c, s = cos[..., None, None], sin[..., None, None]  # (B, 1, N, 1, 1)
-        world = torch.stack(
-            [c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1
-        )
-        # Residual on constant velocity: an untrained head already predicts CV, training learns the rest.
-        horizon = torch.arange(1, t + 1, device=pos.device, dtype=pos.dtype) * self.dt
-        cv = pos[:, :, None] + ctx.agent_vel[:, :, None] * horizon[:, None]  # (B, N, T, 2)
-        marginals = (world + cv[:, None, :, None]) * mask[:, None, :, None, None, None]
-        marginal_logits = out[..., 2 * t]
-        mode_features = out[..., 2 * t + 1 :]
 
         # Joint candidates: beam search over the top-R marginals of each agent (no gradient).
         intent_lp = marginal_logits.detach().log_softmax(-1)  # (B, I, N, M)

@@ -142,6 +142,13 @@ def build_parser() -> argparse.ArgumentParser:
         "with --init-from they are added to the start's predictor as the identity)",
     )
     p.add_argument(
+        "--adapter-ego-path",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="the adapters also read conflict features along the ego's predicted future "
+        "(PredictorConfig.adapter_ego_path; added to trained adapters as zero weights)",
+    )
+    p.add_argument(
         "--adapter-lr-scale",
         type=float,
         default=1.0,
@@ -226,7 +233,12 @@ def ensure_denoiser(path: Path, stage1: Path, train, val, args: argparse.Namespa
 
 
 def init_from_model(
-    src: Path, work: Path, candidates: str, conflict_features: bool = False, adapter_layers: int = 0
+    src: Path,
+    work: Path,
+    candidates: str,
+    conflict_features: bool = False,
+    adapter_layers: int = 0,
+    adapter_ego_path: bool = False,
 ) -> Path:
     """``WORK/init.pt``: a shared-encoder model from the trained checkpoint ``src``.
 
@@ -236,7 +248,8 @@ def init_from_model(
     denoiser (self-contained: it carries its own encoder) is written to ``WORK/denoiser.pt``
     unless one is there. ``conflict_features`` adds those inputs to a predictor without them
     (zero weights, so the start predicts exactly what ``src`` does; ``load_widened``), and
-    ``adapter_layers`` more than ``src`` has adds adapter blocks, likewise the identity at first.
+    ``adapter_layers`` more than ``src`` has adds adapter blocks, likewise the identity at first
+    (``adapter_ego_path`` their ego-path inputs, as zero weights).
     """
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.train.denoiser import save_denoiser
@@ -248,6 +261,7 @@ def init_from_model(
     cfg.predictor.candidates = candidates
     cfg.predictor.conflict_features = cfg.predictor.conflict_features or conflict_features
     cfg.predictor.adapter_layers = max(cfg.predictor.adapter_layers, adapter_layers)
+    cfg.predictor.adapter_ego_path = cfg.predictor.adapter_ego_path or adapter_ego_path
     model = PDPP(cfg)
     model.encoder.load_state_dict((old.scene_encoder or old.encoder).state_dict())
     model.tokenizer.load_state_dict(old.tokenizer.state_dict())
@@ -291,6 +305,7 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.model.predictor.shared_candidates = args.shared_candidates
     cfg.model.predictor.conflict_features = args.conflict_features
     cfg.model.predictor.adapter_layers = args.adapter_layers
+    cfg.model.predictor.adapter_ego_path = args.adapter_ego_path
     cfg.stage2.cf_weight = args.cf_weight
     cfg.stage2.cf_react_weight = args.cf_react_weight
     cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
@@ -367,7 +382,12 @@ def main(argv: list[str] | None = None) -> int:
         start = PDPP.from_checkpoint(
             load_checkpoint(
                 init_from_model(
-                    Path(args.init_from), work, args.candidates, args.conflict_features, args.adapter_layers
+                    Path(args.init_from),
+                    work,
+                    args.candidates,
+                    args.conflict_features,
+                    args.adapter_layers,
+                    args.adapter_ego_path,
                 )
             )
         )
