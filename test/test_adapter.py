@@ -21,14 +21,21 @@ from pdpp_ros.train.stage2 import Stage2Trainer
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def with_adapters(model: PDPP, layers: int = 2) -> PDPP:
+def grown(model: PDPP, **predictor: object) -> tuple[PDPP, list[str]]:
+    """``model`` with other PredictorConfig values, its weights loaded by ``load_widened`` (new
+    adapter blocks keep their identity start); returns the model and the widened keys."""
     cfg = copy.deepcopy(model.config)
-    cfg.predictor.adapter_layers = layers
+    for key, value in predictor.items():
+        setattr(cfg.predictor, key, value)
     out = PDPP(cfg).eval()
     out.encoder.load_state_dict(model.encoder.state_dict())
     out.tokenizer.load_state_dict(model.tokenizer.state_dict())
-    load_widened(out.predictor, model.predictor.state_dict(), new_modules=("adapters.",))
-    return out
+    widened = load_widened(out.predictor, model.predictor.state_dict(), new_modules=("adapters.",))
+    return out, widened
+
+
+def with_adapters(model: PDPP, layers: int = 2) -> PDPP:
+    return grown(model, adapter_layers=layers)[0]
 
 
 def randomise_outputs(model: PDPP, seed: int = 0) -> None:
@@ -169,12 +176,7 @@ def test_path_features_see_the_turn_into_a_slot_the_straight_line_misses() -> No
 
 def test_ego_path_adapters_read_the_egos_predicted_future() -> None:
     base = with_adapters(tiny_model(8, conflict_features=True))
-    cfg = copy.deepcopy(base.config)
-    cfg.predictor.adapter_ego_path = True
-    model = PDPP(cfg).eval()
-    model.encoder.load_state_dict(base.encoder.state_dict())
-    model.tokenizer.load_state_dict(base.tokenizer.state_dict())
-    widened = load_widened(model.predictor, base.predictor.state_dict())
+    model, widened = grown(base, adapter_ego_path=True)
     assert widened == ["adapters.0.mlp.0.weight", "adapters.1.mlp.0.weight"]
     batch = collate(synthetic_samples(3, seed=4))
     intents = torch.tensor([[[6.0, 1.0], [1.0, 5.0]]] * 3)
