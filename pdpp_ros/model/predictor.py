@@ -301,23 +301,26 @@ class ConditionalJointPredictor(nn.Module):
         flat_mask = mask[:, None].expand(b, i, n).reshape(b * i, n)
         return self.interaction(x.reshape(b * i, n, -1), src_key_padding_mask=~flat_mask).reshape(b, i, n, -1)
 
-    def _decode(self, x: Tensor, ctx: SceneContext) -> tuple[Tensor, Tensor, Tensor]:
+    def _decode(
+        self, x: Tensor, ctx: SceneContext, agents: int | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Conditioned agent features x (B, I, N, H) -> (marginals (B, I, N, M, T, 2) ego-frame
-        positions, marginal_logits (B, I, N, M), mode_features (B, I, N, M, F))."""
+        positions, marginal_logits (B, I, N, M), mode_features (B, I, N, M, F)); ``agents``: only
+        the first that many agents (x then (B, I, agents, H))."""
         b, i, n = x.shape[:3]
         m, t, f = self.cfg.num_modes, self.future_steps, self.cfg.mode_feature_dim
-        pos, mask = ctx.agent_pos, ctx.agent_mask
+        pos, mask, vel = ctx.agent_pos[:, :agents], ctx.agent_mask[:, :agents], ctx.agent_vel[:, :agents]
         out = self.marginal_head(x).reshape(b, i, n, m, 2 * t + 1 + f)
         steps = out[..., : 2 * t].reshape(b, i, n, m, t, 2)
         local = steps.cumsum(dim=-2) * self.scale / t  # per-step residual displacements, agent frame, metres
-        cos, sin = ctx.agent_heading[..., 0], ctx.agent_heading[..., 1]  # (B, N)
+        cos, sin = ctx.agent_heading[:, :agents, 0], ctx.agent_heading[:, :agents, 1]  # (B, N)
         c, s = cos[:, None, :, None, None], sin[:, None, :, None, None]  # (B, 1, N, 1, 1)
         world = torch.stack(
             [c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1
         )
         # Residual on constant velocity: an untrained head already predicts CV, training learns the rest.
         horizon = torch.arange(1, t + 1, device=pos.device, dtype=pos.dtype) * self.dt
-        cv = pos[:, :, None] + ctx.agent_vel[:, :, None] * horizon[:, None]  # (B, N, T, 2)
+        cv = pos[:, :, None] + vel[:, :, None] * horizon[:, None]  # (B, N, T, 2)
         marginals = (world + cv[:, None, :, None]) * mask[:, None, :, None, None, None]
         return marginals, out[..., 2 * t], out[..., 2 * t + 1 :]
 
@@ -379,7 +382,9 @@ class ConditionalJointPredictor(nn.Module):
                 # The ego's most likely future under each token from a first decoding: how it
                 # meets each agent along the way it will drive, not the straight line.
                 with torch.no_grad():  # geometry input only, as the straight-line features
-                    first, first_logits, _ = self._decode(x * mask[:, None, :, None], ctx)
+                    first, first_logits, _ = self._decode(
+                        x[:, :, :1] * mask[:, None, :1, None], ctx, agents=1
+                    )
                 best = first_logits[:, :, 0].argmax(-1)  # (B, I)
                 ego_future = first[:, :, 0].gather(
                     2, best[:, :, None, None, None].expand(b, i, 1, *first.shape[-2:])
