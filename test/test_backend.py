@@ -63,6 +63,7 @@ def models(tmp: Path) -> list[tuple[str, PDPP]]:
         conflict_features=True,
         adapter_layers=2,
         adapter_ego_path=True,
+        adapter_agent_paths=True,  # (the shipped model covers the ego path alone)
     )
     with torch.no_grad():  # adapters that compute something (they start as the identity)
         for block in adapted.predictor.adapters:

@@ -105,12 +105,20 @@ class PredictorConfig:
     # straight line to it: the way it drives into a slot, around a corner (4 more inputs, zero
     # weights when added to trained adapters).
     adapter_ego_path: bool = False
+    # adapter_agent_paths (with adapter_ego_path): the first decoding predicts every agent, and
+    # the adapters also see how the ego's path meets each agent's own most likely future (the
+    # car about to leave its slot, which constant velocity keeps still) and where the ego is,
+    # in the agent's heading frame, relative to where the agent will be at four times of the
+    # horizon (12 more inputs, zero weights when added to trained adapters).
+    adapter_agent_paths: bool = False
 
     def __post_init__(self) -> None:
         if self.candidates not in ("beam", "diverse"):
             raise ValueError(
                 f"PredictorConfig.candidates must be 'beam' or 'diverse', got {self.candidates!r}"
             )
+        if self.adapter_agent_paths and not self.adapter_ego_path:
+            raise ValueError("PredictorConfig.adapter_agent_paths needs adapter_ego_path")
 
 
 @dataclass

@@ -107,26 +107,62 @@ def path_conflict_features(pos: Tensor, vel: Tensor, ego_path: Tensor, dt: float
     """:func:`conflict_features` for any ego path: ``ego_path`` (B, I, T+1, 2) the ego's
     positions at times 0, dt, ..., T dt under each intention (e.g. its predicted future,
     ``PredictorConfig.adapter_ego_path``), each agent on its constant-velocity path. (B, I, N, 4)."""
-    pos, vel, ego = pos.detach(), vel.detach(), ego_path.detach()
+    pos, vel = pos.detach(), vel.detach()
+    times = torch.arange(ego_path.shape[2], device=pos.device, dtype=pos.dtype) * dt
+    agent = pos[:, :, None] + vel[:, :, None] * times[:, None]  # (B, N, T+1, 2)
+    return paths_conflict_features(ego_path, agent[:, None], length_m)
+
+
+def paths_conflict_features(ego_path: Tensor, agent_paths: Tensor, length_m: float) -> Tensor:
+    """The four conflict features of :func:`conflict_features` between two given paths: the
+    ego's ``ego_path`` (B, I, T+1, 2) and each agent's ``agent_paths`` (B, I or 1, N, T+1, 2),
+    both at the times 0, dt, ..., T dt. (B, I, N, 4); no gradient."""
+    ego, agent = ego_path.detach(), agent_paths.detach()
     n_t = ego.shape[2]
     steps = n_t - 1
-    times = torch.arange(n_t, device=pos.device, dtype=pos.dtype) * dt
-    agent = pos[:, :, None] + vel[:, :, None] * times[:, None]  # (B, N, T+1, 2)
-    same = (ego[:, :, None] - agent[:, None]).norm(dim=-1)  # (B, I, N, T+1)
+    same = (ego[:, :, None] - agent).norm(dim=-1)  # (B, I, N, T+1)
     gap_same, t_same = same.min(-1)
-    cross = (ego[:, :, None, :, None] - agent[:, None, :, None]).norm(dim=-1)  # (B, I, N, T+1, T+1)
+    cross = (ego[:, :, None, :, None] - agent[:, :, :, None]).norm(dim=-1)  # (B, I, N, T_ego, T_agent)
     gap_path, flat = cross.flatten(-2).min(-1)
     t_ego = torch.div(flat, n_t, rounding_mode="floor")
     t_agent = flat - t_ego * n_t
     return torch.stack(
         [
             torch.exp(-gap_same / length_m),
-            t_same.to(pos.dtype) / steps,
+            t_same.to(ego.dtype) / steps,
             torch.exp(-gap_path / length_m),
-            (t_ego - t_agent).to(pos.dtype) / steps,
+            (t_ego - t_agent).to(ego.dtype) / steps,
         ],
         -1,
     )
+
+
+AGENT_PATH_TIMES = 4  # quarters of the horizon at which the ego's offset from an agent is given
+AGENT_PATH_FEATURES = CONFLICT_FEATURES + 2 * AGENT_PATH_TIMES
+
+
+def agent_path_features(
+    ego_path: Tensor, agent_paths: Tensor, heading: Tensor, length_m: float, scale_m: float
+) -> Tensor:
+    """How the ego's path meets each agent's own path (``PredictorConfig.adapter_agent_paths``).
+
+    ego_path (B, I, T+1, 2) and agent_paths (B, I, N, T+1, 2) positions at 0, dt, ..., T dt,
+    heading (B, N, 2) each agent's current (cos, sin). (B, I, N, 12): the four
+    :func:`paths_conflict_features` of the two paths, then the ego's offset from the agent at
+    T/4, T/2, 3T/4 and T (the whole steps at or before them), in the agent's current heading
+    frame, over ``scale_m`` (gaps enter the conflict features as exp(-gap / length_m)). No gradient.
+    """
+    ego, agent = ego_path.detach(), agent_paths.detach()
+    steps = ego.shape[2] - 1
+    at = [steps * (j + 1) // AGENT_PATH_TIMES for j in range(AGENT_PATH_TIMES)]  # (whole steps)
+    offset = ego[:, :, None, at] - agent[:, :, :, at]  # (B, I, N, 4, 2)
+    cos, sin = heading[..., 0][:, None, :, None], heading[..., 1][:, None, :, None]  # (B, 1, N, 1)
+    local = torch.stack(
+        [cos * offset[..., 0] + sin * offset[..., 1], -sin * offset[..., 0] + cos * offset[..., 1]], -1
+    )
+    b, i, n = local.shape[:3]
+    conflict = paths_conflict_features(ego, agent, length_m)
+    return torch.cat([conflict, local.reshape(b, i, n, -1) / scale_m], -1)
 
 
 def diverse_candidates(
@@ -280,11 +316,12 @@ class ConditionalJointPredictor(nn.Module):
             if cfg.interaction_layers > 0
             else None
         )
+        if cfg.adapter_agent_paths and not cfg.adapter_ego_path:
+            raise ValueError("PredictorConfig.adapter_agent_paths needs adapter_ego_path")
+        adapter_geo = geo_dim + (CONFLICT_FEATURES if cfg.adapter_ego_path else 0)
+        adapter_geo += AGENT_PATH_FEATURES if cfg.adapter_agent_paths else 0
         self.adapters = nn.ModuleList(
-            AdapterBlock(
-                cfg.hidden, geo_dim + (CONFLICT_FEATURES if cfg.adapter_ego_path else 0), cfg.adapter_hidden
-            )
-            for _ in range(cfg.adapter_layers)
+            AdapterBlock(cfg.hidden, adapter_geo, cfg.adapter_hidden) for _ in range(cfg.adapter_layers)
         )
         m, t, f = cfg.num_modes, future_steps, cfg.mode_feature_dim
         self.marginal_head = nn.Sequential(
@@ -380,23 +417,31 @@ class ConditionalJointPredictor(nn.Module):
         if len(self.adapters):
             if cfg.adapter_ego_path:
                 # The ego's most likely future under each token from a first decoding: how it
-                # meets each agent along the way it will drive, not the straight line.
+                # meets each agent along the way it will drive, not the straight line (with
+                # adapter_agent_paths every agent's own most likely future too).
+                every = cfg.adapter_agent_paths
+                seen = n if every else 1
                 with torch.no_grad():  # geometry input only, as the straight-line features
                     first, first_logits, _ = self._decode(
-                        x[:, :, :1] * mask[:, None, :1, None], ctx, agents=1
+                        x[:, :, :seen] * mask[:, None, :seen, None], ctx, agents=seen
                     )
-                best = first_logits[:, :, 0].argmax(-1)  # (B, I)
-                ego_future = first[:, :, 0].gather(
-                    2, best[:, :, None, None, None].expand(b, i, 1, *first.shape[-2:])
-                )
-                ego_path = torch.cat([pos[:, None, :1].expand(b, i, 1, 2), ego_future[:, :, 0]], dim=2)
-                geo_e = torch.cat(
-                    [
-                        geo_e,
-                        path_conflict_features(pos, ctx.agent_vel, ego_path, self.dt, cfg.conflict_length_m),
-                    ],
-                    dim=-1,
-                )
+                best = first_logits.argmax(-1)  # (B, I, seen)
+                futures = first.gather(
+                    3, best[..., None, None, None].expand(b, i, seen, 1, *first.shape[-2:])
+                )[:, :, :, 0]  # (B, I, seen, T, 2)
+                paths = torch.cat([pos[:, None, :seen, None].expand(b, i, seen, 1, 2), futures], dim=3)
+                ego_path = paths[:, :, 0]
+                parts = [
+                    geo_e,
+                    path_conflict_features(pos, ctx.agent_vel, ego_path, self.dt, cfg.conflict_length_m),
+                ]
+                if every:
+                    parts.append(
+                        agent_path_features(
+                            ego_path, paths, ctx.agent_heading, cfg.conflict_length_m, self.scale
+                        )
+                    )
+                geo_e = torch.cat(parts, dim=-1)
             rows = x.reshape(b * i, n, -1)
             geo_rows = geo_e.reshape(b * i, n, -1)
             padding = ~mask[:, None].expand(b, i, n).reshape(b * i, n)

@@ -149,6 +149,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(PredictorConfig.adapter_ego_path; added to trained adapters as zero weights)",
     )
     p.add_argument(
+        "--adapter-agent-paths",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="with --adapter-ego-path: the adapters also read how the ego's predicted future meets "
+        "each agent's (PredictorConfig.adapter_agent_paths; added to trained adapters as zero weights)",
+    )
+    p.add_argument(
         "--adapter-lr-scale",
         type=float,
         default=1.0,
@@ -239,6 +246,7 @@ def init_from_model(
     conflict_features: bool = False,
     adapter_layers: int = 0,
     adapter_ego_path: bool = False,
+    adapter_agent_paths: bool = False,
 ) -> Path:
     """``WORK/init.pt``: a shared-encoder model from the trained checkpoint ``src``.
 
@@ -249,7 +257,8 @@ def init_from_model(
     unless one is there. ``conflict_features`` adds those inputs to a predictor without them
     (zero weights, so the start predicts exactly what ``src`` does; ``load_widened``), and
     ``adapter_layers`` more than ``src`` has adds adapter blocks, likewise the identity at first
-    (``adapter_ego_path`` their ego-path inputs, as zero weights).
+    (``adapter_ego_path`` their ego-path inputs and ``adapter_agent_paths`` their agent-path
+    inputs, as zero weights).
     """
     from pdpp_ros.model.pdpp import PDPP
     from pdpp_ros.train.denoiser import save_denoiser
@@ -262,6 +271,7 @@ def init_from_model(
     cfg.predictor.conflict_features = cfg.predictor.conflict_features or conflict_features
     cfg.predictor.adapter_layers = max(cfg.predictor.adapter_layers, adapter_layers)
     cfg.predictor.adapter_ego_path = cfg.predictor.adapter_ego_path or adapter_ego_path
+    cfg.predictor.adapter_agent_paths = cfg.predictor.adapter_agent_paths or adapter_agent_paths
     model = PDPP(cfg)
     model.encoder.load_state_dict((old.scene_encoder or old.encoder).state_dict())
     model.tokenizer.load_state_dict(old.tokenizer.state_dict())
@@ -306,6 +316,7 @@ def _train_config(args: argparse.Namespace, epochs: int) -> TrainConfig:
     cfg.model.predictor.conflict_features = args.conflict_features
     cfg.model.predictor.adapter_layers = args.adapter_layers
     cfg.model.predictor.adapter_ego_path = args.adapter_ego_path
+    cfg.model.predictor.adapter_agent_paths = args.adapter_agent_paths
     cfg.stage2.cf_weight = args.cf_weight
     cfg.stage2.cf_react_weight = args.cf_react_weight
     cfg.stage2.cf_same_token_weight = args.cf_same_token_weight
@@ -334,7 +345,10 @@ def pick_best(stage2: Path, key: str = "val_min_ade") -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = resolve_budget(build_parser().parse_args(argv))
+    parser = build_parser()
+    args = resolve_budget(parser.parse_args(argv))
+    if args.adapter_agent_paths and not args.adapter_ego_path:
+        parser.error("--adapter-agent-paths needs --adapter-ego-path (the first decoding it reads)")
     if args.ckd and args.denoiser_epochs <= 0:
         build_parser().error("--ckd distils from a denoiser-refined teacher: give --denoiser-epochs > 0")
     from pdpp_ros.model.pdpp import PDPP
@@ -388,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.conflict_features,
                     args.adapter_layers,
                     args.adapter_ego_path,
+                    args.adapter_agent_paths,
                 )
             )
         )
