@@ -92,3 +92,28 @@ def test_make_model_records_the_seed_of_the_data_it_was_given(tmp_path) -> None:
     meta = load_checkpoint(out)["meta"]
     assert (meta["train_seed"], meta["train_counterfactuals"], meta["train_source"]) == (7, 2, "sim")
     assert (meta["val_seed"], meta["val_counterfactuals"]) == (8, 1)
+
+
+def test_make_model_stage2_own_encoder_trains_a_copy_and_keeps_the_tokenizers(tmp_path) -> None:
+    """--stage2-own-encoder (the diagnostic): Stage 2 trains a copy of the Stage 1 encoder for the
+    predictor; the tokenizer's encoder stays the one Stage 1 shipped."""
+    work, out = tmp_path / "work", tmp_path / "m.pt"
+    args = TINY + ["--stage2-own-encoder", "--work", str(work), "--out", str(out), "--workers", "1"]
+    assert make_model.main(args) == 0
+    model, stage1 = load_model(out), load_checkpoint(work / "stage1.pt")
+    assert not model.config.share_encoder and model.scene_encoder is not None
+    for key, value in model.encoder.state_dict().items():
+        assert torch.equal(value, stage1["state_dict"]["encoder." + key]), key
+    moved = [
+        k
+        for k, v in model.scene_encoder.state_dict().items()
+        if v.is_floating_point() and not torch.equal(v, stage1["state_dict"]["encoder." + k])
+    ]
+    assert len(moved) > len(model.scene_encoder.state_dict()) // 2
+
+
+def test_make_model_refuses_agent_paths_without_the_ego_path(tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        make_model.main(TINY + ["--adapter-layers", "1", "--adapter-agent-paths", "--work", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "--adapter-ego-path" in capsys.readouterr().err

@@ -162,6 +162,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the adapter blocks' learning rate as a multiple of --lr (OptimConfig.adapter_lr_scale)",
     )
     p.add_argument(
+        "--stage2-own-encoder",
+        action="store_true",
+        help="Stage 2 trains its own copy of the scene encoder (ModelConfig.share_encoder = False; "
+        "a diagnostic: the paper and the shipped model share one frozen encoder, and inference then "
+        "encodes twice)",
+    )
+    p.add_argument(
         "--target-scenes",
         type=int,
         default=2,
@@ -433,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
 
     stage2 = work / {"js": "stage2.pt", "ckd": "stage2_ckd.pt"}.get(objective, f"stage2_{objective}.pt")
     cfg2 = _train_config(args, args.epochs2)
-    model = load_stage1_into(str(stage1))
+    model = load_stage1_into(str(stage1), share_encoder=False if args.stage2_own_encoder else None)
     model.config.predictor.candidates = args.candidates
     model.config.predictor.shared_candidates = args.shared_candidates
     cfg2.model = model.config
