@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, dict[str, str]] = {
         "stage1": "pdpp_ros.train.cli:stage1_main",
         "stage2": "pdpp_ros.train.cli:stage2_main",
         "denoiser": "pdpp_ros.train.cli:denoiser_main",
+        "soup": "pdpp_ros.train.soup:soup_main",
     },
 }
 
