@@ -1,0 +1,105 @@
+"""Is one model's what-if figure really better than another's? A paired bootstrap over samples.
+
+For two or more models on one set of simulated counterfactual data, each model's RE_ratio and
+``cf_minADE_kcf_reacting / cf_minADE_kfac_reacting`` pooled exactly as ``pdpp-eval`` pools them
+(CONTRACT.md; ``whatif.pair_terms``), then the difference of each model from the first with a 95 %
+interval from resampling the *samples* (a sample's pairs and agents share a scene, so they are
+not independent draws) with replacement, the same resample for every model. A difference whose
+interval contains 0 is not one this data set can tell apart.
+
+    .venv/bin/python benchmarks/whatif_compare.py --data data/cf_test models/pdpp_sim.pt OTHER.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pdpp_ros.evaluate.evaluation import batch_arrays, iterate_batches, take  # noqa: E402
+from pdpp_ros.evaluate.whatif import pair_terms, whatif_tokens  # noqa: E402
+from pdpp_ros.model.backend import load_predictor  # noqa: E402
+from pdpp_ros.shards import ShardDataset  # noqa: E402
+
+# per-sample sums: reaction error and its baseline over reacting agents; k_cf / k_fac minADE
+# against the counterfactual future over reacting pairs
+TERMS = ("re", "r0", "kcf", "kfac")
+
+
+def per_sample_terms(model_path: Path, data: ShardDataset, batch_size: int) -> np.ndarray:
+    """(samples, 4) sums of :data:`TERMS` for one model."""
+    model = load_predictor(model_path, "torch", device="cpu")
+    out = np.zeros((len(data), len(TERMS)))
+    start = 0
+    for _, batch in iterate_batches(data, batch_size, None):
+        size = batch.batch_size
+        valid = batch.cf_valid.cpu().numpy()
+        if valid.any():
+            arrays = batch_arrays(batch)
+            wi = model.predict(batch).numpy()
+            b, k = np.nonzero(valid)
+            pair = take(arrays, b)
+            cff, cfm = batch.cf_future.cpu().numpy()[b, k], batch.cf_future_mask.cpu().numpy()[b, k]
+            fut, fm = arrays["future"][b], arrays["future_mask"][b]
+            k_fac, k_cf = whatif_tokens(wi["intent_xy"][b], fut, fm, cff, cfm)
+            sc, pr = wi["scenes"], wi["scene_prob"]
+            t = pair_terms(
+                sc[b, k_fac], pr[b, k_fac], sc[b, k_cf], pr[b, k_cf], fut, fm, cff, cfm, pair["agent_mask"]
+            )
+            react = t["reacting"]
+            sel = np.isfinite(t["cf_ade_kcf"]) & t["pair_reacting"]
+            rows = start + b
+            np.add.at(out[:, 0], rows, np.where(react, t["re"], 0.0).sum(-1))
+            np.add.at(out[:, 1], rows, np.where(react, t["r0"], 0.0).sum(-1))
+            np.add.at(out[:, 2], rows, np.where(sel, t["cf_ade_kcf"], 0.0))
+            np.add.at(out[:, 3], rows, np.where(sel, t["cf_ade_kfac"], 0.0))
+        start += size
+    return out
+
+
+def ratios(terms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(RE_ratio, k_cf / k_fac) of summed :data:`TERMS` (..., 4): two arrays (...)."""
+    return terms[..., 0] / terms[..., 1], terms[..., 2] / terms[..., 3]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("models", nargs="+", type=Path, help="checkpoints; the first is the reference")
+    p.add_argument("--data", default="data/cf_test")
+    p.add_argument("--resamples", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    data = ShardDataset(args.data)
+    terms = np.stack([per_sample_terms(m, data, args.batch_size) for m in args.models])  # (M, S, 4)
+    rng = np.random.default_rng(args.seed)
+    picks = rng.integers(0, terms.shape[1], size=(args.resamples, terms.shape[1]))
+    counts = np.stack([np.bincount(row, minlength=terms.shape[1]) for row in picks])  # (R, S)
+    boot = np.einsum("rs,msk->mrk", counts.astype(np.float64), terms)  # (M, R, 4) resampled sums
+    re_all, k_all = ratios(terms.sum(1))
+    re_boot, k_boot = ratios(boot)
+    print(f"data {args.data}: {terms.shape[1]} samples, {args.resamples} paired resamples of them")
+    head = f"{'diff [95% interval]':>26s}"
+    print(f"{'model':48s} {'RE_ratio':>9s} {head} {'kcf/kfac':>9s} {head}")
+    for i, model in enumerate(args.models):
+        cells = []
+        for whole, resampled in ((re_all, re_boot), (k_all, k_boot)):
+            if i == 0:
+                cells.append(f"{whole[i]:9.3f} {'(reference)':>26s}")
+                continue
+            lo, hi = np.percentile(resampled[i] - resampled[0], [2.5, 97.5])
+            diff = f"{whole[i] - whole[0]:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+            cells.append(f"{whole[i]:9.3f} {diff:>26s}")
+        print(f"{str(model):48s} " + " ".join(cells))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
