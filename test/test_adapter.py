@@ -194,21 +194,27 @@ def test_path_features_see_the_turn_into_a_slot_the_straight_line_misses() -> No
     assert float(straight[0, 0, 1, 2]) < 0.7  # the straight line never comes within 1.4 m
 
 
-def test_ego_path_adapters_read_the_egos_predicted_future() -> None:
-    base = with_adapters(tiny_model(8, conflict_features=True))
-    model, widened = grown(base, adapter_ego_path=True)
-    assert widened == ["adapters.0.mlp.0.weight", "adapters.1.mlp.0.weight"]
-    batch = collate(synthetic_samples(3, seed=4))
-    intents = torch.tensor([[[6.0, 1.0], [1.0, 5.0]]] * 3)
-    # zero adapters: the same predictions as without the ego-path inputs, and the first decoding
-    # (the head on the features before the adapters) is the final one
+def first_decoding_and_fed_inputs(base: PDPP, model: PDPP, batch, last: int):
+    """``model`` is ``base`` with more (zero-weight) adapter inputs: check it predicts what
+    ``base`` does, so ``base``'s prediction is ``model``'s first decoding (the head on the
+    features before the adapters), and return that prediction and the ``last`` inputs the first
+    adapter block is fed, (B, I, N, last), under the two intentions (6, 1) and (1, 5)."""
+    intents = torch.tensor([[[6.0, 1.0], [1.0, 5.0]]] * batch.batch_size)
     ref = base.predict(batch, intents, return_marginals=True)
     torch.testing.assert_close(model.predict(batch, intents, return_marginals=True).marginals, ref.marginals)
     seen = []
     hook = model.predictor.adapters[0].mlp[0].register_forward_hook(lambda mod, inp, out: seen.append(inp[0]))
     model.predict(batch, intents)
     hook.remove()
-    fed = seen[0].reshape(3, 2, -1, seen[0].shape[-1])[..., -4:]  # (B, I, N, 4)
+    return ref, seen[0].reshape(batch.batch_size, 2, -1, seen[0].shape[-1])[..., -last:]
+
+
+def test_ego_path_adapters_read_the_egos_predicted_future() -> None:
+    base = with_adapters(tiny_model(8, conflict_features=True))
+    model, widened = grown(base, adapter_ego_path=True)
+    assert widened == ["adapters.0.mlp.0.weight", "adapters.1.mlp.0.weight"]
+    batch = collate(synthetic_samples(3, seed=4))
+    ref, fed = first_decoding_and_fed_inputs(base, model, batch, last=4)
     ctx = model.encode(batch)
     for bi in range(3):
         for k in range(2):
@@ -249,14 +255,7 @@ def test_agent_path_adapters_read_every_agents_predicted_future() -> None:
     model, widened = grown(base, adapter_agent_paths=True)
     assert widened == ["adapters.0.mlp.0.weight", "adapters.1.mlp.0.weight"]
     batch = collate(synthetic_samples(3, seed=6))
-    intents = torch.tensor([[[6.0, 1.0], [1.0, 5.0]]] * 3)
-    ref = base.predict(batch, intents, return_marginals=True)  # zero adapters: the first decoding
-    torch.testing.assert_close(model.predict(batch, intents, return_marginals=True).marginals, ref.marginals)
-    seen = []
-    hook = model.predictor.adapters[0].mlp[0].register_forward_hook(lambda mod, inp, out: seen.append(inp[0]))
-    model.predict(batch, intents)
-    hook.remove()
-    fed = seen[0].reshape(3, 2, -1, seen[0].shape[-1])[..., -12:]  # (B, I, N, 12)
+    ref, fed = first_decoding_and_fed_inputs(base, model, batch, last=12)
     ctx = model.encode(batch)
     scale = model.config.encoder.position_scale_m
     checked = 0
