@@ -23,11 +23,13 @@ from pdpp_ros.model.checkpoint import CheckpointError, load_checkpoint
 from pdpp_ros.model.pdpp import PDPP
 
 
-def average_models(paths: list[Path]) -> PDPP:
-    """The uniform average of the Stage 2 weights of the checkpoints at ``paths`` (>= 2)."""
+def average_models(paths: list[Path]) -> tuple[PDPP, list[dict]]:
+    """The uniform average of the Stage 2 weights of the checkpoints at ``paths`` (>= 2), and
+    each checkpoint's ``meta``."""
     if len(paths) < 2:
         raise ValueError("a soup needs at least two checkpoints")
-    models = [PDPP.from_checkpoint(load_checkpoint(p)) for p in paths]
+    payloads = [load_checkpoint(p) for p in paths]
+    models = [PDPP.from_checkpoint(payload) for payload in payloads]
     soup = models[0]
     trained = {f"{name}.{key}" for name, mod in soup.stage2_modules().items() for key in mod.state_dict()}
     base = soup.state_dict()
@@ -47,7 +49,7 @@ def average_models(paths: list[Path]) -> PDPP:
     merged = dict(base)
     merged.update({k: (s / len(models)).to(base[k].dtype) for k, s in sums.items()})
     soup.load_state_dict(merged)
-    return soup
+    return soup, [payload["meta"] for payload in payloads]
 
 
 def soup_parser() -> argparse.ArgumentParser:
@@ -63,13 +65,13 @@ def soup_parser() -> argparse.ArgumentParser:
 def soup_main(argv: list[str]) -> int:
     args = soup_parser().parse_args(argv)
     try:
-        soup = average_models(args.models)
+        soup, metas = average_models(args.models)
     except (CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"pdpp-train soup: error: {exc}", file=sys.stderr)
         return 2
     made_by = "pdpp-train soup " + " ".join(str(m) for m in args.models) + f" --out {args.out}"
     ingredients = [
-        {"path": str(m), "made_by": load_checkpoint(m)["meta"].get("made_by")} for m in args.models
+        {"path": str(m), "made_by": meta.get("made_by")} for m, meta in zip(args.models, metas, strict=True)
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     soup.save(args.out, kind="model", meta={"soup_of": ingredients, "made_by": made_by})
