@@ -21,8 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pdpp_ros.evaluate.evaluation import batch_arrays, iterate_batches, take  # noqa: E402
-from pdpp_ros.evaluate.whatif import pair_terms, whatif_tokens  # noqa: E402
+from pdpp_ros.evaluate.evaluation import batch_arrays, iterate_batches, whatif_pair_terms  # noqa: E402
 from pdpp_ros.model.backend import load_predictor  # noqa: E402
 from pdpp_ros.shards import ShardDataset  # noqa: E402
 
@@ -40,17 +39,9 @@ def per_sample_terms(model_path: Path, data: ShardDataset, batch_size: int) -> n
         size = batch.batch_size
         valid = batch.cf_valid.cpu().numpy()
         if valid.any():
-            arrays = batch_arrays(batch)
-            wi = model.predict(batch).numpy()
             b, k = np.nonzero(valid)
-            pair = take(arrays, b)
             cff, cfm = batch.cf_future.cpu().numpy()[b, k], batch.cf_future_mask.cpu().numpy()[b, k]
-            fut, fm = arrays["future"][b], arrays["future_mask"][b]
-            k_fac, k_cf = whatif_tokens(wi["intent_xy"][b], fut, fm, cff, cfm)
-            sc, pr = wi["scenes"], wi["scene_prob"]
-            t = pair_terms(
-                sc[b, k_fac], pr[b, k_fac], sc[b, k_cf], pr[b, k_cf], fut, fm, cff, cfm, pair["agent_mask"]
-            )
+            _, _, t = whatif_pair_terms(model.predict(batch).numpy(), batch_arrays(batch), b, cff, cfm)
             react = t["reacting"]
             sel = np.isfinite(t["cf_ade_kcf"]) & t["pair_reacting"]
             rows = start + b

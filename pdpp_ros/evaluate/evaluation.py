@@ -143,6 +143,35 @@ def take(arrays: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarra
     return {k: v[rows] for k, v in arrays.items()}
 
 
+def whatif_pair_terms(
+    wi: dict[str, np.ndarray],
+    arrays: dict[str, np.ndarray],
+    rows: np.ndarray,
+    cf_future: np.ndarray,
+    cf_future_mask: np.ndarray,
+    config: MetricConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The what-if terms (``whatif.pair_terms``) of the pairs whose samples are batch ``rows``:
+    ``wi`` a prediction's arrays (``.numpy()``), ``arrays`` the batch's (:func:`batch_arrays`),
+    cf_future / cf_future_mask (P, N, T, ...) each pair's counterfactual future. Returns k_fac,
+    k_cf (P,), the tokens nearest the ego's factual / counterfactual endpoint at T_f, and the terms."""
+    future, future_mask = arrays["future"][rows], arrays["future_mask"][rows]
+    k_fac, k_cf = whatif_tokens(wi["intent_xy"][rows], future, future_mask, cf_future, cf_future_mask)
+    terms = pair_terms(
+        wi["scenes"][rows, k_fac],
+        wi["scene_prob"][rows, k_fac],
+        wi["scenes"][rows, k_cf],
+        wi["scene_prob"][rows, k_cf],
+        future,
+        future_mask,
+        cf_future,
+        cf_future_mask,
+        arrays["agent_mask"][rows],
+        config,
+    )
+    return k_fac, k_cf, terms
+
+
 def reacting_pairs(
     future: np.ndarray,
     future_mask: np.ndarray,
@@ -248,29 +277,8 @@ def evaluate(model: Any, dataset: Any, config: EvalConfig | None = None, progres
             "future_mask": batch.cf_future_mask.cpu().numpy()[b, k],
         }
         factual_tok = intention_index(wi["intent_xy"], ego_end, "gt")
-        # k_fac / k_cf: tokens nearest the ego's factual / counterfactual endpoint at T_f
-        k_fac, cf_tok = whatif_tokens(
-            wi["intent_xy"][b],
-            arrays["future"][b],
-            arrays["future_mask"][b],
-            cf_over["future"],
-            cf_over["future_mask"],
-        )
-        whatif_acc.add(
-            pair_terms(
-                wi["scenes"][b, k_fac],
-                wi["scene_prob"][b, k_fac],
-                wi["scenes"][b, cf_tok],
-                wi["scene_prob"][b, cf_tok],
-                arrays["future"][b],
-                arrays["future_mask"][b],
-                cf_over["future"],
-                cf_over["future_mask"],
-                pair["agent_mask"],
-                mcfg,
-            ),
-            groups=agent_groups(pair["agent_class"], pair["current"][..., 4:6]),
-        )
+        _, cf_tok, terms = whatif_pair_terms(wi, arrays, b, cf_over["future"], cf_over["future_mask"], mcfg)
+        whatif_acc.add(terms, groups=agent_groups(pair["agent_class"], pair["current"][..., 4:6]))
         reacting = reacting_pairs(
             arrays["future"][b],
             arrays["future_mask"][b],
