@@ -24,6 +24,7 @@ SUBCOMMANDS: dict[str, dict[str, str]] = {
         "stage2": "pdpp_ros.train.cli:stage2_main",
         "denoiser": "pdpp_ros.train.cli:denoiser_main",
         "soup": "pdpp_ros.train.soup:soup_main",
+        "reaction-head": "pdpp_ros.train.reaction:reaction_main",
     },
 }
 

@@ -70,6 +70,10 @@ def models(tmp: Path) -> list[tuple[str, PDPP]]:
             for layer in (block.attn.out_proj, block.mlp[-1]):
                 layer.weight.normal_(0.0, 0.5)
     out.append(("tiny_adapter", adapted))
+    reacting = tiny_model(7, shared_candidates=True, candidates="diverse", reaction_head=True)
+    with torch.no_grad():  # a head that moves the agents (it starts at zero)
+        reacting.predictor.reaction.net[-1].weight.normal_(0.0, 0.5)
+    out.append(("tiny_reaction_head", reacting))
     if default_model_path().exists():
         out.append(("shipped", load_model(default_model_path())))
     return out

@@ -111,6 +111,15 @@ class PredictorConfig:
     # in the agent's heading frame, relative to where the agent will be at four times of the
     # horizon (12 more inputs, zero weights when added to trained adapters).
     adapter_agent_paths: bool = False
+    # reaction_head: a per-agent trajectory correction under each intention, added to every
+    # marginal of every non-ego agent after the candidates are built and ranked (so the scenes
+    # and their ranking are the base model's, each moved by the correction). It reads the
+    # agent's conditioned feature, the ego's and the agent's own trajectories in the most likely
+    # scene (in the agent's frame) and their conflict features, and starts as zero; trained by
+    # ``pdpp-train reaction-head`` on counterfactual pairs with the rest frozen, it learns the
+    # reaction r = y_cf - y_fac directly (False: none, every checkpoint before the fourteenth session).
+    reaction_head: bool = False
+    reaction_hidden: int = 256  # width of its two hidden layers
 
     def __post_init__(self) -> None:
         if self.candidates not in ("beam", "diverse"):

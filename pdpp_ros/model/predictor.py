@@ -165,6 +165,85 @@ def agent_path_features(
     return torch.cat([conflict, local.reshape(b, i, n, -1) / scale_m], -1)
 
 
+def reaction_features(
+    x: Tensor,
+    pos: Tensor,
+    vel: Tensor,
+    heading: Tensor,
+    top_scene: Tensor,
+    dt: float,
+    length_m: float,
+    scale_m: float,
+) -> Tensor:
+    """The inputs of the reaction head (``PredictorConfig.reaction_head``) per intention and agent.
+
+    x (B, I, N, H) the conditioned agent features; pos, vel (B, N, 2) and heading (B, N, 2)
+    (cos, sin) the agents' current state, ego frame; top_scene (B, I, N, T, 2) every agent's
+    future in the most likely scene under each intention. (B, I, N, H + 4T + 8): x, then the
+    ego's and the agent's own future relative to the agent's current position in its heading
+    frame over ``scale_m`` (2T each), then the conflict features of the ego's future against
+    the agent's constant-velocity path and against its own future (4 each). Only x carries a
+    gradient: the rest is geometry of a prediction already made.
+    """
+    top = top_scene.detach()
+    b, i, n, t = top.shape[:4]
+    cos, sin = heading[..., 0][:, None, :, None], heading[..., 1][:, None, :, None]  # (B, 1, N, 1)
+
+    def local(points: Tensor) -> Tensor:  # (B, I, N, T, 2) ego frame -> agent frame over scale
+        rel = points - pos.detach()[:, None, :, None]
+        return torch.stack(
+            [cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1]], -1
+        )
+
+    ego_future = top[:, :, :1].expand(b, i, n, t, 2)
+    start = pos.detach()[:, None, :, None].expand(b, i, n, 1, 2)
+    paths = torch.cat([start, top], dim=3)  # (B, I, N, T+1, 2)
+    ego_path = paths[:, :, 0]
+    return torch.cat(
+        [
+            x,
+            local(ego_future).reshape(b, i, n, 2 * t) / scale_m,
+            local(top).reshape(b, i, n, 2 * t) / scale_m,
+            path_conflict_features(pos, vel, ego_path, dt, length_m),
+            paths_conflict_features(ego_path, paths, length_m),
+        ],
+        -1,
+    )
+
+
+class ReactionHead(nn.Module):
+    """:func:`reaction_features` -> a correction (B, I, N, T, 2) of each non-ego agent's future
+    under each intention, ego frame metres (zero for the ego and absent agents). An MLP whose
+    output layer starts at zero, so a trained predictor gains the head without changing what it
+    predicts; the output is per-step offsets in the agent's heading frame, in ``scale_m`` units."""
+
+    def __init__(self, in_dim: int, hidden: int, future_steps: int, scale_m: float) -> None:
+        super().__init__()
+        self.future_steps = future_steps
+        self.scale = scale_m
+        self.net = nn.Sequential(
+            nn.Linear(in_dim, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 2 * future_steps),
+        )
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, features: Tensor, heading: Tensor, mask: Tensor) -> Tensor:
+        """features (B, I, N, F), heading (B, N, 2), mask (B, N) -> (B, I, N, T, 2)."""
+        b, i, n = features.shape[:3]
+        out = self.net(features).reshape(b, i, n, self.future_steps, 2) * self.scale
+        cos, sin = heading[..., 0][:, None, :, None], heading[..., 1][:, None, :, None]
+        world = torch.stack(
+            [cos * out[..., 0] - sin * out[..., 1], sin * out[..., 0] + cos * out[..., 1]], -1
+        )
+        keep = mask.clone()
+        keep[:, 0] = False  # the ego's future is what the token says, not a reaction
+        return world * keep[:, None, :, None, None].to(world.dtype)
+
+
 def diverse_candidates(
     log_probs: Tensor,
     endpoints: Tensor,
@@ -327,6 +406,13 @@ class ConditionalJointPredictor(nn.Module):
         self.marginal_head = nn.Sequential(
             nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, m * (2 * t + 1 + f))
         )
+        self.reaction = (
+            ReactionHead(
+                cfg.hidden + 4 * future_steps + 2 * CONFLICT_FEATURES, cfg.reaction_hidden, t, self.scale
+            )
+            if cfg.reaction_head
+            else None
+        )
         self.global_proj = mlp([d + cfg.token_dim, cfg.selector_hidden], final_activation=True)
         self.selector = SceneSelector(f, cfg.selector_hidden, cfg.selector_hidden)
 
@@ -362,6 +448,34 @@ class ConditionalJointPredictor(nn.Module):
         return marginals, out[..., 2 * t], out[..., 2 * t + 1 :]
 
     def forward(self, ctx: SceneContext, intents: Tensor) -> JointPrediction:
+        pred, x = self.base(ctx, intents)
+        if self.reaction is None:
+            return pred
+        delta = self.reaction(self.reaction_inputs(pred, x, ctx), ctx.agent_heading, ctx.agent_mask)
+        pred.marginals = pred.marginals + delta[:, :, :, None]
+        pred.scenes = pred.scenes + delta[:, :, None]
+        return pred
+
+    def reaction_inputs(self, pred: JointPrediction, x: Tensor, ctx: SceneContext) -> Tensor:
+        """:func:`reaction_features` of a :meth:`base` prediction (its most likely scene under
+        each intention; the ranking is shared or per intention as the predictor's)."""
+        b, i, s, n, t = pred.scenes.shape[:5]
+        top = pred.scene_logits.detach().argmax(-1)  # (B, I)
+        top_scene = pred.scenes.gather(2, top[:, :, None, None, None, None].expand(b, i, 1, n, t, 2))[:, :, 0]
+        return reaction_features(
+            x,
+            ctx.agent_pos,
+            ctx.agent_vel,
+            ctx.agent_heading,
+            top_scene,
+            self.dt,
+            self.cfg.conflict_length_m,
+            self.scale,
+        )
+
+    def base(self, ctx: SceneContext, intents: Tensor) -> tuple[JointPrediction, Tensor]:
+        """The prediction without the reaction head, and the conditioned agent features x
+        (B, I, N, H) the marginals were decoded from."""
         if intents.dim() != 3 or intents.shape[-1] != 2 or intents.shape[0] != ctx.context.shape[0]:
             raise ValueError(
                 f"intents must be (B={ctx.context.shape[0]}, I, 2) ego-frame endpoints, "
@@ -496,7 +610,7 @@ class ConditionalJointPredictor(nn.Module):
         scene_logits = self.selector(summed, global_ctx, beam_scores)
         if cfg.shared_candidates and cfg.shared_ranking:
             scene_logits = scene_logits.mean(1, keepdim=True).expand_as(scene_logits)
-        return JointPrediction(
+        pred = JointPrediction(
             marginals=marginals,
             marginal_logits=marginal_logits,
             mode_features=mode_features,
@@ -507,3 +621,4 @@ class ConditionalJointPredictor(nn.Module):
             scenes=scenes,
             agent_mask=mask,
         )
+        return pred, x

@@ -1,0 +1,386 @@
+"""``pdpp-train reaction-head``: train the predictor's reaction head on counterfactual pairs.
+
+A trained model gains a :class:`~pdpp_ros.model.predictor.ReactionHead` (zero at first, so it
+predicts what it did) and everything else stays frozen. Because nothing before the head
+changes, its inputs (:meth:`ConditionalJointPredictor.reaction_inputs`) and the most likely
+scene it corrects are computed once per pair token and cached; the head then trains for many
+epochs on the cache, at a small fraction of a Stage 2 epoch each. This is the point: a full
+Stage 2 epoch on 2 CPU cores takes ~15 minutes, and the reaction error of warm-started Stage 2
+runs stopped improving with more data (``models/README.md``), while the head fits the
+reaction directly.
+
+Each (sample, alternative goal) pair contributes, for every non-ego agent, the most likely
+scene's future under k_fac and under k_cf (CONTRACT.md's what-if tokens) moved by the head,
+and the loss is the mean step distance of each to its own future (y_fac, y_cf) plus
+``react_weight`` times that of the predicted reaction to the true one, r = y_cf - y_fac. The
+epoch kept is the one with the lowest reaction error over no reaction on held-out pairs (the
+last ``val_fraction`` of the samples, pooled as CONTRACT.md's RE / RE_0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from pdpp_ros.evaluate.evaluation import iterate_batches
+from pdpp_ros.evaluate.whatif import whatif_tokens
+from pdpp_ros.model.checkpoint import CheckpointError, load_checkpoint, load_widened
+from pdpp_ros.model.pdpp import PDPP
+
+
+@dataclass
+class ReactionTrainConfig:
+    epochs: int = 30
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    batch_pairs: int = 256
+    react_weight: float = 2.0  # weight of |r_hat - r|
+    acc_weight: float = 1.0  # weight of the two accuracy terms |y_hat - y| under k_fac and k_cf
+    reacting_boost: float = 10.0  # a reacting agent's weight in the reaction term (others: 1)
+    react_m: float = 0.5  # an agent reacts when max_t |r| exceeds this (CONTRACT.md)
+    val_fraction: float = 0.1
+    seed: int = 0
+
+
+@dataclass
+class PairCache:
+    """Units are (sample, token) rows: features (U, N, F) float16, top (U, N, T, 2) the most likely
+    scene's futures, heading (U, N, 2), mask (U, N). Pairs: unit_fac / unit_cf (P,) into the units,
+    sample (P,) the sample's index, future / cf_future (P, N, T, 2), future_mask / cf_mask (P, N, T)."""
+
+    features: Tensor
+    top: Tensor
+    heading: Tensor
+    mask: Tensor
+    unit_fac: Tensor
+    unit_cf: Tensor
+    sample: Tensor
+    future: Tensor
+    future_mask: Tensor
+    cf_future: Tensor
+    cf_mask: Tensor
+
+    @property
+    def pairs(self) -> int:
+        return int(self.unit_fac.shape[0])
+
+
+def with_reaction_head(model: PDPP, hidden: int | None = None) -> PDPP:
+    """A copy of ``model`` with a (zero) reaction head; a model that has one is copied as it is."""
+    cfg = copy.deepcopy(model.config)
+    if cfg.predictor.reaction_head:
+        return copy.deepcopy(model)
+    cfg.predictor.reaction_head = True
+    if hidden is not None:
+        cfg.predictor.reaction_hidden = hidden
+    new = PDPP(cfg)
+    if model.denoiser is not None:
+        new.attach_denoiser(copy.deepcopy(model.denoiser), dict(model.denoiser_config or {}))
+    load_widened(new, model.state_dict(), new_modules=("predictor.reaction.",))
+    new.meta = dict(getattr(model, "meta", {}) or {})
+    return new.eval()
+
+
+@torch.inference_mode()
+def collect_pairs(
+    model: PDPP, dataset, max_samples: int | None = None, batch_size: int = 64, progress: bool = True
+):
+    """The :class:`PairCache` of every counterfactual pair in ``dataset`` (first ``max_samples``)."""
+    from tqdm import tqdm
+
+    model.eval()
+    pred_mod = model.predictor
+    parts: dict[str, list] = {k: [] for k in PairCache.__dataclass_fields__}
+    units = 0
+    total = len(dataset) if max_samples is None else min(len(dataset), max_samples)
+    bar = tqdm(
+        iterate_batches(dataset, batch_size, max_samples),
+        total=-(-total // batch_size),
+        desc="reaction pairs",
+        unit="batch",
+        disable=not progress,
+    )
+    for idx, batch in bar:
+        if not (batch.cf_valid.numel() and bool(batch.cf_valid.any())):
+            continue
+        ctx = model.encode(batch)
+        intent_xy, _ = model.tokenize(
+            ctx if model.scene_encoder is None else model.encode_intent(batch)
+        ).sorted()
+        pred, x = pred_mod.base(ctx, intent_xy)
+        feats = pred_mod.reaction_inputs(pred, x, ctx)  # (B, I, N, F)
+        b_, i_, s_, n_, t_ = pred.scenes.shape[:5]
+        top = pred.scenes.gather(
+            2, pred.scene_logits.argmax(-1)[:, :, None, None, None, None].expand(b_, i_, 1, n_, t_, 2)
+        )[:, :, 0]
+        valid = batch.cf_valid.cpu().numpy()
+        bs, ks = np.nonzero(valid)
+        future = batch.future.cpu().numpy()[bs]
+        future_mask = batch.future_mask.cpu().numpy()[bs]
+        cf_future = batch.cf_future.cpu().numpy()[bs, ks]
+        cf_mask = batch.cf_future_mask.cpu().numpy()[bs, ks]
+        k_fac, k_cf = whatif_tokens(intent_xy.cpu().numpy()[bs], future, future_mask, cf_future, cf_mask)
+        keys = np.concatenate([bs * i_ + k_fac, bs * i_ + k_cf])
+        uniq, inverse = np.unique(keys, return_inverse=True)
+        uniq_t = torch.as_tensor(uniq)
+        parts["features"].append(feats.reshape(b_ * i_, n_, -1)[uniq_t].to(torch.float16))
+        parts["top"].append(top.reshape(b_ * i_, n_, t_, 2)[uniq_t].float())
+        parts["heading"].append(ctx.agent_heading[torch.as_tensor(uniq // i_)].float())
+        parts["mask"].append(ctx.agent_mask[torch.as_tensor(uniq // i_)])
+        p = len(bs)
+        parts["unit_fac"].append(torch.as_tensor(inverse[:p] + units))
+        parts["unit_cf"].append(torch.as_tensor(inverse[p:] + units))
+        parts["sample"].append(torch.as_tensor(idx[bs]))
+        parts["future"].append(torch.as_tensor(future[..., :2], dtype=torch.float32))
+        parts["future_mask"].append(torch.as_tensor(future_mask))
+        parts["cf_future"].append(torch.as_tensor(cf_future[..., :2], dtype=torch.float32))
+        parts["cf_mask"].append(torch.as_tensor(cf_mask))
+        units += len(uniq)
+    if not parts["unit_fac"]:
+        raise ValueError("the data has no counterfactual pairs (simulate it with --counterfactuals)")
+    return PairCache(**{k: torch.cat(v) for k, v in parts.items()})
+
+
+def pair_outputs(head, cache: PairCache, rows: Tensor) -> tuple[Tensor, Tensor]:
+    """The head-corrected most likely futures (P, N, T, 2) of pairs ``rows`` under k_fac and k_cf."""
+    uf, uc = cache.unit_fac[rows], cache.unit_cf[rows]
+    feats = torch.stack([cache.features[uf], cache.features[uc]], 1).float()  # (P, 2, N, F)
+    delta = head(feats, cache.heading[uf], cache.mask[uf])  # (P, 2, N, T, 2)
+    return cache.top[uf] + delta[:, 0], cache.top[uc] + delta[:, 1]
+
+
+def pair_masks(cache: PairCache, rows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Non-ego steps known under the factual future, the counterfactual one, and both (P, N, T)."""
+    agent = cache.mask[cache.unit_fac[rows]].clone()
+    agent[:, 0] = False
+    fac = cache.future_mask[rows] & agent[..., None]
+    cf = cache.cf_mask[rows] & agent[..., None]
+    return fac, cf, fac & cf
+
+
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    return (values * mask).sum() / mask.sum().clamp(min=1)
+
+
+def pair_loss(head, cache: PairCache, rows: Tensor, cfg: ReactionTrainConfig) -> Tensor:
+    pred_fac, pred_cf = pair_outputs(head, cache, rows)
+    fac, cf, both = pair_masks(cache, rows)
+    y_fac, y_cf = cache.future[rows], cache.cf_future[rows]
+    acc = masked_mean((pred_fac - y_fac).norm(dim=-1), fac) + masked_mean((pred_cf - y_cf).norm(dim=-1), cf)
+    r = y_cf - y_fac
+    steps = both.sum(-1)
+    per_agent = (((pred_cf - pred_fac) - r).norm(dim=-1) * both).sum(-1) / steps.clamp(min=1)  # (P, N)
+    reacting = ((r.norm(dim=-1) * both).amax(-1) > cfg.react_m).to(per_agent.dtype)
+    weight = (1.0 + (cfg.reacting_boost - 1.0) * reacting) * (steps > 0)
+    react = (per_agent * weight).sum() / weight.sum().clamp(min=1)
+    return cfg.acc_weight * acc + cfg.react_weight * react
+
+
+@torch.no_grad()
+def reaction_scores(
+    head, cache: PairCache, rows: Tensor, react_m: float = 0.5, chunk: int = 2048
+) -> dict[str, float]:
+    """CONTRACT.md's RE / RE_0 over the reacting agents of pairs ``rows`` and the factual ADE of
+    the corrected most likely scene (non-ego agents), pooled over the rows."""
+    err = base = ade = ade_n = 0.0
+    for start in range(0, len(rows), chunk):
+        sel = rows[start : start + chunk]
+        pred_fac, pred_cf = pair_outputs(head, cache, sel)
+        fac, _, both = pair_masks(cache, sel)
+        r = cache.cf_future[sel] - cache.future[sel]
+        r_norm = r.norm(dim=-1) * both
+        reacting = (r_norm.amax(-1) > react_m) & both.any(-1)  # (P, N)
+        steps = both.sum(-1).clamp(min=1)
+        re_agent = (((pred_cf - pred_fac) - r).norm(dim=-1) * both).sum(-1) / steps
+        re0_agent = r_norm.sum(-1) / steps
+        err += float(re_agent[reacting].sum())
+        base += float(re0_agent[reacting].sum())
+        d = (pred_fac - cache.future[sel]).norm(dim=-1) * fac
+        ade += float(d.sum())
+        ade_n += float(fac.sum())
+    return {"re_ratio": err / max(base, 1e-9), "factual_ade": ade / max(ade_n, 1.0)}
+
+
+def train_head(
+    model: PDPP, cache: PairCache, cfg: ReactionTrainConfig, progress: bool = True
+) -> tuple[PDPP, list[dict[str, float]]]:
+    """Train ``model``'s reaction head (everything else frozen) on ``cache``; returns the model
+    with the best epoch's head (by held-out RE / RE_0) and each epoch's figures (epoch 0: before)."""
+    from tqdm import tqdm
+
+    head = model.predictor.reaction
+    if head is None:
+        raise ValueError("the model has no reaction head (with_reaction_head adds one)")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    samples = torch.unique(cache.sample)
+    n_val = max(1, int(round(len(samples) * cfg.val_fraction))) if cfg.val_fraction > 0 else 0
+    val_samples = samples[len(samples) - n_val :] if n_val else samples[:0]
+    is_val = torch.isin(cache.sample, val_samples)
+    train_rows = torch.nonzero(~is_val).flatten()
+    val_rows = torch.nonzero(is_val).flatten() if n_val else train_rows
+    if len(train_rows) == 0:
+        raise ValueError("no training pairs left after the held-out split")
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, math.ceil(len(train_rows) / cfg.batch_pairs))
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=cfg.lr, total_steps=max(1, cfg.epochs * steps_per_epoch), pct_start=0.1
+    )
+    head.eval()
+    train_re0 = reaction_scores(head, cache, train_rows[:20000], cfg.react_m)["re_ratio"]
+    history = [
+        {
+            "epoch": 0,
+            "train_loss": float("nan"),
+            "train_re_ratio": train_re0,
+            **_prefixed(reaction_scores(head, cache, val_rows, cfg.react_m)),
+        }
+    ]
+    best = (history[0]["val_re_ratio"], copy.deepcopy(head.state_dict()), 0)
+    bar = tqdm(range(1, cfg.epochs + 1), desc="reaction head", unit="epoch", disable=not progress)
+    for epoch in bar:
+        head.train()
+        order = train_rows[torch.randperm(len(train_rows), generator=gen)]
+        total = 0.0
+        for start in range(0, len(order), cfg.batch_pairs):
+            loss = pair_loss(head, cache, order[start : start + cfg.batch_pairs], cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach())
+        head.eval()
+        row = {"epoch": epoch, "train_loss": total / steps_per_epoch}
+        row["train_re_ratio"] = reaction_scores(head, cache, train_rows[:20000], cfg.react_m)["re_ratio"]
+        row.update(_prefixed(reaction_scores(head, cache, val_rows, cfg.react_m)))
+        history.append(row)
+        bar.set_postfix(val_re=f"{row['val_re_ratio']:.3f}", ade=f"{row['val_factual_ade']:.3f}")
+        if row["val_re_ratio"] < best[0]:
+            best = (row["val_re_ratio"], copy.deepcopy(head.state_dict()), epoch)
+    head.load_state_dict(best[1])
+    head.eval()
+    model.meta = dict(model.meta or {})
+    model.meta["reaction_head_best_epoch"] = best[2]
+    return model, history
+
+
+def _prefixed(scores: dict[str, float]) -> dict[str, float]:
+    return {f"val_{k}": v for k, v in scores.items()}
+
+
+def plot_history(history: list[dict[str, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [h["epoch"] for h in history]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    for ax, key, label in zip(
+        axes,
+        ("train_loss", "val_re_ratio", "val_factual_ade"),
+        ("training loss", "held-out RE / RE_0", "held-out factual ADE, top scene [m]"),
+        strict=True,
+    ):
+        ax.plot(epochs, [h[key] for h in history], marker=".")
+        ax.set_xlabel("epoch")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def reaction_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="pdpp-train reaction-head",
+        description="Give a trained model a reaction head and train it on counterfactual pairs "
+        "(everything else frozen, inputs cached once).",
+    )
+    p.add_argument("--model", type=Path, required=True, help="the trained model to start from")
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="simulated data with counterfactuals")
+    p.add_argument("--out", type=Path, required=True, help="where the model with the trained head goes")
+    p.add_argument("--max-samples", type=int, default=None, help="per data directory")
+    p.add_argument("--hidden", type=int, default=None, help="head width (default: the config's)")
+    p.add_argument("--batch-size", type=int, default=64, help="samples per batch while caching")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--no-progress", action="store_true")
+    defaults = ReactionTrainConfig()
+    for name, value in asdict(defaults).items():
+        p.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
+    return p
+
+
+def reaction_main(argv: list[str]) -> int:
+    from pdpp_ros.shards import ShardDataset
+
+    args = reaction_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = ReactionTrainConfig(**{k: getattr(args, k) for k in asdict(ReactionTrainConfig())})
+    try:
+        payload = load_checkpoint(args.model)
+        model = with_reaction_head(PDPP.from_checkpoint(payload), args.hidden)
+        datasets = [ShardDataset(d) for d in args.data]
+    except (CheckpointError, ValueError, FileNotFoundError) as exc:
+        print(f"pdpp-train reaction-head: error: {exc}", file=sys.stderr)
+        return 2
+    t0 = time.time()
+    caches = []
+    offset = 0
+    for path, data in zip(args.data, datasets, strict=True):
+        try:
+            cache = collect_pairs(
+                model, data, args.max_samples, args.batch_size, progress=not args.no_progress
+            )
+        except ValueError as exc:
+            print(f"pdpp-train reaction-head: error: {path}: {exc}", file=sys.stderr)
+            return 2
+        cache.sample = cache.sample + offset  # distinct sample ids across directories
+        offset += len(data)
+        caches.append(cache)
+    cache = PairCache(
+        **{k: torch.cat([getattr(c, k) for c in caches]) for k in PairCache.__dataclass_fields__}
+    )
+    cache_s = time.time() - t0
+    print(f"[reaction-head] {cache.pairs} pairs, {cache.features.shape[0]} units cached in {cache_s:.0f} s")
+    t1 = time.time()
+    model, history = train_head(model, cache, cfg, progress=not args.no_progress)
+    train_s = time.time() - t1
+    for row in history:
+        print(
+            f"[reaction-head] epoch {row['epoch']:3d} loss {row['train_loss']:.4f} "
+            f"training RE/RE0 {row['train_re_ratio']:.4f} "
+            f"held-out RE/RE0 {row['val_re_ratio']:.4f} factual ADE {row['val_factual_ade']:.4f}"
+        )
+    made_by = "pdpp-train reaction-head " + " ".join(shlex.quote(a) for a in argv)
+    meta = {
+        "made_by": made_by,
+        "reaction_head_of": {"path": str(args.model), "made_by": payload["meta"].get("made_by")},
+        "base_meta": payload["meta"],
+        "reaction_head_train": asdict(cfg),
+        "reaction_head_history": history,
+        "reaction_head_best_epoch": model.meta.get("reaction_head_best_epoch"),
+        "reaction_head_seconds": {"cache": round(cache_s, 1), "train": round(train_s, 1)},
+        "reaction_head_pairs": cache.pairs,
+        "reaction_head_data": [str(d) for d in args.data],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(args.out, kind="model", meta=meta)
+    plot_history(history, args.out.with_name(args.out.stem + "_reaction_curves.png"))
+    best = history[meta["reaction_head_best_epoch"]]
+    print(
+        f"[reaction-head] wrote {args.out}: epoch {best['epoch']} held-out RE/RE0 {best['val_re_ratio']:.4f} "
+        f"(before {history[0]['val_re_ratio']:.4f}), factual ADE {best['val_factual_ade']:.4f} "
+        f"(before {history[0]['val_factual_ade']:.4f})"
+    )
+    return 0
