@@ -27,6 +27,7 @@ from pdpp_ros.sim import generate_samples
 from pdpp_ros.train.reaction import (
     ReactionTrainConfig,
     collect_pairs,
+    merge_caches,
     reaction_main,
     reaction_scores,
     train_head,
@@ -120,6 +121,24 @@ def test_a_trained_head_predicts_the_training_reactions_and_the_evaluator_sees_w
     # The evaluator, through PDPP.predict and the what-if metrics, measures the same reactions.
     result = evaluate(model.eval(), cf_data, EvalConfig(batch_size=32, cf_query=False), progress=False)
     assert result.whatif["RE_ratio"] == pytest.approx(after["re_ratio"], rel=1e-4)
+
+
+def test_merged_caches_keep_each_pair_on_its_own_units(cf_data) -> None:
+    model = with_reaction_head(tiny_model(4, shared_candidates=True))
+    with torch.no_grad():  # a head that moves agents, so wrong units would show
+        model.predictor.reaction.net[-1].weight.normal_(0.0, 0.3)
+    whole = collect_pairs(model, cf_data, batch_size=32, progress=False)
+    part = collect_pairs(model, cf_data, max_samples=60, batch_size=32, progress=False)
+    # the part first: pairs of the whole that kept pointing at units from 0 would read the
+    # part's units and then the whole's shifted ones
+    merged = merge_caches([part, whole], [0, len(cf_data)])
+    head = model.predictor.reaction
+    second = torch.arange(part.pairs, merged.pairs)
+    assert reaction_scores(head, merged, second) == reaction_scores(head, whole, torch.arange(whole.pairs))
+    assert reaction_scores(head, merged, torch.arange(part.pairs)) == reaction_scores(
+        head, part, torch.arange(part.pairs)
+    )
+    assert int(merged.sample[second].min()) >= len(cf_data)  # sample ids stay distinct
 
 
 def test_the_command_writes_a_model_that_loads_and_refuses_data_without_counterfactuals(

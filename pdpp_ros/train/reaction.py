@@ -25,6 +25,7 @@ import math
 import shlex
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -151,6 +152,22 @@ def collect_pairs(
     return PairCache(**{k: torch.cat(v) for k, v in parts.items()})
 
 
+def merge_caches(caches: list[PairCache], sample_offsets: list[int]) -> PairCache:
+    """One :class:`PairCache` of several (e.g. one per data directory): each cache's pairs keep
+    pointing at its own units, and its sample ids are shifted by its ``sample_offsets`` entry."""
+    unit_offset = 0
+    shifted = []
+    for cache, sample_offset in zip(caches, sample_offsets, strict=True):
+        part = copy.copy(cache)
+        part.unit_fac = cache.unit_fac + unit_offset
+        part.unit_cf = cache.unit_cf + unit_offset
+        part.sample = cache.sample + sample_offset
+        unit_offset += int(cache.features.shape[0])
+        shifted.append(part)
+    fields = PairCache.__dataclass_fields__
+    return PairCache(**{k: torch.cat([getattr(c, k) for c in shifted]) for k in fields})
+
+
 def pair_outputs(head, cache: PairCache, rows: Tensor) -> tuple[Tensor, Tensor]:
     """The head-corrected most likely futures (P, N, T, 2) of pairs ``rows`` under k_fac and k_cf."""
     uf, uc = cache.unit_fac[rows], cache.unit_cf[rows]
@@ -212,7 +229,11 @@ def reaction_scores(
 
 
 def train_head(
-    model: PDPP, cache: PairCache, cfg: ReactionTrainConfig, progress: bool = True
+    model: PDPP,
+    cache: PairCache,
+    cfg: ReactionTrainConfig,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
 ) -> tuple[PDPP, list[dict[str, float]]]:
     """Train ``model``'s reaction head (everything else frozen) on ``cache``; returns the model
     with the best epoch's head (by held-out RE / RE_0) and each epoch's figures (epoch 0: before)."""
@@ -245,6 +266,8 @@ def train_head(
             **_prefixed(reaction_scores(head, cache, val_rows, cfg.react_m)),
         }
     ]
+    if on_epoch is not None:
+        on_epoch(history[0])
     best = (history[0]["val_re_ratio"], copy.deepcopy(head.state_dict()), 0)
     bar = tqdm(range(1, cfg.epochs + 1), desc="reaction head", unit="epoch", disable=not progress)
     for epoch in bar:
@@ -263,6 +286,8 @@ def train_head(
         row["train_re_ratio"] = reaction_scores(head, cache, train_rows[:20000], cfg.react_m)["re_ratio"]
         row.update(_prefixed(reaction_scores(head, cache, val_rows, cfg.react_m)))
         history.append(row)
+        if on_epoch is not None:
+            on_epoch(row)
         bar.set_postfix(val_re=f"{row['val_re_ratio']:.3f}", ade=f"{row['val_factual_ade']:.3f}")
         if row["val_re_ratio"] < best[0]:
             best = (row["val_re_ratio"], copy.deepcopy(head.state_dict()), epoch)
@@ -313,6 +338,13 @@ def reaction_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", type=int, default=None, help="head width (default: the config's)")
     p.add_argument("--batch-size", type=int, default=64, help="samples per batch while caching")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="keep the cached pairs in this file and reuse them when it was made from the same "
+        "--model, --data and --max-samples (another run of the head's training skips the caching)",
+    )
     p.add_argument("--no-progress", action="store_true")
     defaults = ReactionTrainConfig()
     for name, value in asdict(defaults).items():
@@ -335,33 +367,52 @@ def reaction_main(argv: list[str]) -> int:
         print(f"pdpp-train reaction-head: error: {exc}", file=sys.stderr)
         return 2
     t0 = time.time()
-    caches = []
-    offset = 0
-    for path, data in zip(args.data, datasets, strict=True):
-        try:
-            cache = collect_pairs(
-                model, data, args.max_samples, args.batch_size, progress=not args.no_progress
-            )
-        except ValueError as exc:
-            print(f"pdpp-train reaction-head: error: {path}: {exc}", file=sys.stderr)
-            return 2
-        cache.sample = cache.sample + offset  # distinct sample ids across directories
-        offset += len(data)
-        caches.append(cache)
-    cache = PairCache(
-        **{k: torch.cat([getattr(c, k) for c in caches]) for k in PairCache.__dataclass_fields__}
-    )
+    made_from = {
+        "model": str(args.model),
+        "model_bytes": args.model.stat().st_size,
+        "data": [str(d) for d in args.data],
+        "max_samples": args.max_samples,
+    }
+    cache = None
+    if args.cache is not None and args.cache.exists():
+        stored = torch.load(args.cache, weights_only=False)
+        if stored.get("made_from") == made_from:
+            cache = stored["cache"]
+            print(f"[reaction-head] pairs read from {args.cache}")
+        else:
+            print(f"[reaction-head] {args.cache} was made from other inputs: caching again")
+    if cache is None:
+        caches, offsets, offset = [], [], 0
+        for path, data in zip(args.data, datasets, strict=True):
+            try:
+                caches.append(
+                    collect_pairs(
+                        model, data, args.max_samples, args.batch_size, progress=not args.no_progress
+                    )
+                )
+            except ValueError as exc:
+                print(f"pdpp-train reaction-head: error: {path}: {exc}", file=sys.stderr)
+                return 2
+            offsets.append(offset)  # distinct sample ids across directories
+            offset += len(data)
+        cache = merge_caches(caches, offsets)
+        if args.cache is not None:
+            args.cache.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"made_from": made_from, "cache": cache}, args.cache)
     cache_s = time.time() - t0
     print(f"[reaction-head] {cache.pairs} pairs, {cache.features.shape[0]} units cached in {cache_s:.0f} s")
     t1 = time.time()
-    model, history = train_head(model, cache, cfg, progress=not args.no_progress)
-    train_s = time.time() - t1
-    for row in history:
+
+    def report(row: dict[str, float]) -> None:
         print(
             f"[reaction-head] epoch {row['epoch']:3d} loss {row['train_loss']:.4f} "
             f"training RE/RE0 {row['train_re_ratio']:.4f} "
-            f"held-out RE/RE0 {row['val_re_ratio']:.4f} factual ADE {row['val_factual_ade']:.4f}"
+            f"held-out RE/RE0 {row['val_re_ratio']:.4f} factual ADE {row['val_factual_ade']:.4f}",
+            flush=True,
         )
+
+    model, history = train_head(model, cache, cfg, progress=not args.no_progress, on_epoch=report)
+    train_s = time.time() - t1
     made_by = "pdpp-train reaction-head " + " ".join(shlex.quote(a) for a in argv)
     meta = {
         "made_by": made_by,
