@@ -147,9 +147,12 @@ def test_the_command_writes_a_model_that_loads_and_refuses_data_without_counterf
     start = tiny_model(2, shared_candidates=True, candidates="diverse")
     start.save(tmp_path / "start.pt", meta={"made_by": "a test"})
     out = tmp_path / "head.pt"
-    argv = ["--model", str(tmp_path / "start.pt"), "--data", str(cf_data.root), "--out", str(out)]
+    data = ["--data", str(cf_data.root), str(cf_data.root)]  # two directories: merged
+    argv = ["--model", str(tmp_path / "start.pt"), *data, "--out", str(out)]
     assert reaction_main(argv + ["--epochs", "2", "--no-progress"]) == 0
+    one = collect_pairs(with_reaction_head(start), cf_data, progress=False).pairs
     model = load_model(out)
+    assert model.meta["reaction_head_pairs"] == 2 * one
     assert model.config.predictor.reaction_head
     assert model.meta["made_by"].startswith("pdpp-train reaction-head --model")
     assert model.meta["reaction_head_of"]["made_by"] == "a test"

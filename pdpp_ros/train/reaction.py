@@ -24,6 +24,7 @@ import copy
 import math
 import shlex
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -382,20 +383,29 @@ def reaction_main(argv: list[str]) -> int:
         else:
             print(f"[reaction-head] {args.cache} was made from other inputs: caching again")
     if cache is None:
-        caches, offsets, offset = [], [], 0
-        for path, data in zip(args.data, datasets, strict=True):
-            try:
-                caches.append(
-                    collect_pairs(
+        # Each directory's pairs go to a file as soon as they are cached and come back memory-
+        # mapped for the merge, so the peak is about one copy of the whole cache, not three.
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=args.out.parent, prefix=".reaction_pairs_") as spill:
+            offsets, offset = [], 0
+            for n, (path, data) in enumerate(zip(args.data, datasets, strict=True)):
+                try:
+                    part = collect_pairs(
                         model, data, args.max_samples, args.batch_size, progress=not args.no_progress
                     )
-                )
-            except ValueError as exc:
-                print(f"pdpp-train reaction-head: error: {path}: {exc}", file=sys.stderr)
-                return 2
-            offsets.append(offset)  # distinct sample ids across directories
-            offset += len(data)
-        cache = merge_caches(caches, offsets)
+                except ValueError as exc:
+                    print(f"pdpp-train reaction-head: error: {path}: {exc}", file=sys.stderr)
+                    return 2
+                torch.save(part, Path(spill) / f"{n}.pt")
+                del part
+                offsets.append(offset)  # distinct sample ids across directories
+                offset += len(data)
+            caches = [
+                torch.load(Path(spill) / f"{n}.pt", weights_only=False, mmap=True)
+                for n in range(len(offsets))
+            ]
+            cache = merge_caches(caches, offsets)
+            del caches
         if args.cache is not None:
             args.cache.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"made_from": made_from, "cache": cache}, args.cache)
