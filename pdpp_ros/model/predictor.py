@@ -6,7 +6,8 @@ against the ego-to-token segment l_k) applied by a small gating network -> a Tra
 over the conditioned agents of each intention (and ``adapter_layers`` residual blocks, which a
 trained predictor can gain as the identity) -> M marginal futures per agent, each with a logit
 and a compact per-mode feature -> beam search over the top-R marginals -> K_scene joint
-candidates -> the scene selector's probabilities.
+candidates -> the scene selector's probabilities (-> with ``reaction_head``, a correction of each
+non-ego agent's future under each intention, added to all its marginals after the ranking).
 """
 
 from __future__ import annotations
@@ -52,6 +53,14 @@ class JointPrediction:
 
     def scene_probs(self) -> Tensor:
         return self.scene_logits.softmax(-1)
+
+    def top_scene(self) -> Tensor:
+        """(B, I, N, T, 2): the most likely candidate under each intention (the first of
+        :meth:`ranked`), without gradient."""
+        b, i, _, n, t = self.scenes.shape[:5]
+        top = self.scene_logits.detach().argmax(-1)  # (B, I)
+        index = top[:, :, None, None, None, None].expand(b, i, 1, n, t, 2)
+        return self.scenes.detach().gather(2, index)[:, :, 0]
 
 
 def pick_rows(values: Tensor, index: Tensor, dim: int) -> Tensor:
@@ -459,15 +468,12 @@ class ConditionalJointPredictor(nn.Module):
     def reaction_inputs(self, pred: JointPrediction, x: Tensor, ctx: SceneContext) -> Tensor:
         """:func:`reaction_features` of a :meth:`base` prediction (its most likely scene under
         each intention; the ranking is shared or per intention as the predictor's)."""
-        b, i, s, n, t = pred.scenes.shape[:5]
-        top = pred.scene_logits.detach().argmax(-1)  # (B, I)
-        top_scene = pred.scenes.gather(2, top[:, :, None, None, None, None].expand(b, i, 1, n, t, 2))[:, :, 0]
         return reaction_features(
             x,
             ctx.agent_pos,
             ctx.agent_vel,
             ctx.agent_heading,
-            top_scene,
+            pred.top_scene(),
             self.dt,
             self.cfg.conflict_length_m,
             self.scale,

@@ -96,7 +96,7 @@ def with_reaction_head(model: PDPP, hidden: int | None = None) -> PDPP:
 @torch.inference_mode()
 def collect_pairs(
     model: PDPP, dataset, max_samples: int | None = None, batch_size: int = 64, progress: bool = True
-):
+) -> PairCache:
     """The :class:`PairCache` of every counterfactual pair in ``dataset`` (first ``max_samples``)."""
     from tqdm import tqdm
 
@@ -121,10 +121,8 @@ def collect_pairs(
         ).sorted()
         pred, x = pred_mod.base(ctx, intent_xy)
         feats = pred_mod.reaction_inputs(pred, x, ctx)  # (B, I, N, F)
-        b_, i_, s_, n_, t_ = pred.scenes.shape[:5]
-        top = pred.scenes.gather(
-            2, pred.scene_logits.argmax(-1)[:, :, None, None, None, None].expand(b_, i_, 1, n_, t_, 2)
-        )[:, :, 0]
+        top = pred.top_scene()  # (B, I, N, T, 2): what the head corrects
+        b_, i_, n_, t_ = top.shape[:4]
         valid = batch.cf_valid.cpu().numpy()
         bs, ks = np.nonzero(valid)
         future = batch.future.cpu().numpy()[bs]
