@@ -42,12 +42,17 @@ from pdpp_ros.model.pdpp import PDPP
 
 @dataclass
 class ReactionTrainConfig:
-    epochs: int = 30
-    lr: float = 1e-3
+    """How the head trains (the defaults are the shipped head's run, ``models/README.md``)."""
+
+    epochs: int = 8
+    lr: float = 1e-3  # peak of a one-cycle schedule
     weight_decay: float = 1e-4
     batch_pairs: int = 256
     react_weight: float = 2.0  # weight of |r_hat - r|
-    acc_weight: float = 1.0  # weight of the two accuracy terms |y_hat - y| under k_fac and k_cf
+    # weight of the two accuracy terms |y_hat - y| under k_fac and k_cf (they pin the offset the
+    # reaction term leaves free). 0.1 is the shipped run's; 1.0 was tried only on 5,000 samples,
+    # where both overfitted at once (held-out RE / RE_0 after epoch 1: 0.652 at 1.0, 0.659 at 0.1)
+    acc_weight: float = 0.1
     reacting_boost: float = 10.0  # a reacting agent's weight in the reaction term (others: 1)
     react_m: float = 0.5  # an agent reacts when max_t |r| exceeds this (CONTRACT.md)
     val_fraction: float = 0.1
