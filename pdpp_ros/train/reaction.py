@@ -193,17 +193,29 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     return (values * mask).sum() / mask.sum().clamp(min=1)
 
 
+def agent_reaction_terms(
+    pred_fac: Tensor, pred_cf: Tensor, cache: PairCache, rows: Tensor, react_m: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per agent of pairs ``rows`` (P, N), as CONTRACT.md pools them: the mean step distance of
+    the predicted reaction to r = y_cf - y_fac, the same of r itself (RE_0's term), whether the
+    agent reacts (max |r| > ``react_m``), and whether it takes part (a step known in both)."""
+    _, _, both = pair_masks(cache, rows)
+    r = cache.cf_future[rows] - cache.future[rows]
+    r_norm = r.norm(dim=-1) * both
+    steps = both.sum(-1).clamp(min=1)
+    error = (((pred_cf - pred_fac) - r).norm(dim=-1) * both).sum(-1) / steps
+    considered = both.any(-1)
+    return error, r_norm.sum(-1) / steps, (r_norm.amax(-1) > react_m) & considered, considered
+
+
 def pair_loss(head, cache: PairCache, rows: Tensor, cfg: ReactionTrainConfig) -> Tensor:
     pred_fac, pred_cf = pair_outputs(head, cache, rows)
-    fac, cf, both = pair_masks(cache, rows)
+    fac, cf, _ = pair_masks(cache, rows)
     y_fac, y_cf = cache.future[rows], cache.cf_future[rows]
     acc = masked_mean((pred_fac - y_fac).norm(dim=-1), fac) + masked_mean((pred_cf - y_cf).norm(dim=-1), cf)
-    r = y_cf - y_fac
-    steps = both.sum(-1)
-    per_agent = (((pred_cf - pred_fac) - r).norm(dim=-1) * both).sum(-1) / steps.clamp(min=1)  # (P, N)
-    reacting = ((r.norm(dim=-1) * both).amax(-1) > cfg.react_m).to(per_agent.dtype)
-    weight = (1.0 + (cfg.reacting_boost - 1.0) * reacting) * (steps > 0)
-    react = (per_agent * weight).sum() / weight.sum().clamp(min=1)
+    error, _, reacting, considered = agent_reaction_terms(pred_fac, pred_cf, cache, rows, cfg.react_m)
+    weight = (1.0 + (cfg.reacting_boost - 1.0) * reacting.to(error.dtype)) * considered
+    react = (error * weight).sum() / weight.sum().clamp(min=1)
     return cfg.acc_weight * acc + cfg.react_weight * react
 
 
@@ -217,15 +229,10 @@ def reaction_scores(
     for start in range(0, len(rows), chunk):
         sel = rows[start : start + chunk]
         pred_fac, pred_cf = pair_outputs(head, cache, sel)
-        fac, _, both = pair_masks(cache, sel)
-        r = cache.cf_future[sel] - cache.future[sel]
-        r_norm = r.norm(dim=-1) * both
-        reacting = (r_norm.amax(-1) > react_m) & both.any(-1)  # (P, N)
-        steps = both.sum(-1).clamp(min=1)
-        re_agent = (((pred_cf - pred_fac) - r).norm(dim=-1) * both).sum(-1) / steps
-        re0_agent = r_norm.sum(-1) / steps
-        err += float(re_agent[reacting].sum())
-        base += float(re0_agent[reacting].sum())
+        error, r0, reacting, _ = agent_reaction_terms(pred_fac, pred_cf, cache, sel, react_m)
+        err += float(error[reacting].sum())
+        base += float(r0[reacting].sum())
+        fac, _, _ = pair_masks(cache, sel)
         d = (pred_fac - cache.future[sel]).norm(dim=-1) * fac
         ade += float(d.sum())
         ade_n += float(fac.sum())
