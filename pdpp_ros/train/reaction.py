@@ -267,18 +267,18 @@ def train_head(
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, max_lr=cfg.lr, total_steps=max(1, cfg.epochs * steps_per_epoch), pct_start=0.1
     )
-    head.eval()
-    train_re0 = reaction_scores(head, cache, train_rows[:20000], cfg.react_m)["re_ratio"]
-    history = [
-        {
-            "epoch": 0,
-            "train_loss": float("nan"),
-            "train_re_ratio": train_re0,
-            **_prefixed(reaction_scores(head, cache, val_rows, cfg.react_m)),
-        }
-    ]
-    if on_epoch is not None:
-        on_epoch(history[0])
+    train_probe = train_rows[:20000]  # the training figure on a fixed subset, to stay cheap
+
+    def scored(epoch: int, loss: float) -> dict[str, float]:
+        head.eval()
+        row = {"epoch": epoch, "train_loss": loss}
+        row["train_re_ratio"] = reaction_scores(head, cache, train_probe, cfg.react_m)["re_ratio"]
+        row.update(_prefixed(reaction_scores(head, cache, val_rows, cfg.react_m)))
+        if on_epoch is not None:
+            on_epoch(row)
+        return row
+
+    history = [scored(0, float("nan"))]
     best = (history[0]["val_re_ratio"], copy.deepcopy(head.state_dict()), 0)
     bar = tqdm(range(1, cfg.epochs + 1), desc="reaction head", unit="epoch", disable=not progress)
     for epoch in bar:
@@ -292,13 +292,8 @@ def train_head(
             opt.step()
             sched.step()
             total += float(loss.detach())
-        head.eval()
-        row = {"epoch": epoch, "train_loss": total / steps_per_epoch}
-        row["train_re_ratio"] = reaction_scores(head, cache, train_rows[:20000], cfg.react_m)["re_ratio"]
-        row.update(_prefixed(reaction_scores(head, cache, val_rows, cfg.react_m)))
+        row = scored(epoch, total / steps_per_epoch)
         history.append(row)
-        if on_epoch is not None:
-            on_epoch(row)
         bar.set_postfix(val_re=f"{row['val_re_ratio']:.3f}", ade=f"{row['val_factual_ade']:.3f}")
         if row["val_re_ratio"] < best[0]:
             best = (row["val_re_ratio"], copy.deepcopy(head.state_dict()), epoch)
