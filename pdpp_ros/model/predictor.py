@@ -240,14 +240,17 @@ class ReactionHead(nn.Module):
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
 
+    def agent_offsets(self, features: Tensor, heading: Tensor) -> Tensor:
+        """features (..., F) of agents with headings (..., 2) (broadcast against the features'
+        leading dimensions) -> their offsets (..., T, 2) in the ego frame, no masking. The head
+        is the same function for every agent, so training can feed it agents, not scenes."""
+        out = self.net(features).unflatten(-1, (self.future_steps, 2)) * self.scale
+        cos, sin = heading[..., 0, None], heading[..., 1, None]
+        return torch.stack([cos * out[..., 0] - sin * out[..., 1], sin * out[..., 0] + cos * out[..., 1]], -1)
+
     def forward(self, features: Tensor, heading: Tensor, mask: Tensor) -> Tensor:
         """features (B, I, N, F), heading (B, N, 2), mask (B, N) -> (B, I, N, T, 2)."""
-        b, i, n = features.shape[:3]
-        out = self.net(features).reshape(b, i, n, self.future_steps, 2) * self.scale
-        cos, sin = heading[..., 0][:, None, :, None], heading[..., 1][:, None, :, None]
-        world = torch.stack(
-            [cos * out[..., 0] - sin * out[..., 1], sin * out[..., 0] + cos * out[..., 1]], -1
-        )
+        world = self.agent_offsets(features, heading[:, None])
         keep = mask.clone()
         keep[:, 0] = False  # the ego's future is what the token says, not a reaction
         return world * keep[:, None, :, None, None].to(world.dtype)

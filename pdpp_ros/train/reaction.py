@@ -61,25 +61,32 @@ class ReactionTrainConfig:
 
 @dataclass
 class PairCache:
-    """Units are (sample, token) rows: features (U, N, F) float16, top (U, N, T, 2) the most likely
-    scene's futures, heading (U, N, 2), mask (U, N). Pairs: unit_fac / unit_cf (P,) into the units,
-    sample (P,) the sample's index, future / cf_future (P, N, T, 2), future_mask / cf_mask (P, N, T)."""
+    """The head's cached inputs and targets, one row per real non-ego agent: the head is the same
+    function for every agent (:meth:`ReactionHead.agent_offsets`), so padding and the ego are
+    left out (a sample has 16 agent slots and ~5.5 real non-ego agents).
+
+    Unit rows, one per (sample, token, agent): ``features`` (R, F) float16, ``top`` (R, T, 2) the
+    agent's future in the most likely scene, ``heading`` (R, 2). Pair rows, one per (pair,
+    agent): ``fac_row`` / ``cf_row`` (Q,) into the unit rows under k_fac and k_cf, ``future`` /
+    ``cf_future`` (Q, T, 2) and ``future_mask`` / ``cf_mask`` (Q, T). Pairs: ``sample`` (P,) the
+    sample's index, ``start`` / ``count`` (P,) its pair rows."""
 
     features: Tensor
     top: Tensor
     heading: Tensor
-    mask: Tensor
-    unit_fac: Tensor
-    unit_cf: Tensor
-    sample: Tensor
+    fac_row: Tensor
+    cf_row: Tensor
     future: Tensor
     future_mask: Tensor
     cf_future: Tensor
     cf_mask: Tensor
+    sample: Tensor
+    start: Tensor
+    count: Tensor
 
     @property
     def pairs(self) -> int:
-        return int(self.unit_fac.shape[0])
+        return int(self.sample.shape[0])
 
 
 def with_reaction_head(model: PDPP, hidden: int | None = None) -> PDPP:
@@ -108,7 +115,6 @@ def collect_pairs(
     model.eval()
     pred_mod = model.predictor
     parts: dict[str, list] = {k: [] for k in PairCache.__dataclass_fields__}
-    units = 0
     total = len(dataset) if max_samples is None else min(len(dataset), max_samples)
     bar = tqdm(
         iterate_batches(dataset, batch_size, max_samples),
@@ -117,6 +123,7 @@ def collect_pairs(
         unit="batch",
         disable=not progress,
     )
+    unit_rows = pair_rows = 0
     for idx, batch in bar:
         if not (batch.cf_valid.numel() and bool(batch.cf_valid.any())):
             continue
@@ -128,6 +135,8 @@ def collect_pairs(
         feats = pred_mod.reaction_inputs(pred, x, ctx)  # (B, I, N, F)
         top = pred.top_scene()  # (B, I, N, T, 2): what the head corrects
         b_, i_, n_, t_ = top.shape[:4]
+        agents = ctx.agent_mask.clone()
+        agents[:, 0] = False  # the head never moves the ego
         valid = batch.cf_valid.cpu().numpy()
         bs, ks = np.nonzero(valid)
         future = batch.future.cpu().numpy()[bs]
@@ -138,54 +147,67 @@ def collect_pairs(
         keys = np.concatenate([bs * i_ + k_fac, bs * i_ + k_cf])
         uniq, inverse = np.unique(keys, return_inverse=True)
         uniq_t = torch.as_tensor(uniq)
-        parts["features"].append(feats.reshape(b_ * i_, n_, -1)[uniq_t].to(torch.float16))
-        parts["top"].append(top.reshape(b_ * i_, n_, t_, 2)[uniq_t].float())
-        parts["heading"].append(ctx.agent_heading[torch.as_tensor(uniq // i_)].float())
-        parts["mask"].append(ctx.agent_mask[torch.as_tensor(uniq // i_)])
+        unit_agents = agents[torch.as_tensor(uniq // i_)]  # (U, N)
+        row_of = torch.full(unit_agents.shape, -1, dtype=torch.long)
+        row_of[unit_agents] = torch.arange(int(unit_agents.sum())) + unit_rows
+        parts["features"].append(feats.reshape(b_ * i_, n_, -1)[uniq_t][unit_agents].to(torch.float16))
+        parts["top"].append(top.reshape(b_ * i_, n_, t_, 2)[uniq_t][unit_agents].float())
+        parts["heading"].append(ctx.agent_heading[torch.as_tensor(uniq // i_)][unit_agents].float())
         p = len(bs)
-        parts["unit_fac"].append(torch.as_tensor(inverse[:p] + units))
-        parts["unit_cf"].append(torch.as_tensor(inverse[p:] + units))
+        pair_agents = agents[torch.as_tensor(bs)]  # (P, N); a pair's two units share its sample's agents
+        parts["fac_row"].append(row_of[torch.as_tensor(inverse[:p])][pair_agents])
+        parts["cf_row"].append(row_of[torch.as_tensor(inverse[p:])][pair_agents])
+        parts["future"].append(torch.as_tensor(future[..., :2], dtype=torch.float32)[pair_agents])
+        parts["future_mask"].append(torch.as_tensor(future_mask)[pair_agents])
+        parts["cf_future"].append(torch.as_tensor(cf_future[..., :2], dtype=torch.float32)[pair_agents])
+        parts["cf_mask"].append(torch.as_tensor(cf_mask)[pair_agents])
+        count = pair_agents.sum(1)
         parts["sample"].append(torch.as_tensor(idx[bs]))
-        parts["future"].append(torch.as_tensor(future[..., :2], dtype=torch.float32))
-        parts["future_mask"].append(torch.as_tensor(future_mask))
-        parts["cf_future"].append(torch.as_tensor(cf_future[..., :2], dtype=torch.float32))
-        parts["cf_mask"].append(torch.as_tensor(cf_mask))
-        units += len(uniq)
-    if not parts["unit_fac"]:
+        parts["start"].append(torch.cumsum(count, 0) - count + pair_rows)
+        parts["count"].append(count)
+        unit_rows += int(unit_agents.sum())
+        pair_rows += int(count.sum())
+    if not parts["sample"]:
         raise ValueError("the data has no counterfactual pairs (simulate it with --counterfactuals)")
     return PairCache(**{k: torch.cat(v) for k, v in parts.items()})
 
 
 def merge_caches(caches: list[PairCache], sample_offsets: list[int]) -> PairCache:
-    """One :class:`PairCache` of several (e.g. one per data directory): each cache's pairs keep
-    pointing at its own units, and its sample ids are shifted by its ``sample_offsets`` entry."""
-    unit_offset = 0
+    """One :class:`PairCache` of several (e.g. one per data directory): each cache's pair rows keep
+    pointing at its own unit rows, and its sample ids are shifted by its ``sample_offsets`` entry."""
+    unit_offset = pair_offset = 0
     shifted = []
     for cache, sample_offset in zip(caches, sample_offsets, strict=True):
         part = copy.copy(cache)
-        part.unit_fac = cache.unit_fac + unit_offset
-        part.unit_cf = cache.unit_cf + unit_offset
+        part.fac_row = cache.fac_row + unit_offset
+        part.cf_row = cache.cf_row + unit_offset
+        part.start = cache.start + pair_offset
         part.sample = cache.sample + sample_offset
         unit_offset += int(cache.features.shape[0])
+        pair_offset += int(cache.future.shape[0])
         shifted.append(part)
     fields = PairCache.__dataclass_fields__
     return PairCache(**{k: torch.cat([getattr(c, k) for c in shifted]) for k in fields})
 
 
+def agent_rows(cache: PairCache, pairs: Tensor) -> Tensor:
+    """The pair rows (one per agent) of ``pairs``, in their order."""
+    count = cache.count[pairs]
+    first = torch.repeat_interleave(cache.start[pairs] - (torch.cumsum(count, 0) - count), count)
+    return first + torch.arange(int(count.sum()))
+
+
 def pair_outputs(head, cache: PairCache, rows: Tensor) -> tuple[Tensor, Tensor]:
-    """The head-corrected most likely futures (P, N, T, 2) of pairs ``rows`` under k_fac and k_cf."""
-    uf, uc = cache.unit_fac[rows], cache.unit_cf[rows]
-    feats = torch.stack([cache.features[uf], cache.features[uc]], 1).float()  # (P, 2, N, F)
-    delta = head(feats, cache.heading[uf], cache.mask[uf])  # (P, 2, N, T, 2)
+    """The head-corrected most likely futures (Q, T, 2) of pair rows ``rows`` under k_fac and k_cf."""
+    uf, uc = cache.fac_row[rows], cache.cf_row[rows]
+    feats = torch.stack([cache.features[uf], cache.features[uc]], 1).float()  # (Q, 2, F)
+    delta = head.agent_offsets(feats, cache.heading[uf][:, None])  # (Q, 2, T, 2)
     return cache.top[uf] + delta[:, 0], cache.top[uc] + delta[:, 1]
 
 
 def pair_masks(cache: PairCache, rows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Non-ego steps known under the factual future, the counterfactual one, and both (P, N, T)."""
-    agent = cache.mask[cache.unit_fac[rows]].clone()
-    agent[:, 0] = False
-    fac = cache.future_mask[rows] & agent[..., None]
-    cf = cache.cf_mask[rows] & agent[..., None]
+    """Steps of pair rows ``rows`` known under the factual future, the counterfactual one, and both (Q, T)."""
+    fac, cf = cache.future_mask[rows], cache.cf_mask[rows]
     return fac, cf, fac & cf
 
 
@@ -196,7 +218,7 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
 def agent_reaction_terms(
     pred_fac: Tensor, pred_cf: Tensor, cache: PairCache, rows: Tensor, react_m: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Per agent of pairs ``rows`` (P, N), as CONTRACT.md pools them: the mean step distance of
+    """Per pair row ``rows`` (Q,), as CONTRACT.md pools them: the mean step distance of
     the predicted reaction to r = y_cf - y_fac, the same of r itself (RE_0's term), whether the
     agent reacts (max |r| > ``react_m``), and whether it takes part (a step known in both)."""
     _, _, both = pair_masks(cache, rows)
@@ -208,7 +230,8 @@ def agent_reaction_terms(
     return error, r_norm.sum(-1) / steps, (r_norm.amax(-1) > react_m) & considered, considered
 
 
-def pair_loss(head, cache: PairCache, rows: Tensor, cfg: ReactionTrainConfig) -> Tensor:
+def pair_loss(head, cache: PairCache, pairs: Tensor, cfg: ReactionTrainConfig) -> Tensor:
+    rows = agent_rows(cache, pairs)
     pred_fac, pred_cf = pair_outputs(head, cache, rows)
     fac, cf, _ = pair_masks(cache, rows)
     y_fac, y_cf = cache.future[rows], cache.cf_future[rows]
@@ -221,13 +244,13 @@ def pair_loss(head, cache: PairCache, rows: Tensor, cfg: ReactionTrainConfig) ->
 
 @torch.no_grad()
 def reaction_scores(
-    head, cache: PairCache, rows: Tensor, react_m: float = 0.5, chunk: int = 2048
+    head, cache: PairCache, pairs: Tensor, react_m: float = 0.5, chunk: int = 2048
 ) -> dict[str, float]:
-    """CONTRACT.md's RE / RE_0 over the reacting agents of pairs ``rows`` and the factual ADE of
-    the corrected most likely scene (non-ego agents), pooled over the rows."""
+    """CONTRACT.md's RE / RE_0 over the reacting agents of ``pairs`` and the factual ADE of the
+    corrected most likely scene (non-ego agents), pooled over the pairs."""
     err = base = ade = ade_n = 0.0
-    for start in range(0, len(rows), chunk):
-        sel = rows[start : start + chunk]
+    for start in range(0, len(pairs), chunk):
+        sel = agent_rows(cache, pairs[start : start + chunk])
         pred_fac, pred_cf = pair_outputs(head, cache, sel)
         error, r0, reacting, _ = agent_reaction_terms(pred_fac, pred_cf, cache, sel, react_m)
         err += float(error[reacting].sum())
@@ -378,6 +401,7 @@ def reaction_main(argv: list[str]) -> int:
         "model_bytes": args.model.stat().st_size,
         "data": [str(d) for d in args.data],
         "max_samples": args.max_samples,
+        "layout": "agent rows",  # caches of the fourteenth session (padded scenes) are made again
     }
     cache = None
     if args.cache is not None and args.cache.exists():
