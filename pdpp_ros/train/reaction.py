@@ -382,7 +382,7 @@ def reaction_parser() -> argparse.ArgumentParser:
 
 
 def reaction_main(argv: list[str]) -> int:
-    from pdpp_ros.shards import ShardDataset
+    from pdpp_ros.shards import ShardDataset, read_manifest
 
     args = reaction_parser().parse_args(argv)
     if args.threads:
@@ -391,7 +391,9 @@ def reaction_main(argv: list[str]) -> int:
     try:
         payload = load_checkpoint(args.model)
         model = with_reaction_head(PDPP.from_checkpoint(payload), args.hidden)
-        datasets = [ShardDataset(d) for d in args.data]
+        # Only the manifests now: each directory is loaded when its turn comes and dropped after
+        # (ten 60,000-sample directories held at once took 18 GiB before a pair was cached).
+        sizes = [int(read_manifest(d)["samples"]) for d in args.data]
     except (CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"pdpp-train reaction-head: error: {exc}", file=sys.stderr)
         return 2
@@ -417,10 +419,14 @@ def reaction_main(argv: list[str]) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=args.out.parent, prefix=".reaction_pairs_") as spill:
             offsets, offset = [], 0
-            for n, (path, data) in enumerate(zip(args.data, datasets, strict=True)):
+            for n, (path, size) in enumerate(zip(args.data, sizes, strict=True)):
                 try:
                     part = collect_pairs(
-                        model, data, args.max_samples, args.batch_size, progress=not args.no_progress
+                        model,
+                        ShardDataset(path),
+                        args.max_samples,
+                        args.batch_size,
+                        progress=not args.no_progress,
                     )
                 except ValueError as exc:
                     print(f"pdpp-train reaction-head: error: {path}: {exc}", file=sys.stderr)
@@ -428,7 +434,7 @@ def reaction_main(argv: list[str]) -> int:
                 torch.save(part, Path(spill) / f"{n}.pt")
                 del part
                 offsets.append(offset)  # distinct sample ids across directories
-                offset += len(data)
+                offset += size
             caches = [
                 torch.load(Path(spill) / f"{n}.pt", weights_only=False, mmap=True)
                 for n in range(len(offsets))
