@@ -26,6 +26,7 @@ from pdpp_ros.schema import DataConfig, ShardDataset, write_shards
 from pdpp_ros.sim import generate_samples
 from pdpp_ros.train.reaction import (
     ReactionTrainConfig,
+    average_heads,
     collect_pairs,
     merge_caches,
     reaction_main,
@@ -159,9 +160,41 @@ def test_the_command_writes_a_model_that_loads_and_refuses_data_without_counterf
     assert len(model.meta["reaction_head_history"]) == 3
     assert out.with_name("head_reaction_curves.png").stat().st_size > 0
 
+    two = tmp_path / "two.pt"  # two heads, averaged into one twice as wide
+    argv = ["--model", str(tmp_path / "start.pt"), "--data", str(cf_data.root), "--out", str(two)]
+    assert reaction_main(argv + ["--epochs", "1", "--heads", "2", "--no-progress"]) == 0
+    model = load_model(two)
+    assert model.config.predictor.reaction_hidden == 2 * start.config.predictor.reaction_hidden
+    assert len(model.meta["reaction_head_histories"]) == 2
+    assert math.isfinite(model.meta["reaction_head_averaged_scores"]["val_re_ratio"])
+
     plain = tmp_path / "plain"
     write_shards(generate_samples(8, seed=44, counterfactuals=0), plain, DataConfig())
     argv = ["--model", str(tmp_path / "start.pt"), "--data", str(plain), "--out", str(tmp_path / "x.pt")]
     assert reaction_main(argv + ["--no-progress"]) == 2
     assert "no counterfactual pairs" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_averaged_heads_predict_the_mean_of_the_heads_predictions(cf_data) -> None:
+    base = with_reaction_head(tiny_model(6, shared_candidates=True, candidates="diverse"))
+    members = []
+    for scale in (0.3, 0.5, 0.2):
+        member = with_reaction_head(base)
+        with torch.no_grad():  # three different heads on one model
+            for p in member.predictor.reaction.parameters():
+                p.normal_(0.0, scale)
+        members.append(member.eval())
+    merged = average_heads(members)
+    assert merged.config.predictor.reaction_hidden == 3 * base.config.predictor.reaction_hidden
+    batch = cf_data.batch(np.arange(12))
+    preds = [m.predict(batch, return_marginals=True) for m in members]
+    got = merged.predict(batch, return_marginals=True)
+    for name in ("scenes", "marginals"):  # the head moves both by the same correction
+        want = torch.stack([getattr(p, name) for p in preds]).mean(0)
+        # to 1 mm (float32 sums in another order), where the heads differ by metres
+        torch.testing.assert_close(getattr(got, name), want, rtol=0.0, atol=1e-3)
+    assert float((preds[0].scenes - preds[1].scenes).abs().max()) > 0.5
+    other = with_reaction_head(tiny_model(7, shared_candidates=True, candidates="diverse"))
+    with pytest.raises(ValueError, match="differ outside their reaction heads"):
+        average_heads([members[0], other])

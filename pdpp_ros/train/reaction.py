@@ -27,7 +27,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +56,11 @@ class ReactionTrainConfig:
     reacting_boost: float = 10.0  # a reacting agent's weight in the reaction term (others: 1)
     react_m: float = 0.5  # an agent reacts when max_t |r| exceeds this (CONTRACT.md)
     val_fraction: float = 0.1
-    seed: int = 0
+    seed: int = 0  # head n of ``heads`` starts from seed + n (its initial weights and pair order)
+    # heads trained one after another on the same cache and averaged into one head (their
+    # outputs' mean; :func:`average_heads`): fifteenth session, two heads of different data
+    # lowered cf_test RE / RE_0 from 0.617 / 0.618 to 0.608
+    heads: int = 1
 
 
 @dataclass
@@ -262,6 +266,53 @@ def reaction_scores(
     return {"re_ratio": err / max(base, 1e-9), "factual_ade": ade / max(ade_n, 1.0)}
 
 
+def held_out_split(cache: PairCache, val_fraction: float) -> tuple[Tensor, Tensor]:
+    """The training pairs and the held-out ones (those of the last ``val_fraction`` of the
+    samples; with 0, the training pairs stand in for them)."""
+    samples = torch.unique(cache.sample)
+    n_val = max(1, int(round(len(samples) * val_fraction))) if val_fraction > 0 else 0
+    is_val = torch.isin(cache.sample, samples[len(samples) - n_val :] if n_val else samples[:0])
+    train_rows = torch.nonzero(~is_val).flatten()
+    if len(train_rows) == 0:
+        raise ValueError("no training pairs left after the held-out split")
+    return train_rows, (torch.nonzero(is_val).flatten() if n_val else train_rows)
+
+
+def average_heads(models: list[PDPP]) -> PDPP:
+    """One model whose reaction head outputs the mean of ``models``' heads: the heads' hidden
+    layers side by side (block-diagonal), their output layers averaged. The models must be the
+    same model apart from their heads (e.g. heads trained on one frozen model)."""
+    if not models:
+        raise ValueError("no models to average")
+    first = models[0]
+    others = {k: v for k, v in first.state_dict().items() if not k.startswith("predictor.reaction.")}
+    for m in models[1:]:
+        for k, v in m.state_dict().items():
+            if not k.startswith("predictor.reaction.") and not torch.equal(v, others[k]):
+                raise ValueError(f"the models differ outside their reaction heads ({k})")
+    nets = [m.predictor.reaction.net for m in models]
+    cfg = copy.deepcopy(first.config)
+    cfg.predictor.reaction_hidden = sum(net[0].out_features for net in nets)
+    new = PDPP(cfg)
+    if first.denoiser is not None:
+        new.attach_denoiser(copy.deepcopy(first.denoiser), dict(first.denoiser_config or {}))
+    n = len(nets)
+    state = dict(others)
+    state.update(
+        {
+            "predictor.reaction.net.0.weight": torch.cat([net[0].weight for net in nets]),
+            "predictor.reaction.net.0.bias": torch.cat([net[0].bias for net in nets]),
+            "predictor.reaction.net.2.weight": torch.block_diag(*[net[2].weight for net in nets]),
+            "predictor.reaction.net.2.bias": torch.cat([net[2].bias for net in nets]),
+            "predictor.reaction.net.4.weight": torch.cat([net[4].weight for net in nets], 1) / n,
+            "predictor.reaction.net.4.bias": torch.stack([net[4].bias for net in nets]).mean(0),
+        }
+    )
+    new.load_state_dict(state)
+    new.meta = dict(getattr(first, "meta", {}) or {})
+    return new.eval()
+
+
 def train_head(
     model: PDPP,
     cache: PairCache,
@@ -277,14 +328,7 @@ def train_head(
     if head is None:
         raise ValueError("the model has no reaction head (with_reaction_head adds one)")
     gen = torch.Generator().manual_seed(cfg.seed)
-    samples = torch.unique(cache.sample)
-    n_val = max(1, int(round(len(samples) * cfg.val_fraction))) if cfg.val_fraction > 0 else 0
-    val_samples = samples[len(samples) - n_val :] if n_val else samples[:0]
-    is_val = torch.isin(cache.sample, val_samples)
-    train_rows = torch.nonzero(~is_val).flatten()
-    val_rows = torch.nonzero(is_val).flatten() if n_val else train_rows
-    if len(train_rows) == 0:
-        raise ValueError("no training pairs left after the held-out split")
+    train_rows, val_rows = held_out_split(cache, cfg.val_fraction)
     opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, math.ceil(len(train_rows) / cfg.batch_pairs))
     sched = torch.optim.lr_scheduler.OneCycleLR(
@@ -331,13 +375,15 @@ def _prefixed(scores: dict[str, float]) -> dict[str, float]:
     return {f"val_{k}": v for k, v in scores.items()}
 
 
-def plot_history(history: list[dict[str, float]], path: Path) -> None:
+def plot_history(
+    histories: list[list[dict[str, float]]], path: Path, averaged: dict[str, float] | None = None
+) -> None:
+    """Each head's epochs; ``averaged``: the averaged head's held-out figures (a dashed line)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    epochs = [h["epoch"] for h in history]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
     for ax, key, label in zip(
         axes,
@@ -345,10 +391,15 @@ def plot_history(history: list[dict[str, float]], path: Path) -> None:
         ("training loss", "held-out RE / RE_0", "held-out factual ADE, top scene [m]"),
         strict=True,
     ):
-        ax.plot(epochs, [h[key] for h in history], marker=".")
+        for n, history in enumerate(histories):
+            ax.plot([h["epoch"] for h in history], [h[key] for h in history], marker=".", label=f"head {n}")
+        if averaged is not None and key in averaged:
+            ax.axhline(averaged[key], color="k", ls="--", lw=1, label="averaged heads")
         ax.set_xlabel("epoch")
         ax.set_title(label)
         ax.grid(alpha=0.3)
+    if len(histories) > 1:
+        axes[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -445,7 +496,10 @@ def reaction_main(argv: list[str]) -> int:
             args.cache.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"made_from": made_from, "cache": cache}, args.cache)
     cache_s = time.time() - t0
-    print(f"[reaction-head] {cache.pairs} pairs, {cache.features.shape[0]} units cached in {cache_s:.0f} s")
+    print(
+        f"[reaction-head] {cache.pairs} pairs ({cache.future.shape[0]} agent rows), "
+        f"{cache.features.shape[0]} (sample, token, agent) rows cached in {cache_s:.0f} s"
+    )
     t1 = time.time()
 
     def report(row: dict[str, float]) -> None:
@@ -456,7 +510,25 @@ def reaction_main(argv: list[str]) -> int:
             flush=True,
         )
 
-    model, history = train_head(model, cache, cfg, progress=not args.no_progress, on_epoch=report)
+    start = PDPP.from_checkpoint(payload)
+    members, histories = [], []
+    for n in range(cfg.heads):
+        member_cfg = replace(cfg, seed=cfg.seed + n)
+        torch.manual_seed(member_cfg.seed)  # the head's initial weights
+        member = with_reaction_head(start, args.hidden)
+        if cfg.heads > 1:
+            print(f"[reaction-head] head {n + 1} of {cfg.heads} (seed {member_cfg.seed})", flush=True)
+        member, history = train_head(
+            member, cache, member_cfg, progress=not args.no_progress, on_epoch=report
+        )
+        members.append(member)
+        histories.append(history)
+    model = members[0] if cfg.heads == 1 else average_heads(members)
+    history = histories[0]
+    averaged = None
+    if cfg.heads > 1:
+        _, val_rows = held_out_split(cache, cfg.val_fraction)
+        averaged = _prefixed(reaction_scores(model.predictor.reaction, cache, val_rows, cfg.react_m))
     train_s = time.time() - t1
     made_by = "pdpp-train reaction-head " + " ".join(shlex.quote(a) for a in argv)
     meta = {
@@ -464,18 +536,26 @@ def reaction_main(argv: list[str]) -> int:
         "reaction_head_of": {"path": str(args.model), "made_by": payload["meta"].get("made_by")},
         "base_meta": payload["meta"],
         "reaction_head_train": asdict(cfg),
-        "reaction_head_history": history,
-        "reaction_head_best_epoch": model.meta.get("reaction_head_best_epoch"),
+        "reaction_head_history": history,  # the first head's
+        "reaction_head_best_epoch": members[0].meta.get("reaction_head_best_epoch"),
+        "reaction_head_histories": histories,
+        "reaction_head_best_epochs": [m.meta.get("reaction_head_best_epoch") for m in members],
+        "reaction_head_averaged_scores": averaged,
         "reaction_head_seconds": {"cache": round(cache_s, 1), "train": round(train_s, 1)},
         "reaction_head_pairs": cache.pairs,
         "reaction_head_data": [str(d) for d in args.data],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out, kind="model", meta=meta)
-    plot_history(history, args.out.with_name(args.out.stem + "_reaction_curves.png"))
-    best = history[meta["reaction_head_best_epoch"]]
+    plot_history(histories, args.out.with_name(args.out.stem + "_reaction_curves.png"), averaged)
+    best = averaged if averaged is not None else history[meta["reaction_head_best_epoch"]]
+    kept = (
+        "averaged heads"
+        if averaged is not None
+        else f"epoch {history[meta['reaction_head_best_epoch']]['epoch']}"
+    )
     print(
-        f"[reaction-head] wrote {args.out}: epoch {best['epoch']} held-out RE/RE0 {best['val_re_ratio']:.4f} "
+        f"[reaction-head] wrote {args.out}: {kept} held-out RE/RE0 {best['val_re_ratio']:.4f} "
         f"(before {history[0]['val_re_ratio']:.4f}), factual ADE {best['val_factual_ade']:.4f} "
         f"(before {history[0]['val_factual_ade']:.4f})"
     )
