@@ -1,4 +1,5 @@
-"""``make model`` end to end at a tiny budget: simulate, Stage 1, denoiser, Stage 2 with CKD, ship."""
+"""``make model`` end to end at a tiny budget: simulate, Stage 1, denoiser, Stage 2 with CKD,
+reaction heads, ship."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from pdpp_ros.train import make_model
 
 TINY = ["--train-samples", "48", "--val-samples", "12", "--epochs1", "1", "--epochs2", "1"]
 TINY += ["--denoiser-epochs", "1", "--batch-size", "16", "--max-val-samples", "12", "--no-progress"]
+TINY += ["--reaction-heads", "2", "--reaction-epochs", "1"]
 
 
 def test_make_model_ships_a_refinable_ckd_model_and_resumes(tmp_path, capsys) -> None:
@@ -22,9 +24,14 @@ def test_make_model_ships_a_refinable_ckd_model_and_resumes(tmp_path, capsys) ->
     payload = load_checkpoint(out)
     assert payload["meta"]["objective"] == "full" and "--ckd" in payload["meta"]["shipped_by"]
     assert payload["denoiser_config"] is not None
-    assert set(payload["meta"]["timing_s_this_invocation"]) == {"data", "stage1", "denoiser", "stage2"}
+    steps = {"data", "stage1", "denoiser", "stage2", "reaction_head"}
+    assert set(payload["meta"]["timing_s_this_invocation"]) == steps
     model = load_model(out)
     assert model.denoiser is not None
+    # step 6: two heads on the training set's pairs, averaged into one twice as wide
+    assert model.config.predictor.reaction_head and model.config.predictor.reaction_hidden == 2 * 256
+    ran = payload["meta"]["reaction_head"]
+    assert ran["pairs"] > 50 and len(ran["histories"]) == 2 and ran["config"]["heads"] == 2
     pred_cfg = model.config.predictor  # make model's what-if options (its defaults)
     assert pred_cfg.shared_candidates and pred_cfg.shared_ranking and pred_cfg.conflict_features
     batch = collate([ShardDataset(work / "sim_val")[i] for i in range(4)])

@@ -14,8 +14,11 @@ Steps, each skipped when its output already exists (so an interrupted run contin
    the denoiser (``--ckd``) for tokens without a simulated future, and counterfactual
    supervision (``--cf-weight``): every (sample, alternative goal) pair under k_cf against its
    simulated future; ``--no-ckd --cf-weight 0`` is the ablations' "+JS" row;
-5. copy the best Stage 2 checkpoint (weights, config, metadata, the denoiser; no optimiser
-   state) and its curves to ``--out`` (default ``models/pdpp_sim.pt`` and
+5. take the best Stage 2 checkpoint (weights, config, metadata, the denoiser; no optimiser
+   state);
+6. give it ``--reaction-heads`` reaction heads trained on the training set's counterfactual
+   pairs, everything else frozen, averaged into one (``pdpp_ros.train.reaction``; 0 skips it),
+   and write it and its curves to ``--out`` (default ``models/pdpp_sim.pt`` and
    ``models/pdpp_sim_curves.png``).
 
 Budgets (``--budget``): ``cpu`` (default; what ``make model`` runs on a 2-core CPU: see
@@ -188,8 +191,44 @@ def build_parser() -> argparse.ArgumentParser:
         help="the validation figure (lower is better) that picks the shipped epoch between the kept "
         "best and the last one, e.g. val_react_err for the what-if reaction error",
     )
+    p.add_argument(
+        "--reaction-heads",
+        type=int,
+        default=4,
+        help="step 6: reaction heads trained on the training set's counterfactual pairs with the "
+        "rest frozen, averaged into one (pdpp-train reaction-head --heads; 0: none)",
+    )
+    p.add_argument("--reaction-epochs", type=int, default=8, help="epochs of each reaction head")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def add_reaction_heads(model, train: ShardDataset, args: argparse.Namespace, progress: bool):
+    """Step 6: ``model`` with ``--reaction-heads`` heads trained on ``train``'s counterfactual
+    pairs and averaged, and what ran (for the metadata); ``model`` unchanged (and None) when the
+    data have no pairs."""
+    from pdpp_ros.train.reaction import (
+        ReactionTrainConfig,
+        collect_pairs,
+        train_reaction_heads,
+        with_reaction_head,
+    )
+
+    cfg = ReactionTrainConfig(epochs=args.reaction_epochs, heads=args.reaction_heads, seed=args.seed)
+    try:
+        cache = collect_pairs(with_reaction_head(model), train, batch_size=args.batch_size, progress=progress)
+    except ValueError as exc:
+        print(f"[make_model] no reaction head: {exc}")
+        return model, None
+    model, histories, averaged = train_reaction_heads(model, cache, cfg, progress=progress)
+    ran = {
+        "config": to_dict(cfg),
+        "pairs": cache.pairs,
+        "histories": histories,
+        "best_epochs": model.meta["reaction_head_best_epochs"],
+        "averaged_scores": averaged,
+    }
+    return model, ran
 
 
 def data_origin(data: ShardDataset) -> dict:
@@ -466,18 +505,26 @@ def main(argv: list[str] | None = None) -> int:
         k: s1_meta.get(k) for k in ("history", "epochs_done", "best_score", "train_config")
     }
     shipped_meta["shipped_by"] = common_meta["made_by"]  # ``made_by`` is the Stage 2 run's
-    shipped_meta["timing_s_this_invocation"] = {
-        "data": t_data,
-        "stage1": t_stage1,
-        "denoiser": t_denoiser,
-        "stage2": t_stage2,
-    }
     out = Path(args.out)
     shipped = PDPP.from_checkpoint(best)
     pred_cfg = shipped.config.predictor
     pred_cfg.shared_ranking = bool(args.shared_ranking and pred_cfg.shared_candidates)
     if denoiser is not None and shipped.denoiser is None:  # a supervised Stage 2 ran without it
         shipped.attach_denoiser(denoiser, denoiser.config_dict())
+    t_reaction = 0.0
+    if args.reaction_heads > 0:
+        t0 = time.perf_counter()
+        shipped, ran = add_reaction_heads(shipped, train, args, progress)
+        t_reaction = time.perf_counter() - t0
+        if ran is not None:
+            shipped_meta["reaction_head"] = ran
+    shipped_meta["timing_s_this_invocation"] = {
+        "data": t_data,
+        "stage1": t_stage1,
+        "denoiser": t_denoiser,
+        "stage2": t_stage2,
+        "reaction_head": t_reaction,
+    }
     shipped.save(out, meta=shipped_meta)
     curves1, curves2 = curves_path(stage1), curves_path(stage2)
     if curves2.exists():

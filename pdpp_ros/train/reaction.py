@@ -371,6 +371,38 @@ def train_head(
     return model, history
 
 
+def train_reaction_heads(
+    start: PDPP,
+    cache: PairCache,
+    cfg: ReactionTrainConfig,
+    hidden: int | None = None,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, float]], None] | None = None,
+) -> tuple[PDPP, list[list[dict[str, float]]], dict[str, float] | None]:
+    """``cfg.heads`` heads on ``start`` (seeds ``cfg.seed`` + n), each by :func:`train_head`, and
+    with more than one their average (:func:`average_heads`). Returns the model, each head's
+    history and the averaged head's held-out figures (None for one head); the model's
+    ``meta["reaction_head_best_epochs"]`` lists the epoch kept of each head."""
+    members, histories = [], []
+    for n in range(cfg.heads):
+        member_cfg = replace(cfg, seed=cfg.seed + n)
+        torch.manual_seed(member_cfg.seed)  # the head's initial weights
+        member = with_reaction_head(start, hidden)
+        if cfg.heads > 1:
+            print(f"[reaction-head] head {n + 1} of {cfg.heads} (seed {member_cfg.seed})", flush=True)
+        member, history = train_head(member, cache, member_cfg, progress=progress, on_epoch=on_epoch)
+        members.append(member)
+        histories.append(history)
+    model = members[0] if cfg.heads == 1 else average_heads(members)
+    model.meta = dict(model.meta or {})
+    model.meta["reaction_head_best_epochs"] = [m.meta.get("reaction_head_best_epoch") for m in members]
+    averaged = None
+    if cfg.heads > 1:
+        _, val_rows = held_out_split(cache, cfg.val_fraction)
+        averaged = _prefixed(reaction_scores(model.predictor.reaction, cache, val_rows, cfg.react_m))
+    return model, histories, averaged
+
+
 def _prefixed(scores: dict[str, float]) -> dict[str, float]:
     return {f"val_{k}": v for k, v in scores.items()}
 
@@ -510,25 +542,10 @@ def reaction_main(argv: list[str]) -> int:
             flush=True,
         )
 
-    start = PDPP.from_checkpoint(payload)
-    members, histories = [], []
-    for n in range(cfg.heads):
-        member_cfg = replace(cfg, seed=cfg.seed + n)
-        torch.manual_seed(member_cfg.seed)  # the head's initial weights
-        member = with_reaction_head(start, args.hidden)
-        if cfg.heads > 1:
-            print(f"[reaction-head] head {n + 1} of {cfg.heads} (seed {member_cfg.seed})", flush=True)
-        member, history = train_head(
-            member, cache, member_cfg, progress=not args.no_progress, on_epoch=report
-        )
-        members.append(member)
-        histories.append(history)
-    model = members[0] if cfg.heads == 1 else average_heads(members)
+    model, histories, averaged = train_reaction_heads(
+        PDPP.from_checkpoint(payload), cache, cfg, args.hidden, progress=not args.no_progress, on_epoch=report
+    )
     history = histories[0]
-    averaged = None
-    if cfg.heads > 1:
-        _, val_rows = held_out_split(cache, cfg.val_fraction)
-        averaged = _prefixed(reaction_scores(model.predictor.reaction, cache, val_rows, cfg.react_m))
     train_s = time.time() - t1
     made_by = "pdpp-train reaction-head " + " ".join(shlex.quote(a) for a in argv)
     meta = {
@@ -537,9 +554,9 @@ def reaction_main(argv: list[str]) -> int:
         "base_meta": payload["meta"],
         "reaction_head_train": asdict(cfg),
         "reaction_head_history": history,  # the first head's
-        "reaction_head_best_epoch": members[0].meta.get("reaction_head_best_epoch"),
+        "reaction_head_best_epoch": model.meta["reaction_head_best_epochs"][0],
         "reaction_head_histories": histories,
-        "reaction_head_best_epochs": [m.meta.get("reaction_head_best_epoch") for m in members],
+        "reaction_head_best_epochs": model.meta["reaction_head_best_epochs"],
         "reaction_head_averaged_scores": averaged,
         "reaction_head_seconds": {"cache": round(cache_s, 1), "train": round(train_s, 1)},
         "reaction_head_pairs": cache.pairs,
