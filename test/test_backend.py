@@ -74,6 +74,14 @@ def models(tmp: Path) -> list[tuple[str, PDPP]]:
     with torch.no_grad():  # a head that moves the agents (it starts at zero)
         reacting.predictor.reaction.net[-1].weight.normal_(0.0, 0.5)
     out.append(("tiny_reaction_head", reacting))
+    averaged = tiny_model(
+        8, shared_candidates=True, candidates="diverse", reaction_head=True, reaction_heads=3
+    )
+    with torch.no_grad():  # three heads (pdpp-train reaction-head --heads 3) that differ
+        averaged.predictor.reaction.net[-1].weight.normal_(0.0, 0.5)
+        for p in averaged.predictor.reaction.more:
+            p.normal_(0.0, 0.2)
+    out.append(("tiny_reaction_heads", averaged))
     if default_model_path().exists():
         out.append(("shipped", load_model(default_model_path())))
     return out

@@ -28,8 +28,8 @@ def test_make_model_ships_a_refinable_ckd_model_and_resumes(tmp_path, capsys) ->
     assert set(payload["meta"]["timing_s_this_invocation"]) == steps
     model = load_model(out)
     assert model.denoiser is not None
-    # step 6: two heads on the training set's pairs, averaged into one twice as wide
-    assert model.config.predictor.reaction_head and model.config.predictor.reaction_hidden == 2 * 256
+    # step 6: two heads on the training set's pairs, averaged
+    assert model.config.predictor.reaction_head and model.config.predictor.reaction_heads == 2
     ran = payload["meta"]["reaction_head"]
     assert ran["pairs"] > 50 and len(ran["histories"]) == 2 and ran["config"]["heads"] == 2
     pred_cfg = model.config.predictor  # make model's what-if options (its defaults)

@@ -160,11 +160,11 @@ def test_the_command_writes_a_model_that_loads_and_refuses_data_without_counterf
     assert len(model.meta["reaction_head_history"]) == 3
     assert out.with_name("head_reaction_curves.png").stat().st_size > 0
 
-    two = tmp_path / "two.pt"  # two heads, averaged into one twice as wide
+    two = tmp_path / "two.pt"  # two heads, averaged
     argv = ["--model", str(tmp_path / "start.pt"), "--data", str(cf_data.root), "--out", str(two)]
     assert reaction_main(argv + ["--epochs", "1", "--heads", "2", "--no-progress"]) == 0
     model = load_model(two)
-    assert model.config.predictor.reaction_hidden == 2 * start.config.predictor.reaction_hidden
+    assert model.config.predictor.reaction_heads == 2
     assert len(model.meta["reaction_head_histories"]) == 2
     assert math.isfinite(model.meta["reaction_head_averaged_scores"]["val_re_ratio"])
 
@@ -186,7 +186,7 @@ def test_averaged_heads_predict_the_mean_of_the_heads_predictions(cf_data) -> No
                 p.normal_(0.0, scale)
         members.append(member.eval())
     merged = average_heads(members)
-    assert merged.config.predictor.reaction_hidden == 3 * base.config.predictor.reaction_hidden
+    assert merged.config.predictor.reaction_heads == 3
     batch = cf_data.batch(np.arange(12))
     preds = [m.predict(batch, return_marginals=True) for m in members]
     got = merged.predict(batch, return_marginals=True)

@@ -120,6 +120,9 @@ class PredictorConfig:
     # reaction r = y_cf - y_fac directly (False: none, every checkpoint before the fourteenth session).
     reaction_head: bool = False
     reaction_hidden: int = 256  # width of its two hidden layers
+    # several heads of that width whose outputs are averaged (``pdpp-train reaction-head
+    # --heads N``); each is its own MLP, computed as one batched matmul per layer
+    reaction_heads: int = 1
 
     def __post_init__(self) -> None:
         if self.candidates not in ("beam", "diverse"):

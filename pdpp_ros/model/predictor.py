@@ -226,10 +226,11 @@ class ReactionHead(nn.Module):
     output layer starts at zero, so a trained predictor gains the head without changing what it
     predicts; the output is per-step offsets in the agent's heading frame, in ``scale_m`` units."""
 
-    def __init__(self, in_dim: int, hidden: int, future_steps: int, scale_m: float) -> None:
+    def __init__(self, in_dim: int, hidden: int, future_steps: int, scale_m: float, heads: int = 1) -> None:
         super().__init__()
         self.future_steps = future_steps
         self.scale = scale_m
+        self.heads = heads
         self.net = nn.Sequential(
             nn.Linear(in_dim, hidden),
             nn.ReLU(),
@@ -239,12 +240,36 @@ class ReactionHead(nn.Module):
         )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
+        if heads > 1:  # the other heads' layers, stacked: (heads - 1, in, out) and (heads - 1, out)
+            self.more = nn.ParameterList(
+                nn.Parameter(torch.zeros(heads - 1, *shape))
+                for shape in (
+                    (in_dim, hidden),
+                    (hidden,),
+                    (hidden, hidden),
+                    (hidden,),
+                    (hidden, 2 * future_steps),
+                    (2 * future_steps,),
+                )
+            )
+
+    def _raw(self, features: Tensor) -> Tensor:
+        """The mean of the heads' outputs (..., 2T) in ``scale_m`` units, agent frame."""
+        out = self.net(features)
+        if self.heads == 1:
+            return out
+        w0, b0, w1, b1, w2, b2 = self.more
+        flat = features.reshape(1, -1, features.shape[-1])  # (1, rows, F) against (H-1, F, hidden)
+        h = torch.relu(torch.matmul(flat, w0) + b0[:, None])
+        h = torch.relu(torch.matmul(h, w1) + b1[:, None])
+        others = (torch.matmul(h, w2) + b2[:, None]).sum(0)  # (rows, 2T)
+        return (out + others.reshape(out.shape)) / self.heads
 
     def agent_offsets(self, features: Tensor, heading: Tensor) -> Tensor:
         """features (..., F) of agents with headings (..., 2) (broadcast against the features'
         leading dimensions) -> their offsets (..., T, 2) in the ego frame, no masking. The head
         is the same function for every agent, so training can feed it agents, not scenes."""
-        out = self.net(features).unflatten(-1, (self.future_steps, 2)) * self.scale
+        out = self._raw(features).unflatten(-1, (self.future_steps, 2)) * self.scale
         cos, sin = heading[..., 0, None], heading[..., 1, None]
         return torch.stack([cos * out[..., 0] - sin * out[..., 1], sin * out[..., 0] + cos * out[..., 1]], -1)
 
@@ -420,7 +445,11 @@ class ConditionalJointPredictor(nn.Module):
         )
         self.reaction = (
             ReactionHead(
-                cfg.hidden + 4 * future_steps + 2 * CONFLICT_FEATURES, cfg.reaction_hidden, t, self.scale
+                cfg.hidden + 4 * future_steps + 2 * CONFLICT_FEATURES,
+                cfg.reaction_hidden,
+                t,
+                self.scale,
+                cfg.reaction_heads,
             )
             if cfg.reaction_head
             else None

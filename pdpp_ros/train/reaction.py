@@ -57,9 +57,9 @@ class ReactionTrainConfig:
     react_m: float = 0.5  # an agent reacts when max_t |r| exceeds this (CONTRACT.md)
     val_fraction: float = 0.1
     seed: int = 0  # head n of ``heads`` starts from seed + n (its initial weights and pair order)
-    # heads trained one after another on the same cache and averaged into one head (their
-    # outputs' mean; :func:`average_heads`): fifteenth session, two heads of different data
-    # lowered cf_test RE / RE_0 from 0.617 / 0.618 to 0.608
+    # heads trained one after another on the same cache and averaged (their outputs' mean,
+    # PredictorConfig.reaction_heads; :func:`average_heads`): fifteenth session, two heads of
+    # different data lowered cf_test RE / RE_0 from 0.617 / 0.618 to 0.608
     heads: int = 1
 
 
@@ -93,18 +93,21 @@ class PairCache:
         return int(self.sample.shape[0])
 
 
-def with_reaction_head(model: PDPP, hidden: int | None = None) -> PDPP:
-    """A copy of ``model`` with a (zero) reaction head; a model that has one is copied as it is."""
+def with_reaction_head(model: PDPP, hidden: int | None = None, fresh: bool = False) -> PDPP:
+    """A copy of ``model`` with a (zero) reaction head; a model that has one is copied as it is,
+    unless ``fresh``: then its head (or heads) gives way to one zero head."""
     cfg = copy.deepcopy(model.config)
-    if cfg.predictor.reaction_head:
+    if cfg.predictor.reaction_head and not fresh:
         return copy.deepcopy(model)
     cfg.predictor.reaction_head = True
+    cfg.predictor.reaction_heads = 1
     if hidden is not None:
         cfg.predictor.reaction_hidden = hidden
     new = PDPP(cfg)
     if model.denoiser is not None:
         new.attach_denoiser(copy.deepcopy(model.denoiser), dict(model.denoiser_config or {}))
-    load_widened(new, model.state_dict(), new_modules=("predictor.reaction.",))
+    kept = {k: v for k, v in model.state_dict().items() if not k.startswith("predictor.reaction.")}
+    load_widened(new, kept, new_modules=("predictor.reaction.",))
     new.meta = dict(getattr(model, "meta", {}) or {})
     return new.eval()
 
@@ -279,9 +282,9 @@ def held_out_split(cache: PairCache, val_fraction: float) -> tuple[Tensor, Tenso
 
 
 def average_heads(models: list[PDPP]) -> PDPP:
-    """One model whose reaction head outputs the mean of ``models``' heads: the heads' hidden
-    layers side by side (block-diagonal), their output layers averaged. The models must be the
-    same model apart from their heads (e.g. heads trained on one frozen model)."""
+    """One model whose reaction head outputs the mean of ``models``' single heads
+    (``PredictorConfig.reaction_heads`` = their number). The models must be the same model apart
+    from their heads (e.g. heads trained on one frozen model), each with one head of one width."""
     if not models:
         raise ValueError("no models to average")
     first = models[0]
@@ -290,24 +293,24 @@ def average_heads(models: list[PDPP]) -> PDPP:
         for k, v in m.state_dict().items():
             if not k.startswith("predictor.reaction.") and not torch.equal(v, others[k]):
                 raise ValueError(f"the models differ outside their reaction heads ({k})")
-    nets = [m.predictor.reaction.net for m in models]
+    heads = [m.predictor.reaction for m in models]
+    if any(h is None or h.heads != 1 for h in heads):
+        raise ValueError("average_heads takes models with one reaction head each")
+    widths = {h.net[0].out_features for h in heads}
+    if len(widths) != 1:
+        raise ValueError(f"the heads have different widths {sorted(widths)}")
     cfg = copy.deepcopy(first.config)
-    cfg.predictor.reaction_hidden = sum(net[0].out_features for net in nets)
+    cfg.predictor.reaction_heads = len(heads)
     new = PDPP(cfg)
     if first.denoiser is not None:
         new.attach_denoiser(copy.deepcopy(first.denoiser), dict(first.denoiser_config or {}))
-    n = len(nets)
     state = dict(others)
-    state.update(
-        {
-            "predictor.reaction.net.0.weight": torch.cat([net[0].weight for net in nets]),
-            "predictor.reaction.net.0.bias": torch.cat([net[0].bias for net in nets]),
-            "predictor.reaction.net.2.weight": torch.block_diag(*[net[2].weight for net in nets]),
-            "predictor.reaction.net.2.bias": torch.cat([net[2].bias for net in nets]),
-            "predictor.reaction.net.4.weight": torch.cat([net[4].weight for net in nets], 1) / n,
-            "predictor.reaction.net.4.bias": torch.stack([net[4].bias for net in nets]).mean(0),
-        }
-    )
+    state.update({f"predictor.reaction.net.{k}": v for k, v in heads[0].net.state_dict().items()})
+    rest = [h.net for h in heads[1:]]
+    if rest:  # nn.Linear keeps (out, in); the stacked layers are (in, out) for x @ w
+        for n, layer in enumerate((0, 2, 4)):
+            state[f"predictor.reaction.more.{2 * n}"] = torch.stack([net[layer].weight.T for net in rest])
+            state[f"predictor.reaction.more.{2 * n + 1}"] = torch.stack([net[layer].bias for net in rest])
     new.load_state_dict(state)
     new.meta = dict(getattr(first, "meta", {}) or {})
     return new.eval()
@@ -382,12 +385,18 @@ def train_reaction_heads(
     """``cfg.heads`` heads on ``start`` (seeds ``cfg.seed`` + n), each by :func:`train_head`, and
     with more than one their average (:func:`average_heads`). Returns the model, each head's
     history and the averaged head's held-out figures (None for one head); the model's
-    ``meta["reaction_head_best_epochs"]`` lists the epoch kept of each head."""
+    ``meta["reaction_head_best_epochs"]`` lists the epoch kept of each head. A single head that
+    ``start`` has goes on training when ``cfg.heads`` is 1; otherwise the heads start from zero
+    (a head of ``start`` is replaced)."""
+    old = start.predictor.reaction
+    fresh = cfg.heads > 1 or (old is not None and old.heads > 1)
+    if fresh and old is not None:
+        print("[reaction-head] the model's reaction head is replaced by new heads", flush=True)
     members, histories = [], []
     for n in range(cfg.heads):
         member_cfg = replace(cfg, seed=cfg.seed + n)
         torch.manual_seed(member_cfg.seed)  # the head's initial weights
-        member = with_reaction_head(start, hidden)
+        member = with_reaction_head(start, hidden, fresh=fresh)
         if cfg.heads > 1:
             print(f"[reaction-head] head {n + 1} of {cfg.heads} (seed {member_cfg.seed})", flush=True)
         member, history = train_head(member, cache, member_cfg, progress=progress, on_epoch=on_epoch)
