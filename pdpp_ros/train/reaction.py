@@ -14,7 +14,9 @@ scene's future under k_fac and under k_cf (CONTRACT.md's what-if tokens) moved b
 and the loss is the mean step distance of each to its own future (y_fac, y_cf) plus
 ``react_weight`` times that of the predicted reaction to the true one, r = y_cf - y_fac. The
 epoch kept is the one with the lowest reaction error over no reaction on held-out pairs (the
-last ``val_fraction`` of the samples, pooled as CONTRACT.md's RE / RE_0).
+last ``val_fraction`` of the samples, pooled as CONTRACT.md's RE / RE_0). With ``heads`` > 1,
+that many heads train one after another on the same cache and the model keeps their mean
+(``PredictorConfig.reaction_heads``), which lowered the held-out figure more than more data did.
 """
 
 from __future__ import annotations
