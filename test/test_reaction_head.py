@@ -198,3 +198,15 @@ def test_averaged_heads_predict_the_mean_of_the_heads_predictions(cf_data) -> No
     other = with_reaction_head(tiny_model(7, shared_candidates=True, candidates="diverse"))
     with pytest.raises(ValueError, match="differ outside their reaction heads"):
         average_heads([members[0], other])
+
+
+def test_a_new_head_of_several_starts_at_zero_and_every_head_can_learn() -> None:
+    torch.manual_seed(0)
+    head = ReactionHead(in_dim=5, hidden=8, future_steps=3, scale_m=10.0, heads=3)
+    features, heading = torch.randn(2, 1, 4, 5), torch.tensor([[1.0, 0.0]]).expand(2, 4, 2)
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    out = head(features, heading, mask)
+    assert torch.equal(out, torch.zeros_like(out))
+    out.sum().backward()  # the output layers' gradients need live hidden units in every head
+    assert float(head.net[-1].weight.grad.abs().sum()) > 0
+    assert all(float(g.abs().sum()) > 0 for g in head.more[4].grad)

@@ -12,6 +12,7 @@ non-ego agent's future under each intention, added to all its marginals after th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -224,7 +225,8 @@ class ReactionHead(nn.Module):
     """:func:`reaction_features` -> a correction (B, I, N, T, 2) of each non-ego agent's future
     under each intention, ego frame metres (zero for the ego and absent agents). An MLP whose
     output layer starts at zero, so a trained predictor gains the head without changing what it
-    predicts; the output is per-step offsets in the agent's heading frame, in ``scale_m`` units."""
+    predicts; the output is per-step offsets in the agent's heading frame, in ``scale_m`` units.
+    With ``heads`` > 1 it is the mean of that many such MLPs (``PredictorConfig.reaction_heads``)."""
 
     def __init__(self, in_dim: int, hidden: int, future_steps: int, scale_m: float, heads: int = 1) -> None:
         super().__init__()
@@ -240,17 +242,21 @@ class ReactionHead(nn.Module):
         )
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
-        if heads > 1:  # the other heads' layers, stacked: (heads - 1, in, out) and (heads - 1, out)
+        if heads > 1:  # the other heads' layers, stacked: (heads - 1, in, out) and (heads - 1, out),
+            # initialised as nn.Linear does (uniform in +-1/sqrt(fan_in)) with zero output layers
+            def stacked(fan_in: int, *shape: int, zero: bool = False) -> nn.Parameter:
+                bound = 0.0 if zero else 1.0 / math.sqrt(fan_in)
+                return nn.Parameter(torch.empty(heads - 1, *shape).uniform_(-bound, bound))
+
             self.more = nn.ParameterList(
-                nn.Parameter(torch.zeros(heads - 1, *shape))
-                for shape in (
-                    (in_dim, hidden),
-                    (hidden,),
-                    (hidden, hidden),
-                    (hidden,),
-                    (hidden, 2 * future_steps),
-                    (2 * future_steps,),
-                )
+                [
+                    stacked(in_dim, in_dim, hidden),
+                    stacked(in_dim, hidden),
+                    stacked(hidden, hidden, hidden),
+                    stacked(hidden, hidden),
+                    stacked(hidden, hidden, 2 * future_steps, zero=True),
+                    stacked(hidden, 2 * future_steps, zero=True),
+                ]
             )
 
     def _raw(self, features: Tensor) -> Tensor:
