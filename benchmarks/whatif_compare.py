@@ -3,9 +3,13 @@
 For two or more models on one set of simulated counterfactual data, each model's RE_ratio and
 ``cf_minADE_kcf_reacting / cf_minADE_kfac_reacting`` pooled exactly as ``pdpp-eval`` pools them
 (CONTRACT.md; ``whatif.pair_terms``), then the difference of each model from the first with a 95 %
-interval from resampling the *samples* (a sample's pairs and agents share a scene, so they are
-not independent draws) with replacement, the same resample for every model. A difference whose
-interval contains 0 is not one this data set can tell apart.
+interval from resampling with replacement, the same resample for every model. What is resampled
+is the simulated *episode* (the samples' ``scene_id``) by default: the samples of one episode are
+moments of one drive, ~0.4 s apart, so they are not independent draws either, and resampling
+samples (``--by sample``, what this script did before the sixteenth session) gives intervals too
+narrow. A difference whose interval contains 0 is not one this data set can tell apart. A
+second table gives each model's own figures with their intervals: how far a set of this size
+can put a model from where a larger set would.
 
     .venv/bin/python benchmarks/whatif_compare.py --data data/cf_test models/pdpp_sim.pt OTHER.pt
 """
@@ -53,6 +57,16 @@ def per_sample_terms(model_path: Path, data: ShardDataset, batch_size: int) -> n
     return out
 
 
+def resample_counts(groups: np.ndarray, resamples: int, seed: int) -> np.ndarray:
+    """(resamples, samples) how often each sample is drawn when its *group* (``groups`` (S,): an
+    episode, or every sample its own) is drawn with replacement, as many groups as there are."""
+    _, group_of = np.unique(groups, return_inverse=True)
+    n_groups = int(group_of.max()) + 1
+    picks = np.random.default_rng(seed).integers(0, n_groups, size=(resamples, n_groups))
+    drawn = np.stack([np.bincount(row, minlength=n_groups) for row in picks])  # (R, G)
+    return drawn[:, group_of]
+
+
 def ratios(terms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(RE_ratio, k_cf / k_fac) of summed :data:`TERMS` (..., 4): two arrays (...)."""
     return terms[..., 0] / terms[..., 1], terms[..., 2] / terms[..., 3]
@@ -66,17 +80,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--by", choices=("scene", "sample"), default="scene", help="what is resampled")
+    p.add_argument("--max-samples", type=int, default=None, help="the first N samples only")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     data = ShardDataset(args.data)
+    if args.max_samples is not None:
+        data = Subset(data, args.max_samples)
     terms = np.stack([per_sample_terms(m, data, args.batch_size) for m in args.models])  # (M, S, 4)
-    rng = np.random.default_rng(args.seed)
-    picks = rng.integers(0, terms.shape[1], size=(args.resamples, terms.shape[1]))
-    counts = np.stack([np.bincount(row, minlength=terms.shape[1]) for row in picks])  # (R, S)
+    groups = data.arrays["scene_id"][: len(data)] if args.by == "scene" else np.arange(len(data))
+    counts = resample_counts(groups, args.resamples, args.seed)  # (R, S)
     boot = np.einsum("rs,msk->mrk", counts.astype(np.float64), terms)  # (M, R, 4) resampled sums
     re_all, k_all = ratios(terms.sum(1))
     re_boot, k_boot = ratios(boot)
-    print(f"data {args.data}: {terms.shape[1]} samples, {args.resamples} paired resamples of them")
+    unit = "scenes" if args.by == "scene" else "samples"
+    print(
+        f"data {args.data}: {terms.shape[1]} samples, {len(np.unique(groups))} {unit}, "
+        f"{args.resamples} paired resamples of the {unit}"
+    )
     head = f"{'diff [95% interval]':>26s}"
     print(f"{'model':48s} {'RE_ratio':>9s} {head} {'kcf/kfac':>9s} {head}")
     for i, model in enumerate(args.models):
@@ -89,7 +110,28 @@ def main(argv: list[str] | None = None) -> int:
             diff = f"{whole[i] - whole[0]:+.3f} [{lo:+.3f}, {hi:+.3f}]"
             cells.append(f"{whole[i]:9.3f} {diff:>26s}")
         print(f"{str(model):48s} " + " ".join(cells))
+    print(f"\n{'model':48s} {'RE_ratio [95% interval]':>26s} {'kcf/kfac [95% interval]':>26s}")
+    for i, model in enumerate(args.models):
+        cells = []
+        for whole, resampled in ((re_all, re_boot), (k_all, k_boot)):
+            lo, hi = np.percentile(resampled[i], [2.5, 97.5])
+            cells.append(f"{f'{whole[i]:.3f} [{lo:.3f}, {hi:.3f}]':>26s}")
+        print(f"{str(model):48s} " + " ".join(cells))
     return 0
+
+
+class Subset:
+    """The first ``n`` samples of a :class:`ShardDataset`, with its fast ``batch`` and ``arrays``."""
+
+    def __init__(self, data: ShardDataset, n: int) -> None:
+        self.data, self.n = data, min(n, len(data))
+        self.arrays = data.arrays
+
+    def __len__(self) -> int:
+        return self.n
+
+    def batch(self, idx):
+        return self.data.batch(idx)
 
 
 if __name__ == "__main__":
