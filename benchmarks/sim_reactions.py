@@ -1,8 +1,11 @@
 """How much the simulated data react to the ego's goal, per reading distance of the ego.
 
     .venv/bin/python benchmarks/sim_reactions.py --samples 2000 --seed 13 --lookahead 4.2,5.6,7.0
+    .venv/bin/python benchmarks/sim_reactions.py --data data/sim_s14 data/make_model_s12/sim_train
 
-For each longest ``Kinematics.ego_lookahead_s`` (the grid 2.8, 3.5, ... s up to it; 5.6 s is the
+With ``--data`` it counts the samples of existing data directories (``pdpp-data sim
+--counterfactuals N`` outputs) instead of simulating, one line per directory. Without it, for
+each longest ``Kinematics.ego_lookahead_s`` (the grid 2.8, 3.5, ... s up to it; 5.6 s is the
 simulator's default) it simulates the same samples with 3 counterfactual goals and prints the
 data's own what-if figures of CONTRACT.md: ``reacting_agent_share`` (non-ego agents whose future
 moves by > 0.5 m at some step when the ego drives to the alternative goal, over the non-ego
@@ -18,6 +21,7 @@ import time
 
 import numpy as np
 
+from pdpp_ros.shards import ShardDataset, ShardError
 from pdpp_ros.sim import generate_samples
 from pdpp_ros.sim.traffic import SimConfig
 from pdpp_ros.sim.world import Kinematics
@@ -49,13 +53,38 @@ def lookahead_grid(longest: float) -> tuple[float, ...]:
     return tuple(float(t) for t in np.round(np.arange(first, longest + 1e-6, step), 2))
 
 
+def shares_line(samples) -> str:
+    agents, reacting, pairs, pairs_reacting = reaction_counts(samples)
+    return (
+        f"reacting_agent_share {reacting / max(agents, 1):.4f} ({reacting} of {agents}), "
+        f"reacting_pair_share {pairs_reacting / max(pairs, 1):.3f} ({pairs_reacting} of {pairs})"
+    )
+
+
+def count_directories(directories: list[str]) -> None:
+    for directory in directories:
+        start = time.perf_counter()
+        try:
+            data = ShardDataset(directory)
+        except ShardError as error:
+            raise SystemExit(f"{directory}: {error}") from None
+        if not any(data[i].cf_goals.shape[0] for i in range(min(len(data), 50))):
+            raise SystemExit(f"{directory}: no counterfactual goals (simulate with --counterfactuals N)")
+        line = shares_line(data[i] for i in range(len(data)))
+        print(f"{directory}: {len(data)} samples, {line}, {time.perf_counter() - start:.0f} s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--samples", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=13)
     parser.add_argument("--lookahead", default="4.2,5.6", help="longest ego lookaheads (s), comma-separated")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--data", nargs="+", help="count these data directories instead of simulating")
     args = parser.parse_args()
+    if args.data:
+        count_directories(args.data)
+        return
     print(f"{args.samples} samples, seed {args.seed}, 3 counterfactual goals each")
     for longest in (float(x) for x in args.lookahead.split(",")):
         sim = SimConfig(kinematics=Kinematics(ego_lookahead_s=lookahead_grid(longest)))
@@ -63,12 +92,8 @@ def main() -> None:
         samples = generate_samples(
             args.samples, seed=args.seed, counterfactuals=3, sim=sim, workers=args.workers
         )
-        agents, reacting, pairs, pairs_reacting = reaction_counts(samples)
-        print(
-            f"ego lookahead to {longest:.1f} s: reacting_agent_share {reacting / max(agents, 1):.4f} "
-            f"({reacting} of {agents}), reacting_pair_share {pairs_reacting / max(pairs, 1):.3f} "
-            f"({pairs_reacting} of {pairs}), {time.perf_counter() - start:.0f} s"
-        )
+        seconds = time.perf_counter() - start
+        print(f"ego lookahead to {longest:.1f} s: {shares_line(samples)}, {seconds:.0f} s")
 
 
 if __name__ == "__main__":
