@@ -12,6 +12,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -69,35 +70,53 @@ def three_shells(tmp_path_factory):
     replay = None
     try:
         with NodeProcess(dom, {}, tmp / "node.log") as node:  # shell 2: the shipped model
-            # Shell 1, started once the node's process runs, so that the 60 s bag is still
-            # playing when the example is done however long a fresh node takes to come up.
-            # The README's replay command, run from a scratch folder (it writes out/ there).
+            # Shell 1, started once the node's process runs: the README's replay command, run
+            # from a scratch folder (it writes out/ there), at half speed so that the 60 s bag
+            # (120 s here) is still playing at Ctrl-C on a loaded machine, where a slow node
+            # took more than 60 s for the example's ten tables (the replay had ended: exit 0).
             replay = subprocess.Popen(
-                [str(BIN / "pdpp-replay"), str(REPO / "bags" / "demo_sim"), "--realtime", "--quiet"],
+                [
+                    str(BIN / "pdpp-replay"),
+                    str(REPO / "bags" / "demo_sim"),
+                    "--realtime",
+                    "--rate",
+                    "0.5",
+                    "--quiet",
+                ],
                 cwd=tmp,
                 env=env,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
                 text=True,
             )
+            started = time.monotonic()
             run = subprocess.run(  # shell 3
-                # Ten tables (event-driven; 50 s at most, inside the bag's 60 s), a query every 1.5 s.
+                # Ten tables (event-driven; 50 s at most, inside the bag's 120 s), a query every 1.5 s.
                 [str(example), "--tables", "10", "--duration", "50", "--period", "1.5", "--timeout", "4"],
                 env=env,
                 capture_output=True,
                 text=True,
                 timeout=120,
             )
+            example_s = time.monotonic() - started
             node_log = node.log()
     finally:
         assert replay is not None, "the node did not start"
+        ended_before_ctrl_c = replay.poll() is not None
         replay.send_signal(signal.SIGINT)  # Ctrl-C in shell 1
         try:
             replay_out, _ = replay.communicate(timeout=120)  # it scores and writes its bag first
         except subprocess.TimeoutExpired:
             replay.kill()
             replay_out, _ = replay.communicate()
-    return {"run": run, "node_log": node_log, "replay": replay, "replay_out": replay_out}
+    return {
+        "run": run,
+        "node_log": node_log,
+        "replay": replay,
+        "replay_out": replay_out,
+        "ended_before_ctrl_c": ended_before_ctrl_c,
+        "example_s": example_s,
+    }
 
 
 def test_the_example_prints_a_live_table(three_shells) -> None:
@@ -123,5 +142,7 @@ def test_the_example_prints_a_live_table(three_shells) -> None:
 
 def test_the_replay_played_to_the_node_and_stops_on_ctrl_c(three_shells) -> None:
     replay = three_shells["replay"]
+    ended = f"the replay had ended before Ctrl-C (the example took {three_shells['example_s']:.0f} s)"
+    assert not three_shells["ended_before_ctrl_c"], ended + "\n" + three_shells["replay_out"][-2000:]
     assert replay.returncode == 130, three_shells["replay_out"][-2000:]
     assert "interrupted" in three_shells["replay_out"]
