@@ -36,6 +36,18 @@ def test_choose_and_own_endpoints_by_hand() -> None:
     np.testing.assert_allclose(ends, [[1.0, 12.0], [-4.0, 12.0]], atol=1e-12)
 
 
+def in_a_terminal(cmd: list[str]) -> list[str]:
+    """The command with Ctrl-C's default action, as a terminal's foreground job has it: a shell
+    without job control (a CI script that runs the tests in the background) starts its jobs with
+    SIGINT ignored, every child inherits that, and a Python started so never raises
+    KeyboardInterrupt (fresh-clone CI: the replay ignored the test's Ctrl-C and exited 0)."""
+    restore = (
+        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+        "os.execv(sys.argv[1], sys.argv[1:])"
+    )
+    return [sys.executable, "-c", restore, *cmd]
+
+
 def parse_tables(text: str) -> list[dict]:
     """Each table: its intention rows, the chosen line, the query status and the query rows."""
     tables = []
@@ -75,14 +87,16 @@ def three_shells(tmp_path_factory):
             # (120 s here) is still playing at Ctrl-C on a loaded machine, where a slow node
             # took more than 60 s for the example's ten tables (the replay had ended: exit 0).
             replay = subprocess.Popen(
-                [
-                    str(BIN / "pdpp-replay"),
-                    str(REPO / "bags" / "demo_sim"),
-                    "--realtime",
-                    "--rate",
-                    "0.5",
-                    "--quiet",
-                ],
+                in_a_terminal(
+                    [
+                        str(BIN / "pdpp-replay"),
+                        str(REPO / "bags" / "demo_sim"),
+                        "--realtime",
+                        "--rate",
+                        "0.5",
+                        "--quiet",
+                    ]
+                ),
                 cwd=tmp,
                 env=env,
                 stdout=subprocess.PIPE,
@@ -105,7 +119,7 @@ def three_shells(tmp_path_factory):
         ended_before_ctrl_c = replay.poll() is not None
         replay.send_signal(signal.SIGINT)  # Ctrl-C in shell 1
         try:
-            replay_out, _ = replay.communicate(timeout=120)  # it scores and writes its bag first
+            replay_out, _ = replay.communicate(timeout=120)  # it stops: exit 130, nothing written
         except subprocess.TimeoutExpired:
             replay.kill()
             replay_out, _ = replay.communicate()
